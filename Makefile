@@ -1,0 +1,39 @@
+# Two commands for a newcomer: `make demo` and `make test`. Each builds its own virtual environment.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+PIP    := $(PY) -m pip
+# What this machine installs; pyproject.toml declares ranges (bring your own CUDA build of torch).
+TORCH_PIN := torch==2.14.1 torchvision==0.29.1
+OPENPI_VENV ?= .venv-openpi
+
+.PHONY: help venv demo test test-fast bench clean
+
+help:
+	@echo "make demo   start the server and the mock robot together"
+	@echo "make test   install everything and run the test suite"
+
+$(VENV)/.installed: pyproject.toml client/pyproject.toml requirements-test.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q $(TORCH_PIN)
+	$(PIP) install -q -r requirements-test.txt
+	$(PIP) install -q -e ./client -e .
+	touch $@
+
+venv: $(VENV)/.installed
+
+# Stock openpi-client pins numpy<2, so it lives in a venv of its own; the tests run it as a subprocess.
+$(OPENPI_VENV)/.installed:
+	$(PYTHON) -m venv $(OPENPI_VENV)
+	$(OPENPI_VENV)/bin/python -m pip install -q openpi-client==0.1.2
+	touch $@
+
+test: $(VENV)/.installed $(OPENPI_VENV)/.installed
+	OASIS_OPENPI_PYTHON=$(OPENPI_VENV)/bin/python $(PY) -m pytest -q
+
+demo: $(VENV)/.installed
+	@echo "make demo: not yet (needs the server and the bundled checkpoint)"
+
+clean:
+	rm -rf $(VENV) $(OPENPI_VENV) .pytest_cache

@@ -1,0 +1,1 @@
+"""Robot adapters: mock (simulated tabletop), franka (franky), kinova (Kortex API)."""
