@@ -1,0 +1,325 @@
+"""Rerun visualisation shared by both sides: the ``--rerun`` sink spec, and a logger that never blocks its caller.
+
+``--rerun off|serve|connect URL|save FILE.rrd`` becomes a :class:`RerunSink`. Each side logs through a private
+``rr.RecordingStream`` with an explicit recording id (the server announces its id in the hello, so server and
+robot log into one recording). Every ``log`` call only enqueues into a bounded queue; a worker thread builds
+the archetypes and sends them. When the queue is full the entry is dropped and counted (``dropped``): a slow
+viewer must never slow down the control loop or the inference.
+
+rerun-sdk is an optional extra (``pip install 'oasis-client[rerun]'``), imported only when a sink is opened.
+The robot side's :class:`ExecutionViz` lives here; the server side's ``InferenceViz`` in ``oasis_server.viz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import sys
+import threading
+import uuid
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, Literal
+from urllib.parse import quote, urlsplit
+
+import numpy as np
+
+from oasis_client.se3 import so3_exp
+
+if TYPE_CHECKING:
+    import rerun as rr
+
+log = logging.getLogger(__name__)
+
+SinkMode = Literal["off", "serve", "connect", "save"]
+RERUN_USAGE = "off | serve | connect URL | save FILE.rrd"
+_GRPC_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+_EXAMPLE_URL = "rerun+http://127.0.0.1:9876/proxy"
+
+
+@dataclass(frozen=True)
+class RerunSink:
+    """Where a recording goes. ``target`` is the URL (``connect``) or the file (``save``)."""
+
+    mode: SinkMode = "off"
+    target: str | None = None
+    grpc_port: int = 9876
+    web_port: int = 9090
+    # serve_grpc buffers everything for late viewers; the default 1 GiB is ~2 min of raw images.
+    server_memory_limit: str = "256MiB"
+
+    @property
+    def enabled(self) -> bool:
+        return self.mode != "off"
+
+
+def parse_rerun_spec(args: str | Sequence[str] | None) -> RerunSink:
+    """``"save out.rrd"`` / ``["connect", URL]`` / ``None`` -> :class:`RerunSink`; ValueError names what is wrong."""
+    if args is None:
+        return RerunSink()
+    words = args.split() if isinstance(args, str) else [str(a) for a in args]
+    if not words:
+        return RerunSink()
+    mode, rest = words[0].lower(), words[1:]
+    if mode in ("off", "serve"):
+        if rest:
+            raise ValueError(f"--rerun {mode} takes no argument, got {' '.join(rest)!r}")
+        return RerunSink(mode=mode)
+    if mode == "connect":
+        if len(rest) != 1:
+            raise ValueError(f"--rerun connect needs exactly one URL (e.g. {_EXAMPLE_URL}), got {len(rest)} arguments")
+        url = rest[0]
+        parts = urlsplit(url)
+        if parts.scheme not in _GRPC_SCHEMES or not parts.hostname or parts.path != "/proxy":
+            raise ValueError(
+                f"--rerun connect: {url!r} is not a Rerun gRPC URL; expected "
+                f"{' or '.join(s + '://HOST:PORT/proxy' for s in _GRPC_SCHEMES)} (e.g. {_EXAMPLE_URL})"
+            )
+        return RerunSink(mode="connect", target=url)
+    if mode == "save":
+        if len(rest) != 1:
+            raise ValueError(f"--rerun save needs exactly one file name ending in .rrd, got {len(rest)} arguments")
+        path = Path(rest[0])
+        if path.suffix != ".rrd":
+            raise ValueError(f"--rerun save: {str(path)!r} must end in .rrd (Rerun's recording format)")
+        if not path.parent.is_dir():
+            raise ValueError(f"--rerun save: directory {str(path.parent)!r} of {str(path)!r} does not exist")
+        return RerunSink(mode="save", target=str(path))
+    raise ValueError(f"--rerun: unknown mode {words[0]!r}; expected {RERUN_USAGE}")
+
+
+def add_rerun_argument(parser: argparse.ArgumentParser) -> None:
+    """Adds ``--rerun MODE [ARG]`` (off by default); turn the value into a sink with :func:`parse_rerun_spec`."""
+    parser.add_argument(
+        "--rerun",
+        nargs="+",
+        default=["off"],
+        metavar="MODE",
+        help=f"Rerun visualisation: {RERUN_USAGE} (default: off)",
+    )
+
+
+def new_recording_id() -> str:
+    """A fresh recording id; the server sends it in the hello so the robot logs into the same recording."""
+    return str(uuid.uuid4())
+
+
+def import_rerun() -> ModuleType:
+    """``import rerun`` with telemetry off, or an ImportError that says how to install it."""
+    # Rerun's analytics stay off whenever CI is set (its documented switch); set before the SDK initialises.
+    os.environ.setdefault("CI", "1")
+    try:
+        import rerun
+    except ImportError as e:
+        raise ImportError(
+            "Rerun visualisation needs rerun-sdk 0.41: pip install 'oasis-client[rerun]' (or 'rerun-sdk>=0.41,<0.42')"
+        ) from e
+    return rerun
+
+
+def open_stream(rec: rr.RecordingStream, sink: RerunSink) -> str | None:
+    """Attaches ``rec`` to ``sink``; returns the web viewer URL for ``serve``.
+
+    ``connect`` blocks ~5 s when nothing listens, so loggers call it from their worker thread.
+    """
+    rr = import_rerun()
+    if sink.mode == "save":
+        rec.save(sink.target)
+        return None
+    if sink.mode == "connect":
+        rec.connect_grpc(sink.target)
+        return None
+    if sink.mode == "serve":
+        grpc_url = rec.serve_grpc(grpc_port=sink.grpc_port, server_memory_limit=sink.server_memory_limit)
+        rr.serve_web_viewer(web_port=sink.web_port, open_browser=False, connect_to=grpc_url)
+        viewer_url = f"http://127.0.0.1:{sink.web_port}/?url={quote(grpc_url, safe='')}"
+        # Both servers bind every interface; a remote browser needs this host's address in both places.
+        print(
+            f"Rerun viewer: {viewer_url}\n  (from another machine: ssh -L {sink.web_port}:localhost:{sink.web_port} "
+            f"-L {sink.grpc_port}:localhost:{sink.grpc_port} HOST, then open the URL above)",
+            file=sys.stderr,
+            flush=True,
+        )
+        return viewer_url
+    raise ValueError(f"Rerun sink is {sink.mode!r}: construct no visualiser at all when it is off")
+
+
+def rotation_arrows(positions: np.ndarray, rotvecs: np.ndarray, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N,3) positions + (N,3) axis-angles -> origins and vectors of N x/y/z triads (one Arrows3D draws them all)."""
+    rot = so3_exp(rotvecs)  # (N, 3, 3): columns are the frame's axes
+    origins = np.repeat(positions, 3, axis=0)
+    vectors = length * np.swapaxes(rot, 1, 2).reshape(-1, 3)
+    return origins, vectors
+
+
+def packed_rgba(*rgb: tuple[int, int, int]) -> np.ndarray:
+    """Colours as packed 0xRRGGBBAA uint32: Rerun takes them as they are (tuples cost ~50 us to convert each log)."""
+    return np.array([(r << 24) | (g << 16) | (b << 8) | 0xFF for r, g, b in rgb], dtype=np.uint32)
+
+
+AXIS_COLORS = packed_rgba((230, 40, 40), (40, 200, 40), (40, 90, 230))  # x, y, z
+EXECUTED_COLOR = packed_rgba((60, 200, 90))
+COMMANDED_COLOR = packed_rgba((240, 200, 40))
+
+_STOP = object()
+
+
+class BackgroundLogger:
+    """A private RecordingStream fed by a worker thread from a bounded queue; ``submit`` never blocks.
+
+    Subclasses enqueue ``(kind, args)`` with :meth:`submit` and implement ``_write_<kind>(rec, *args)``.
+    """
+
+    def __init__(
+        self, sink: RerunSink, recording_id: str, app_id: str, *, queue_size: int, thread_name: str
+    ) -> None:
+        if not sink.enabled:
+            raise ValueError("Rerun sink is 'off': construct no visualiser at all, so logging costs nothing")
+        if queue_size < 1:
+            raise ValueError(f"queue_size must be >= 1, got {queue_size}")
+        self.rr = import_rerun()
+        self.sink = sink
+        self.recording_id = recording_id
+        self.dropped = 0  # entries refused because the queue was full
+        self.errors = 0  # entries the worker failed to log
+        self.viewer_url: str | None = None
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self._count_lock = threading.Lock()
+        self._closed = False
+        self.rec = self.rr.RecordingStream(app_id, recording_id=recording_id)
+        if sink.mode != "connect":
+            # save and serve fail fast (bad path, port taken) and print the viewer URL before the first frame.
+            self.viewer_url = open_stream(self.rec, sink)
+        self._worker = threading.Thread(target=self._run, name=thread_name, daemon=True)
+        self._worker.start()
+
+    def submit(self, kind: str, args: tuple[Any, ...]) -> bool:
+        """Enqueues one entry for the worker; False (and counted in ``dropped``) when the queue is full."""
+        if self._closed:
+            return False
+        try:
+            self._queue.put_nowait((kind, args))
+        except queue.Full:
+            with self._count_lock:
+                self.dropped += 1
+            return False
+        return True
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Logs what is queued, flushes and disconnects; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._queue.put(_STOP, timeout=timeout_s)
+        except queue.Full:
+            log.warning("Rerun worker stuck for %.1f s; closing without its queued entries", timeout_s)
+        self._worker.join(timeout=timeout_s)
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        except RuntimeError as e:  # a connect sink whose viewer never answered
+            log.warning("Rerun flush failed: %s", e)
+        self.rec.disconnect()
+
+    def __enter__(self) -> BackgroundLogger:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _setup(self, rec: rr.RecordingStream) -> None:
+        """Static scene data, logged once by the worker before the first entry."""
+        rec.log("world", self.rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+    def _run(self) -> None:
+        attached = True
+        try:
+            if self.sink.mode == "connect":
+                self.viewer_url = open_stream(self.rec, self.sink)
+            self._setup(self.rec)
+        except Exception:
+            # An unattached stream buffers in memory forever: discard entries instead of logging them.
+            attached = False
+            log.error("Rerun sink %s could not be opened; visualisation is off", self.sink, exc_info=True)
+        while True:
+            item = self._queue.get()
+            if item is _STOP:
+                return
+            if not attached:
+                self.errors += 1
+                continue
+            kind, args = item
+            try:
+                getattr(self, f"_write_{kind}")(self.rec, *args)
+            except Exception:
+                self.errors += 1
+                # The first failure is worth a traceback; repeating it every frame would flood the log.
+                log.log(logging.WARNING if self.errors == 1 else logging.DEBUG, "Rerun logging failed", exc_info=True)
+
+
+def _pose_parts(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(4,4) base_from_ee -> translation (3,), rotation (3,3), as float64."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4):
+        raise ValueError(f"pose must be a 4x4 matrix, got shape {pose.shape}")
+    return pose[:3, 3], pose[:3, :3]
+
+
+class ExecutionViz(BackgroundLogger):
+    """Robot side: the executed end-effector path (``world/executed/...``) and hold / safety events (``events/...``).
+
+    Timelines: ``tick`` (control tick) and ``capture_time`` (seconds on the robot's monotonic clock, the clock the
+    server's ``capture_time`` also uses, so both sides line up in one recording).
+    """
+
+    def __init__(
+        self,
+        sink: RerunSink,
+        recording_id: str,
+        app_id: str = "oasis",
+        *,
+        path_length: int = 400,
+        queue_size: int = 64,
+    ) -> None:
+        self._path: deque[np.ndarray] = deque(maxlen=path_length)
+        super().__init__(sink, recording_id, app_id, queue_size=queue_size, thread_name="oasis-execution-viz")
+
+    def log_executed(
+        self, tick: int, t: float, pose: np.ndarray, gripper: float, commanded: np.ndarray | None = None
+    ) -> bool:
+        """One control tick: measured ``pose`` (4x4 base_from_ee), gripper (0 open, 1 closed), commanded pose."""
+        cmd = None if commanded is None else np.array(commanded, dtype=np.float64)
+        return self.submit("executed", (int(tick), float(t), np.array(pose, dtype=np.float64), float(gripper), cmd))
+
+    def log_hold(self, tick: int, t: float, reason: str) -> bool:
+        """The robot holds its pose; ``reason`` says why (stale chunk, lost link, NaN output...)."""
+        return self.submit("event", (int(tick), float(t), "events/hold", f"hold: {reason}", "WARN"))
+
+    def log_safety(self, tick: int, t: float, reason: str) -> bool:
+        """A safety intervention (clamp, workspace limit, debounce) that did not stop the robot."""
+        return self.submit("event", (int(tick), float(t), "events/safety", reason, "WARN"))
+
+    def _write_executed(
+        self, rec: rr.RecordingStream, tick: int, t: float, pose: np.ndarray, gripper: float, cmd: np.ndarray | None
+    ) -> None:
+        rr = self.rr
+        rec.set_time("tick", sequence=tick)
+        rec.set_time("capture_time", duration=t)
+        translation, rotation = _pose_parts(pose)
+        rec.log("world/executed/ee", rr.Transform3D(translation=translation, mat3x3=rotation), rr.TransformAxes3D(0.05))
+        self._path.append(translation)
+        rec.log("world/executed/path", rr.LineStrips3D([np.stack(self._path)], colors=EXECUTED_COLOR))
+        if cmd is not None:
+            cmd_translation, _ = _pose_parts(cmd)
+            rec.log("world/executed/commanded", rr.Points3D([cmd_translation], colors=COMMANDED_COLOR, radii=0.006))
+        rec.log("executed/gripper", rr.Scalars(gripper))
+
+    def _write_event(self, rec: rr.RecordingStream, tick: int, t: float, entity: str, text: str, level: str) -> None:
+        rec.set_time("tick", sequence=tick)
+        rec.set_time("capture_time", duration=t)
+        rec.log(entity, self.rr.TextLog(text, level=level))
