@@ -1,0 +1,235 @@
+"""MockRobot: a kinematic end-effector over a rendered tabletop, behind the same ``Robot`` protocol as the arms.
+
+The end-effector tracks its commanded target first-order (time constant ``tracking_time_constant_s``) under a
+speed cap; the gripper closes and opens at a fixed rate. Time is explicit: :meth:`step` advances the simulation,
+and by default every :meth:`send_target` / :meth:`hold` advances it by one control period, so a run is
+deterministic per seed whatever the wall clock does. Only the observation timestamp reads the (injectable) clock.
+
+Cameras come from the config: one with an ``extrinsic`` is fixed (base_from_camera), the one named by
+``adapter.wrist_camera`` rides on the end-effector (``adapter.ee_from_wrist_camera``). Both need intrinsics.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from oasis_client import se3
+from oasis_client.robots.base import CameraConfig, RobotConfig, RobotObservation
+from oasis_client.robots.mock_expert import ScriptedExpert
+from oasis_client.robots.mock_render import Camera, render_view
+from oasis_client.robots.mock_scene import BLOCK_SIZE, FAMILIES, MockTask, MockTaskSuite, Scene, sample_scene
+
+GRIPPER_HALF_CLOSED = 0.5
+FULL_FINGER_GAP = 0.08
+MAX_SUBSTEP_M = 0.005  # contact is resolved at least this finely along a motion
+MAX_SCENE_DRAWS = 200
+
+
+@dataclass
+class MockSettings:
+    """``adapter:`` settings of a mock robot config."""
+
+    episode_steps: int = 300
+    max_speed_m_s: float = 0.5
+    max_rotation_speed_rad_s: float = 3.0
+    tracking_time_constant_s: float = 0.03
+    gripper_close_time_s: float = 0.2
+    home: list[float] = field(default_factory=lambda: [0.45, 0.0, 0.30, math.pi, 0.0, 0.0])  # pose6, base frame
+    wrist_camera: str | None = "cam_wrist"
+    ee_from_wrist_camera: list[list[float]] | None = None
+    advance_on_command: bool = True
+
+    @classmethod
+    def from_adapter(cls, adapter: dict[str, Any]) -> MockSettings:
+        known = {f.name for f in fields(cls)}
+        unknown = set(adapter) - known
+        if unknown:
+            raise ValueError(f"mock robot: unknown adapter keys {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**adapter)
+
+
+@dataclass
+class _MountedCamera:
+    camera: Camera
+    base_from_camera: np.ndarray | None  # fixed cameras
+    ee_from_camera: np.ndarray | None  # wrist cameras
+
+
+class MockRobot:
+    """Simulated arm + tabletop with language-conditioned tasks, success checks and a scripted expert."""
+
+    def __init__(self, config: RobotConfig, seed: int = 0, clock: Callable[[], float] = time.monotonic) -> None:
+        self.config = config
+        self.settings = MockSettings.from_adapter(config.adapter)
+        self._clock = clock
+        self._rng = np.random.default_rng(seed)
+        self._cameras = {cam.name: self._mount(cam) for cam in config.cameras}
+        self._suite = MockTaskSuite()
+        self._home = se3.pose_to_matrix(np.asarray(self.settings.home, dtype=np.float64))
+        self.connected = False
+        self.last_hold_reason: str | None = None
+        self.reset()
+
+    def _mount(self, cam: CameraConfig) -> _MountedCamera:
+        if cam.intrinsics is None:
+            raise ValueError(f"mock robot: camera {cam.name!r} needs intrinsics")
+        camera = Camera(np.asarray(cam.intrinsics), cam.width, cam.height)
+        if cam.extrinsic is not None:
+            return _MountedCamera(camera, np.asarray(cam.extrinsic, dtype=np.float64), None)
+        if cam.name == self.settings.wrist_camera and self.settings.ee_from_wrist_camera is not None:
+            return _MountedCamera(camera, None, np.asarray(self.settings.ee_from_wrist_camera, dtype=np.float64))
+        raise ValueError(
+            f"mock robot: camera {cam.name!r} has no extrinsic and is not the wrist camera "
+            f"(adapter.wrist_camera with adapter.ee_from_wrist_camera)"
+        )
+
+    # --- episodes --------------------------------------------------------------------------------------------
+
+    def reset(self, task: MockTask | str | None = None, seed: int | None = None) -> str:
+        """New scene and task; returns the instruction.
+
+        ``task``: a :class:`MockTask`, a family name (``put_in_bowl``, ``push``, ``stack``), an instruction
+        string, or None for a random family. ``seed`` redraws from that seed; otherwise the robot's own stream.
+        """
+        rng = self._rng if seed is None else np.random.default_rng(seed)
+        wanted = MockTask.from_instruction(task) if isinstance(task, str) and task not in FAMILIES else task
+        for _ in range(MAX_SCENE_DRAWS):
+            scene = sample_scene(rng)
+            chosen = self._pose_task(rng, scene, wanted)
+            if chosen is not None:
+                break
+        else:
+            raise RuntimeError(f"mock robot: no scene in {MAX_SCENE_DRAWS} draws admits {wanted!r}")
+        self.scene, self.task = scene, chosen
+        self._initial = scene.copy()
+        self._pose = self._home.copy()
+        self._gripper = 0.0
+        self._target_pose = self._home.copy()
+        self._target_gripper = 0.0
+        self.time = 0.0
+        self.steps = 0
+        self._expert = ScriptedExpert(chosen, self.scene)
+        return chosen.instruction
+
+    def _pose_task(self, rng: np.random.Generator, scene: Scene, wanted: MockTask | str | None) -> MockTask | None:
+        if isinstance(wanted, MockTask):
+            try:
+                wanted.check(scene)
+            except ValueError:
+                return None
+            return wanted
+        return self._suite.sample_task(rng, scene, wanted)
+
+    @property
+    def instruction(self) -> str:
+        return self.task.instruction
+
+    @property
+    def episode_over(self) -> bool:
+        """The episode used its ``episode_steps`` control periods."""
+        return self.steps >= self.settings.episode_steps
+
+    def success(self, task: MockTask | None = None) -> bool:
+        """Does the scene satisfy the current task (or ``task``, posed in the same scene)?"""
+        return (task or self.task).success(self.scene, self._initial)
+
+    def expert_target(self, obs: RobotObservation) -> tuple[np.ndarray, float]:
+        """The scripted expert's next absolute target (4x4) and gripper command for this episode."""
+        return self._expert.act(obs)
+
+    @property
+    def expert_done(self) -> bool:
+        """The expert has reached its last waypoint (its targets no longer change)."""
+        return self._expert.done
+
+    # --- Robot protocol --------------------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        self.connected = True
+
+    def disconnect(self) -> None:
+        self.connected = False
+
+    def get_observation(self, render: bool = True) -> RobotObservation:
+        """Measured pose and gripper, and (unless ``render`` is False) one image per configured camera."""
+        captured = self._clock()  # the state is read now; rendering only takes the frames of this instant
+        images = {name: self.render(name) for name in self._cameras} if render else {}
+        return RobotObservation(images, self._pose.copy(), self._gripper, captured)
+
+    def send_target(self, pose: np.ndarray, gripper: float) -> None:
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)) or not math.isfinite(gripper):
+            raise ValueError(f"mock robot: target must be a finite 4x4 pose and gripper, got shape {pose.shape}")
+        self._target_pose = pose.copy()
+        self._target_gripper = min(max(float(gripper), 0.0), 1.0)
+        if self.settings.advance_on_command:
+            self.step(1.0 / self.config.control_hz)
+
+    def hold(self, reason: str) -> None:
+        self.last_hold_reason = reason
+        self._target_pose = self._pose.copy()
+        if self.settings.advance_on_command:
+            self.step(1.0 / self.config.control_hz)
+
+    # --- simulation ------------------------------------------------------------------------------------------
+
+    def step(self, dt: float) -> None:
+        """Advance the simulation by ``dt`` seconds."""
+        s = self.settings
+        share = 1.0 - math.exp(-dt / s.tracking_time_constant_s)
+        move = (self._target_pose[:3, 3] - self._pose[:3, 3]) * share
+        distance = float(np.linalg.norm(move))
+        if distance > s.max_speed_m_s * dt:
+            move *= s.max_speed_m_s * dt / distance
+        turn = se3.so3_log(self._pose[:3, :3].T @ self._target_pose[:3, :3]) * share
+        angle = float(np.linalg.norm(turn))
+        if angle > s.max_rotation_speed_rad_s * dt:
+            turn *= s.max_rotation_speed_rad_s * dt / angle
+
+        closing = dt / s.gripper_close_time_s
+        was = self._gripper
+        now = was + float(np.clip(self._target_gripper - was, -closing, closing))
+
+        start = self._pose.copy()
+        # Only fingers that were already closed push: closing around a block is a grasp attempt, not a shove.
+        if self.scene.held is None and was >= GRIPPER_HALF_CLOSED:
+            substeps = max(1, math.ceil(float(np.linalg.norm(move)) / MAX_SUBSTEP_M))
+            for k in range(1, substeps + 1):
+                self.scene.push(start[:3, 3] + move * (k / substeps))
+        self._pose = np.eye(4)
+        self._pose[:3, :3] = start[:3, :3] @ se3.so3_exp(turn)
+        self._pose[:3, 3] = start[:3, 3] + move
+        self._pose[2, 3] = max(self._pose[2, 3], 0.0)  # the table stops the tool point
+        self._gripper = now
+        if was < GRIPPER_HALF_CLOSED <= now:
+            self.scene.try_grasp(self._pose)
+        elif now < GRIPPER_HALF_CLOSED <= was:
+            self.scene.release()
+        self.scene.carry(self._pose)
+        self.time += dt
+        self.steps += 1
+
+    # --- rendering -------------------------------------------------------------------------------------------
+
+    def render(self, camera: str) -> np.ndarray:
+        """HxWx3 uint8 RGB view from ``camera``."""
+        view = self._cameras[camera].camera
+        return render_view(view, self.camera_pose(camera), self.scene, self._pose, self.finger_gap)
+
+    def camera_pose(self, camera: str) -> np.ndarray:
+        """base_from_camera now (wrist cameras move with the end-effector)."""
+        mounted = self._cameras[camera]
+        if mounted.base_from_camera is not None:
+            return mounted.base_from_camera.copy()
+        return self._pose @ mounted.ee_from_camera
+
+    @property
+    def finger_gap(self) -> float:
+        gap = FULL_FINGER_GAP * (1.0 - self._gripper)
+        return max(gap, BLOCK_SIZE) if self.scene.held is not None else gap

@@ -1,0 +1,41 @@
+# Mock robot: a kinematic end-effector over a rendered tabletop (no hardware). Base frame: table top at z = 0,
+# x forward, y to the robot's left. Load with RobotConfig.from_yaml; the adapter block is MockSettings.
+robot: mock
+control_hz: 20.0
+cameras:
+  # Third-person, over the robot's shoulder: 15 cm behind the base, 0.7 m up, looking at (0.5, 0, 0.02).
+  - name: cam_high
+    width: 224
+    height: 224
+    intrinsics: [[240.0, 0.0, 112.0], [0.0, 240.0, 112.0], [0.0, 0.0, 1.0]]
+    extrinsic:  # base_from_camera, OpenCV camera axes (x right, y down, z forward)
+      - [0.0, -0.722873, 0.690981, -0.15]
+      - [-1.0, 0.0, 0.0, 0.0]
+      - [0.0, -0.690981, -0.722873, 0.7]
+      - [0.0, 0.0, 0.0, 1.0]
+  # On the hand: pose follows the end-effector (adapter.ee_from_wrist_camera), so no fixed extrinsic here.
+  - name: cam_wrist
+    width: 224
+    height: 224
+    intrinsics: [[160.0, 0.0, 112.0], [0.0, 160.0, 112.0], [0.0, 0.0, 1.0]]
+safety:
+  max_step_translation_m: 0.02  # 0.4 m/s at 20 Hz
+  max_step_rotation_rad: 0.15
+  workspace_min: [0.15, -0.45, 0.0]
+  workspace_max: [0.85, 0.45, 0.5]
+  gripper_debounce_ticks: 2
+  watchdog_s: 0.5
+adapter:
+  episode_steps: 300  # 15 s at 20 Hz
+  max_speed_m_s: 0.5
+  max_rotation_speed_rad_s: 3.0
+  tracking_time_constant_s: 0.03
+  gripper_close_time_s: 0.2
+  home: [0.45, 0.0, 0.30, 3.141593, 0.0, 0.0]  # pose6: tool point 30 cm above the table, pointing down
+  advance_on_command: true  # each send_target / hold advances the simulation by 1 / control_hz
+  wrist_camera: cam_wrist
+  ee_from_wrist_camera:  # 4 cm ahead of the fingers, 6 cm up, tilted 25 deg back towards them
+    - [0.906308, 0.0, -0.422618, 0.04]
+    - [0.0, 1.0, 0.0, 0.0]
+    - [0.422618, 0.0, 0.906308, -0.06]
+    - [0.0, 0.0, 0.0, 1.0]
