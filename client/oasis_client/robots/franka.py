@@ -1,0 +1,316 @@
+"""Franka Research 3 through franky (libfranka with a C++ Ruckig loop); franky-sim speaks the same protocol.
+
+Every target is an absolute base-frame pose sent as a non-finishing ``CartesianMotion``: a new target takes over
+the running one seamlessly, and between targets the arm holds the last one (never coasts). franky is optional:
+it is imported on ``connect()`` with an install hint.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from types import SimpleNamespace
+from typing import Any, Protocol
+
+import numpy as np
+
+from oasis_client.cameras import Frame
+from oasis_client.robots.base import RobotConfig, RobotObservation, SafetyConfig
+
+log = logging.getLogger(__name__)
+
+FRANKY_INSTALL_HINT = (
+    "the franka adapter needs franky: pip install 'oasis-client[franka]' (franky-control 2.0.0 matches robot "
+    "server version 10; older FR3 firmware and the Panda need a matching franky-control wheel)"
+)
+
+# A rotation block further than this from orthonormal is a corrupted command, not rounding.
+_ORTHONORMAL_TOL = 1e-3
+# Between connection attempts while the robot (or franky-sim) is still starting.
+_CONNECT_RETRY_S = 0.2
+
+
+class FrameSource(Protocol):
+    """What the adapters need of a camera (``oasis_client.cameras`` sources, or a synthetic one in tests)."""
+
+    def latest(self) -> Frame | None: ...
+
+
+class FrankaError(RuntimeError):
+    """The arm reported an error; the message says what happened and what state the arm is left in."""
+
+    def __init__(self, message: str, recovered: bool = False) -> None:
+        super().__init__(message)
+        self.recovered = recovered  # True: errors were cleared and the arm holds its measured pose
+
+
+def checked_target(pose: np.ndarray, gripper: float, safety: SafetyConfig) -> tuple[np.ndarray, float, bool]:
+    """Validate a command and clamp its position into the workspace: (pose 4x4 float64, gripper 0..1, clamped).
+
+    Raises ValueError for a non-finite or malformed command: such a command must never reach the arm.
+    """
+    T = np.array(pose, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"target pose must be a 4x4 matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)) or not np.isfinite(gripper):
+        raise ValueError("target refused: pose or gripper command is not finite (NaN/inf)")
+    rot = T[:3, :3]
+    if np.max(np.abs(rot.T @ rot - np.eye(3))) > _ORTHONORMAL_TOL or np.linalg.det(rot) < 0.0:
+        raise ValueError("target refused: the pose's rotation block is not a rotation matrix")
+    if np.any(T[3] != (0.0, 0.0, 0.0, 1.0)):
+        raise ValueError("target refused: the pose's last row must be [0, 0, 0, 1]")
+    position = T[:3, 3]
+    clamped_position = np.clip(position, safety.workspace_min, safety.workspace_max)
+    clamped = bool(np.any(clamped_position != position))
+    T[:3, 3] = clamped_position
+    return T, float(np.clip(gripper, 0.0, 1.0)), clamped
+
+
+def read_frames(cameras: Mapping[str, FrameSource]) -> dict[str, np.ndarray]:
+    """The newest RGB frame of each camera; a camera without a frame yet is an error (never a stale policy input)."""
+    images = {}
+    for name, source in cameras.items():
+        frame = source.latest()
+        if frame is None:
+            raise RuntimeError(f"camera {name!r} has not delivered a frame yet")
+        images[name] = frame[0]
+    return images
+
+
+def check_camera_names(config: RobotConfig, cameras: Mapping[str, FrameSource]) -> None:
+    """The injected sources must be exactly the configured cameras (names are the policy's inputs)."""
+    configured = {c.name for c in config.cameras}
+    if configured != set(cameras):
+        raise ValueError(
+            f"{config.robot}: configured cameras {sorted(configured)} but got sources for {sorted(cameras)}"
+        )
+
+
+@dataclass(frozen=True)
+class FrankaSettings:
+    """``adapter:`` keys of a franka robot config."""
+
+    host: str
+    sim: bool = False  # true for franky-sim: no real-time kernel needed (RealtimeConfig.Ignore)
+    dynamics_factor: float = 0.3  # scales franky's velocity, acceleration and jerk limits
+    gripper: bool = True
+    gripper_speed_m_s: float = 0.05
+    gripper_force_n: float = 20.0
+    gripper_open_width_m: float = 0.08
+    connect_timeout_s: float = 5.0  # keep retrying a refused connection this long (robot or sim starting)
+
+    @classmethod
+    def from_adapter(cls, adapter: Mapping[str, Any]) -> FrankaSettings:
+        known = {f.name for f in fields(cls)}
+        unknown = set(adapter) - known
+        if unknown:
+            raise ValueError(f"franka adapter: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+        if "host" not in adapter:
+            raise ValueError("franka adapter: missing key 'host' (the FCI address of the robot)")
+        settings = cls(**adapter)
+        if not 0.0 < settings.dynamics_factor <= 1.0:
+            raise ValueError(f"franka adapter: dynamics_factor must be in (0, 1], got {settings.dynamics_factor}")
+        return settings
+
+
+def _import_franky() -> SimpleNamespace:
+    """The franky names the adapter uses (imported explicitly: ``from franky import *`` shadows ``Exception``)."""
+    try:
+        from franky import (
+            Affine,
+            CartesianMotion,
+            Gripper,
+            GripperException,
+            IncompatibleVersionException,
+            InvalidMotionTypeException,
+            NetworkException,
+            RealtimeConfig,
+            RealtimeException,
+            ReferenceType,
+        )
+        from franky import Exception as FrankyException
+        from franky import Robot as FrankyRobot
+    except ImportError as e:
+        raise ImportError(FRANKY_INSTALL_HINT) from e
+    return SimpleNamespace(
+        Affine=Affine,
+        CartesianMotion=CartesianMotion,
+        Gripper=Gripper,
+        NetworkException=NetworkException,
+        Robot=FrankyRobot,
+        RealtimeConfig=RealtimeConfig,
+        ReferenceType=ReferenceType,
+        # Ruckig planner failures arrive as plain RuntimeError; motion-type switches are outside franky.Exception.
+        motion_errors=(FrankyException, InvalidMotionTypeException, RuntimeError),
+        fatal_errors=(NetworkException, IncompatibleVersionException, RealtimeException),
+        gripper_errors=(FrankyException, GripperException, RuntimeError),
+    )
+
+
+class FrankaRobot:
+    """A Franka arm and hand driven with absolute Cartesian targets (implements the ``Robot`` protocol)."""
+
+    def __init__(self, config: RobotConfig, cameras: Mapping[str, FrameSource] | None = None) -> None:
+        self.config = config
+        self.settings = FrankaSettings.from_adapter(config.adapter)
+        self._cameras = dict(cameras or {})
+        check_camera_names(config, self._cameras)
+        self._fr: SimpleNamespace | None = None
+        self._arm: Any = None
+        self._gripper: Any = None
+        self._gripper_future: Any = None
+        self._gripper_closed: bool | None = None  # last command sent; None until the first one
+        self._gripper_wanted: bool | None = None  # last command asked for (sent once the hand is free)
+        self._clamping = False  # log entering the workspace boundary once, not at every tick
+
+    @property
+    def arm(self) -> Any:
+        """The connected ``franky.Robot`` (for diagnostics such as ``has_errors``)."""
+        if self._arm is None:
+            raise RuntimeError("franka: not connected (call connect() first)")
+        return self._arm
+
+    def connect(self) -> None:
+        """Connect arm and hand, and start holding the measured pose so state reads stay fast."""
+        fr = _import_franky()
+        realtime = fr.RealtimeConfig.Ignore if self.settings.sim else fr.RealtimeConfig.Enforce
+        deadline = time.monotonic() + self.settings.connect_timeout_s
+        while True:
+            try:
+                arm = fr.Robot(self.settings.host, realtime_config=realtime)
+                break
+            except fr.NetworkException as e:  # refused while the robot (or sim) is starting: retry
+                if time.monotonic() >= deadline:
+                    raise FrankaError(
+                        f"franka: cannot connect to {self.settings.host} within "
+                        f"{self.settings.connect_timeout_s:.1f} s: {e}"
+                    ) from e
+                time.sleep(_CONNECT_RETRY_S)  # back-off between attempts; nothing to wait on
+        arm.relative_dynamics_factor = self.settings.dynamics_factor
+        if arm.has_errors:
+            log.warning("franka: the robot reports errors at connect; running automatic recovery")
+            if not arm.recover_from_errors():
+                raise FrankaError("franka: the robot is in an error state and automatic recovery failed")
+        self._fr, self._arm = fr, arm
+        if self.settings.gripper:
+            try:
+                self._gripper = fr.Gripper(self.settings.host)
+            except fr.gripper_errors as e:
+                self.disconnect()
+                raise FrankaError(f"franka: cannot connect to the hand at {self.settings.host}: {e}") from e
+        self._move_absolute(self._measured_pose())
+        log.info("franka: connected to %s (dynamics factor %.2f)", self.settings.host, self.settings.dynamics_factor)
+
+    def get_observation(self) -> RobotObservation:
+        """Measured end-effector pose (O_T_EE), hand closure (0 open .. 1 closed) and the newest camera frames."""
+        self._flush_gripper()
+        timestamp = time.monotonic()
+        pose = self._measured_pose()
+        return RobotObservation(
+            images=read_frames(self._cameras), pose=pose, gripper=self._gripper_closure(), timestamp=timestamp
+        )
+
+    def send_target(self, pose: np.ndarray, gripper: float) -> None:
+        """Move towards an absolute base-frame pose (clamped to the workspace); the hand moves on edges only."""
+        target, gripper, clamped = checked_target(pose, gripper, self.config.safety)
+        if clamped and not self._clamping:
+            log.warning("franka: target position %s clamped into the workspace", np.round(np.asarray(pose)[:3, 3], 4))
+        self._clamping = clamped
+        self._raise_motion_errors()
+        self._move_absolute(target)
+        if self._gripper is not None:
+            self._gripper_wanted = gripper >= 0.5
+            self._flush_gripper()
+
+    def hold(self, reason: str) -> None:
+        """Re-command the measured pose so the arm stops where it is."""
+        log.warning("franka: holding (%s)", reason)
+        try:
+            self._raise_motion_errors()
+            self._move_absolute(self._measured_pose())
+        except FrankaError as e:
+            if not e.recovered:
+                raise
+            log.error("%s", e)  # recovering already left the arm holding: that is what was asked
+
+    def disconnect(self) -> None:
+        """Release arm and hand; libfranka's own controller keeps the arm still afterwards."""
+        if self._gripper_future is not None:
+            self._gripper_future.wait(2.0 * self.settings.gripper_open_width_m / self.settings.gripper_speed_m_s)
+        # franky allows one client per robot and frees it when the objects are destroyed.
+        self._arm = self._gripper = self._gripper_future = None
+        self._gripper_closed = self._gripper_wanted = None
+
+    def _measured_pose(self) -> np.ndarray:
+        return np.array(self.arm.state.O_T_EE.matrix, dtype=np.float64)
+
+    def _move_absolute(self, T: np.ndarray) -> None:
+        try:
+            self._send_motion(T)
+        except self._fr.motion_errors as e:
+            self._recover(e)
+
+    def _send_motion(self, T: np.ndarray) -> None:
+        # return_when_finished=False: the motion keeps holding its target until the next one takes over.
+        fr = self._fr
+        motion = fr.CartesianMotion(fr.Affine(T), fr.ReferenceType.Absolute, return_when_finished=False)
+        self.arm.move(motion, asynchronous=True)
+
+    def _raise_motion_errors(self) -> None:
+        """Errors of the running asynchronous motion surface on the next poll."""
+        try:
+            self.arm.poll_motion()
+        except self._fr.motion_errors as e:
+            self._recover(e)
+
+    def _recover(self, error: BaseException) -> None:
+        """Recover from a motion error where that is safe, hold, and always raise a FrankaError naming it."""
+        what = f"{type(error).__name__}: {error}"
+        if isinstance(error, self._fr.fatal_errors):
+            raise FrankaError(f"franka: connection error, not recoverable here ({what})") from error
+        try:
+            recovered = self.arm.recover_from_errors()
+            if recovered:
+                self._send_motion(self._measured_pose())
+        except self._fr.motion_errors as e:
+            raise FrankaError(f"franka: motion failed ({what}); recovering failed too ({e})") from error
+        if not recovered:
+            raise FrankaError(f"franka: motion failed ({what}) and automatic recovery failed: check the robot")
+        raise FrankaError(
+            f"franka: motion failed ({what}); recovered and holding the measured pose", recovered=True
+        ) from error
+
+    def _flush_gripper(self) -> None:
+        """Send the wanted hand command once the previous one is done: overlapping hand commands block."""
+        if self._gripper is None or self._gripper_wanted is None or self._gripper_wanted == self._gripper_closed:
+            return
+        if self._gripper_future is not None:
+            if not self._gripper_future.wait(0.0):
+                return
+            self._report_gripper_result(self._gripper_future)
+        s = self.settings
+        if self._gripper_wanted:
+            # Wide tolerances: an empty grasp (or any object size) counts as success, so the hand never fights.
+            self._gripper_future = self._gripper.grasp_async(
+                0.0, s.gripper_speed_m_s, s.gripper_force_n, epsilon_inner=0.08, epsilon_outer=0.08
+            )
+        else:
+            self._gripper_future = self._gripper.move_async(s.gripper_open_width_m, s.gripper_speed_m_s)
+        self._gripper_closed = self._gripper_wanted
+
+    def _report_gripper_result(self, future: Any) -> None:
+        try:
+            ok = future.get()
+        except self._fr.gripper_errors as e:
+            log.error("franka: hand command failed: %s: %s", type(e).__name__, e)
+            return
+        if not ok:
+            log.warning("franka: hand command did not reach its goal")
+
+    def _gripper_closure(self) -> float:
+        if self._gripper is None:
+            return 0.0
+        width = float(self._gripper.width)
+        return float(np.clip(1.0 - width / self.settings.gripper_open_width_m, 0.0, 1.0))

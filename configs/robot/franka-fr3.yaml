@@ -1,0 +1,43 @@
+# Franka Research 3 with the Franka Hand, driven through franky (pip install 'oasis-client[franka]').
+# Base frame: the robot's base (x forward, y to the robot's left, z up). Load with RobotConfig.from_yaml; the
+# adapter block is FrankaSettings (oasis_client/robots/franka.py).
+robot: franka
+control_hz: 20.0
+cameras:
+  # Third-person camera: REPLACE the extrinsic with your calibration (base_from_camera, OpenCV camera axes:
+  # x right, y down, z forward). The policy's trajectory is predicted in this camera's frame.
+  - name: cam_high
+    width: 224
+    height: 224
+    intrinsics: [[200.0, 0.0, 112.0], [0.0, 200.0, 112.0], [0.0, 0.0, 1.0]]
+    extrinsic:
+      - [0.0, -0.755689, 0.654931, -0.15]
+      - [-1.0, 0.0, 0.0, 0.0]
+      - [0.0, -0.654931, -0.755689, 0.75]
+      - [0.0, 0.0, 0.0, 1.0]
+    device: 0
+  # On the hand: it moves with the end-effector, so it has no fixed extrinsic.
+  - name: cam_wrist
+    width: 224
+    height: 224
+    intrinsics: [[160.0, 0.0, 112.0], [0.0, 160.0, 112.0], [0.0, 0.0, 1.0]]
+    device: 1
+safety:
+  max_step_translation_m: 0.02  # 0.4 m/s at 20 Hz
+  max_step_rotation_rad: 0.15
+  # Reachable with the hand pointing down (checked corner by corner in franky-sim); the adapter clamps every
+  # target into it, because an unreachable target makes the IK wreck the arm. Raise workspace_min z above
+  # your table surface.
+  workspace_min: [0.30, -0.25, 0.05]
+  workspace_max: [0.60, 0.25, 0.55]
+  gripper_debounce_ticks: 3
+  watchdog_s: 0.5
+adapter:
+  host: 172.16.0.2  # the robot's FCI address (Desk > Settings > Network)
+  sim: false  # true for franky-sim (no real-time kernel needed); the real robot needs a PREEMPT_RT kernel
+  dynamics_factor: 0.3  # fraction of franky's velocity/acceleration/jerk limits; below 0.2 it lags 8 cm/s motions
+  gripper: true
+  gripper_speed_m_s: 0.05
+  gripper_force_n: 20.0
+  gripper_open_width_m: 0.08
+  connect_timeout_s: 5.0

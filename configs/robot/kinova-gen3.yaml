@@ -1,0 +1,46 @@
+# Kinova Gen3 (7 DoF) with the Robotiq 2F-85, driven through the Kortex API (Kinova's kortex_api wheel, see
+# README). Base frame: the arm's base (x forward, y left, z up); poses are the tool frame Kortex reports.
+# Load with RobotConfig.from_yaml; the adapter block is KinovaSettings (oasis_client/robots/kinova.py).
+robot: kinova
+control_hz: 20.0
+cameras:
+  # Third-person camera: REPLACE the extrinsic with your calibration (base_from_camera, OpenCV camera axes:
+  # x right, y down, z forward). The policy's trajectory is predicted in this camera's frame.
+  - name: cam_high
+    width: 224
+    height: 224
+    intrinsics: [[200.0, 0.0, 112.0], [0.0, 200.0, 112.0], [0.0, 0.0, 1.0]]
+    extrinsic:
+      - [0.0, -0.755689, 0.654931, -0.15]
+      - [-1.0, 0.0, 0.0, 0.0]
+      - [0.0, -0.654931, -0.755689, 0.75]
+      - [0.0, 0.0, 0.0, 1.0]
+    device: 0
+  # The Gen3's wrist camera (or any camera on the hand): it moves with the tool, so no fixed extrinsic.
+  - name: cam_wrist
+    width: 224
+    height: 224
+    intrinsics: [[160.0, 0.0, 112.0], [0.0, 160.0, 112.0], [0.0, 0.0, 1.0]]
+    device: 1
+safety:
+  max_step_translation_m: 0.02  # 0.4 m/s at 20 Hz; the adapter's max_speed_m_s is the tighter limit
+  max_step_rotation_rad: 0.15
+  # A tabletop box well inside the Gen3's 0.90 m reach, containing Home (0.457, 0.001, 0.434); the adapter
+  # clamps every target into it. Raise workspace_min z above your table surface.
+  workspace_min: [0.20, -0.40, 0.03]
+  workspace_max: [0.75, 0.40, 0.70]
+  gripper_debounce_ticks: 3
+  watchdog_s: 0.5
+adapter:
+  host: 192.168.1.10  # Kinova's factory address
+  port: 10000
+  username: admin  # factory credentials: change them on the arm and here
+  password: admin
+  session_inactivity_timeout_ms: 60000
+  connection_inactivity_timeout_ms: 2000
+  gain: 0.8  # fraction of the pose error closed per control tick (1.0 = dead-beat, overshoots with RPC latency)
+  max_speed_m_s: 0.1
+  max_rotation_speed_deg_s: 30.0
+  watchdog_s: 0.1  # stop the persisting twist when no target arrives for this long (2 ticks at 20 Hz)
+  gripper: true
+  clear_faults: false  # true: clear faults found at connect instead of refusing to start

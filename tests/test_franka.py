@@ -1,0 +1,381 @@
+"""FrankaRobot against a real franky-sim server (MuJoCo, libfranka protocol) started as a subprocess.
+
+One sim for the whole module (a sim serves one client); every test starts from the home pose. The sim tests skip
+only when franky is not installed: pip install franky-control==2.0.0 franky-sim==1.0.4
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import random
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pytest
+from oasis_client.robots.base import RobotConfig
+from oasis_client.robots.franka import FrankaError, FrankaRobot, FrankaSettings
+from oasis_client.se3 import pose_to_matrix, rotation_angle
+
+CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "franka-fr3.yaml"
+SIM_PORTS = (1337, 1338)  # robot, gripper
+CONTROL_DT = 0.05
+OPEN_WIDTH = 0.08
+SKIP_REASON = "franky is not installed: pip install franky-control==2.0.0 franky-sim==1.0.4"
+
+
+class SyntheticCamera:
+    """A camera source that always has a fresh frame."""
+
+    def __init__(self, height: int = 224, width: int = 224) -> None:
+        self.frame = np.full((height, width, 3), 127, dtype=np.uint8)
+
+    def latest(self) -> tuple[np.ndarray, float]:
+        return self.frame, time.monotonic()
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:
+    """Poll ``predicate`` until it holds or the deadline passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return predicate()
+
+
+def sample_poses(robot: FrankaRobot, duration_s: float, poll_s: float = 0.01) -> list[tuple[float, np.ndarray]]:
+    """(seconds since start, measured pose) every ``poll_s`` for ``duration_s``."""
+    t0 = time.monotonic()
+    samples = []
+    while (elapsed := time.monotonic() - t0) < duration_s:
+        samples.append((elapsed, robot.get_observation().pose))
+        time.sleep(poll_s)
+    return samples
+
+
+def pace(next_tick: float) -> float:
+    """Sleep until ``next_tick`` (rate pacing of a control loop, not synchronisation); return the following tick."""
+    time.sleep(max(0.0, next_tick - time.monotonic()))
+    return next_tick + CONTROL_DT
+
+
+def free_loopback_address() -> str:
+    """A 127.x.y.z address whose robot and gripper ports nobody holds (sims pick their address by ports)."""
+    rng = random.Random(os.getpid() ^ time.monotonic_ns())
+    for _ in range(50):
+        host = f"127.{rng.randint(1, 254)}.{rng.randint(0, 255)}.{rng.randint(2, 254)}"
+        try:
+            for port in SIM_PORTS:
+                with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                    s.bind((host, port))
+        except OSError:
+            continue
+        return host
+    raise RuntimeError("no free 127.x address for franky-sim")
+
+
+def _die_with_parent() -> None:
+    # A sim outliving a killed pytest would burn a core; the kernel signals it when we go.
+    if sys.platform == "linux":
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def position_error(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
+
+
+def rotation_error_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    return float(np.degrees(rotation_angle(T_a[:3, :3].T @ T_b[:3, :3])))
+
+
+def sim_config(host: str) -> RobotConfig:
+    """The committed FR3 config, pointed at the sim."""
+    config = RobotConfig.from_yaml(CONFIG_PATH)
+    adapter = dict(config.adapter, host=host, sim=True, gripper_speed_m_s=0.1, connect_timeout_s=15.0)
+    return replace(config, adapter=adapter)
+
+
+class Sim(NamedTuple):
+    host: str
+    log_path: Path
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Sim]:
+    pytest.importorskip("franky", reason=SKIP_REASON)
+    executable = shutil.which(
+        "franky-sim", path=os.pathsep.join([str(Path(sys.executable).parent), os.environ["PATH"]])
+    )
+    assert executable, "franky is installed but the franky-sim command is not: pip install franky-sim==1.0.4"
+    host = free_loopback_address()
+    log_path = tmp_path_factory.mktemp("franky-sim") / "sim.log"
+    with open(log_path, "wb") as log:
+        # --simulator mujoco is required: "auto" tries Genesis first and crashes.
+        process = subprocess.Popen(
+            [executable, "--simulator", "mujoco", "--hostname", host],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
+    try:
+        yield Sim(host, log_path)
+    finally:
+        os.killpg(process.pid, signal.SIGTERM)
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def franka(sim: Sim) -> Iterator[FrankaRobot]:
+    cameras = {"cam_high": SyntheticCamera(), "cam_wrist": SyntheticCamera()}
+    robot = FrankaRobot(sim_config(sim.host), cameras=cameras)
+    try:
+        robot.connect()
+    except FrankaError as e:
+        pytest.fail(f"{e}\nfranky-sim output:\n{sim.log_path.read_text(errors='replace')[-2000:]}")
+    try:
+        yield robot
+    finally:
+        robot.disconnect()
+
+
+@pytest.fixture(scope="module")
+def home_pose(franka: FrankaRobot) -> np.ndarray:
+    """The pose the sim starts in."""
+    return franka.get_observation().pose
+
+
+@pytest.fixture
+def at_home(franka: FrankaRobot, home_pose: np.ndarray) -> FrankaRobot:
+    """The arm at rest on its start pose, hand state untouched."""
+    franka.send_target(home_pose, franka.get_observation().gripper)
+    settled = wait_until(lambda: position_error(franka.get_observation().pose, home_pose) < 2e-4, timeout_s=5.0)
+    assert settled, "the arm did not return to its start pose"
+    return franka
+
+
+def test_observation_reports_pose_gripper_and_frames(at_home: FrankaRobot) -> None:
+    obs = at_home.get_observation()
+    assert obs.pose.shape == (4, 4)
+    np.testing.assert_allclose(obs.pose[:3, :3].T @ obs.pose[:3, :3], np.eye(3), atol=1e-6)
+    # franky-sim's home: hand 0.554 m ahead of the base, 0.521 m up, pointing down.
+    np.testing.assert_allclose(obs.pose[:3, 3], [0.554, 0.0, 0.521], atol=0.01)
+    assert obs.pose[2, 2] < -0.99
+    assert 0.0 <= obs.gripper <= 1.0
+    assert set(obs.images) == {"cam_high", "cam_wrist"} and obs.images["cam_high"].shape == (224, 224, 3)
+    assert obs.state.shape == (7,) and obs.state.dtype == np.float32
+
+
+def test_absolute_chunk_ends_on_its_final_target(at_home: FrankaRobot) -> None:
+    start = at_home.get_observation().pose
+    step = pose_to_matrix(np.array([0.003, -0.003, 0.0025, 0.0, 0.0, np.radians(1.0)]))  # ~5 mm, 1 deg
+    targets = [start]
+    for _ in range(8):
+        targets.append(targets[-1] @ step)
+    tick = time.monotonic() + CONTROL_DT
+    for target in targets[1:]:
+        at_home.send_target(target, at_home.get_observation().gripper)
+        tick = pace(tick)
+    final = targets[-1]
+    assert position_error(final, start) > 0.03  # the chunk really went somewhere
+    assert wait_until(lambda: position_error(at_home.get_observation().pose, final) < 1e-3, timeout_s=3.0)
+    reached = at_home.get_observation().pose
+    assert position_error(reached, final) < 1e-3
+    assert rotation_error_deg(reached, final) < 0.2
+
+
+def test_20hz_stream_holds_for_10_s(at_home: FrankaRobot) -> None:
+    start = at_home.get_observation().pose
+    radius, period_s, ticks = 0.02, 5.0, 200
+    periods, lags = [], []
+    target = start
+    previous_send = None
+    tick = time.monotonic() + CONTROL_DT
+    for k in range(1, ticks + 1):
+        phase = 2 * np.pi * k * CONTROL_DT / period_s
+        # A circle through the start pose, in the horizontal plane, with a slow wrist twist.
+        offset = radius * np.array([np.sin(phase), 1.0 - np.cos(phase), 0.0])
+        twist = pose_to_matrix(np.array([0, 0, 0, 0, 0, np.radians(5.0) * np.sin(phase)]))
+        lags.append(position_error(at_home.get_observation().pose, target))
+        target = start @ twist
+        target[:3, 3] = start[:3, 3] + offset
+        at_home.send_target(target, at_home.get_observation().gripper)
+        now = time.monotonic()
+        if previous_send is not None:
+            periods.append(now - previous_send)
+        previous_send = now
+        tick = pace(tick)
+    assert not at_home.arm.has_errors
+    p99_ms = 1e3 * float(np.percentile(periods, 99))
+    print(
+        f"\n20 Hz stream: period mean {1e3 * np.mean(periods):.2f} ms, p99 {p99_ms:.2f} ms, "
+        f"lag mean {1e3 * np.mean(lags):.2f} mm, max {1e3 * np.max(lags):.2f} mm"
+    )
+    assert abs(np.mean(periods) - CONTROL_DT) < 0.005
+    assert p99_ms < 100.0  # loose: two shared cores
+    assert np.mean(lags) < 0.005  # 2.5 cm/s: the arm follows the stream within a few mm
+    assert wait_until(lambda: position_error(at_home.get_observation().pose, target) < 1e-3, timeout_s=3.0)
+
+
+@pytest.mark.parametrize(
+    "corrupt",
+    [
+        pytest.param(lambda T: T.__setitem__((0, 3), np.nan), id="nan-position"),
+        pytest.param(lambda T: T.__setitem__((1, 1), np.inf), id="inf-rotation"),
+        pytest.param(lambda T: T.__setitem__((slice(0, 3), 0), 2.0 * T[:3, 0]), id="not-a-rotation"),
+    ],
+)
+def test_corrupt_target_is_refused_before_franky(at_home: FrankaRobot, corrupt: Callable) -> None:
+    start = at_home.get_observation().pose
+    bad = start.copy()
+    bad[0, 3] += 0.02
+    corrupt(bad)
+    with pytest.raises(ValueError, match="refused"):
+        at_home.send_target(bad, 0.0)
+    # Had it reached franky, the planner would fail (-100), the arm would leave and poll_motion would raise.
+    stayed = sample_poses(at_home, 0.3)
+    at_home.arm.poll_motion()
+    assert not at_home.arm.has_errors
+    assert max(position_error(T, start) for _, T in stayed) < 2e-4
+    with pytest.raises(ValueError, match="finite"):
+        at_home.send_target(start, float("nan"))
+    at_home.send_target(start, at_home.get_observation().gripper)  # and the arm still takes commands
+
+
+def test_out_of_workspace_target_is_clamped(at_home: FrankaRobot) -> None:
+    start = at_home.get_observation().pose
+    x_max = at_home.config.safety.workspace_max[0]
+    beyond = start.copy()
+    beyond[0, 3] = x_max + 0.3  # far out of the FR3's reach: unclamped, the IK would wreck the arm
+    at_home.send_target(beyond, at_home.get_observation().gripper)
+    expected = start.copy()
+    expected[0, 3] = x_max
+    assert wait_until(lambda: position_error(at_home.get_observation().pose, expected) < 1e-3, timeout_s=4.0)
+    # It stays on the boundary, and the arm is unharmed.
+    assert max(position_error(T, expected) for _, T in sample_poses(at_home, 0.3)) < 1e-3
+    at_home.arm.poll_motion()
+    assert not at_home.arm.has_errors
+
+
+def test_hold_stops_the_arm_where_it_is(at_home: FrankaRobot) -> None:
+    start = at_home.get_observation().pose
+    far = start.copy()
+    far[1, 3] += 0.06
+    at_home.send_target(far, at_home.get_observation().gripper)
+    assert wait_until(lambda: position_error(at_home.get_observation().pose, start) > 0.01, timeout_s=3.0)
+    at_home.hold("test: stop mid-motion")
+    held = at_home.get_observation().pose
+    # Braking overshoots by a few mm; the arm then rests where it was told to hold, far from the old target.
+    samples = sample_poses(at_home, 1.0)
+    print(f"\nhold: largest excursion {1e3 * max(position_error(T, held) for _, T in samples):.2f} mm")
+    rest = samples[-1][1]
+    assert position_error(rest, held) < 1e-3
+    assert position_error(rest, far) > 0.03
+    assert max(position_error(T, rest) for t, T in samples if t >= 0.5) < 1e-3
+
+
+def test_gripper_closes_and_opens(at_home: FrankaRobot) -> None:
+    pose = at_home.get_observation().pose
+
+    def width() -> float:
+        return (1.0 - at_home.get_observation().gripper) * OPEN_WIDTH
+
+    at_home.send_target(pose, 1.0)
+    assert wait_until(lambda: width() < 0.005, timeout_s=5.0), f"hand did not close: width {width():.4f} m"
+    at_home.send_target(pose, 0.0)
+    assert wait_until(lambda: abs(width() - OPEN_WIDTH) < 0.005, timeout_s=5.0), f"width {width():.4f} m"
+
+
+def test_rapid_gripper_edges_never_block_the_loop(at_home: FrankaRobot) -> None:
+    pose = at_home.get_observation().pose
+    at_home.send_target(pose, 0.0)
+    assert wait_until(lambda: at_home.get_observation().gripper < 0.1, timeout_s=5.0)
+    durations = []
+    for command in (1.0, 0.0, 1.0, 0.0):  # flips faster than the hand moves
+        t0 = time.monotonic()
+        at_home.send_target(pose, command)
+        durations.append(time.monotonic() - t0)
+    assert max(durations) < 0.05, f"send_target blocked on the hand: {durations}"
+    # The last command wins once the hand is free.
+    assert wait_until(lambda: at_home.get_observation().gripper < 0.1, timeout_s=8.0)
+
+
+class ArmWithReflex:
+    """The real franky arm, except that the running motion reports one reflex (the sim never fires any)."""
+
+    def __init__(self, arm: object, error: BaseException) -> None:
+        self._arm, self._error = arm, error
+
+    def poll_motion(self) -> bool:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+        return self._arm.poll_motion()
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._arm, name)
+
+
+def test_motion_error_is_recovered_and_reported(at_home: FrankaRobot, monkeypatch: pytest.MonkeyPatch) -> None:
+    import franky
+
+    reflex = franky.ControlException("libfranka: Move command aborted: motion aborted by reflex! [cartesian_reflex]")
+    monkeypatch.setattr(at_home, "_arm", ArmWithReflex(at_home.arm, reflex))
+    start = at_home.get_observation().pose
+    target = start.copy()
+    target[2, 3] -= 0.02
+    with pytest.raises(FrankaError, match="ControlException.*recovered") as info:
+        at_home.send_target(target, at_home.get_observation().gripper)
+    assert info.value.recovered
+    # Recovery holds the measured pose instead of the refused target; the next target is followed again.
+    assert position_error(at_home.get_observation().pose, start) < 2e-4
+    at_home.send_target(target, at_home.get_observation().gripper)
+    assert wait_until(lambda: position_error(at_home.get_observation().pose, target) < 1e-3, timeout_s=3.0)
+
+
+def test_connect_to_a_silent_address_fails_with_its_name() -> None:
+    pytest.importorskip("franky", reason=SKIP_REASON)
+    host = free_loopback_address()
+    config = sim_config(host)
+    config = replace(config, adapter=dict(config.adapter, connect_timeout_s=0.3))
+    robot = FrankaRobot(config, cameras={"cam_high": SyntheticCamera(), "cam_wrist": SyntheticCamera()})
+    t0 = time.monotonic()
+    with pytest.raises(FrankaError, match=f"cannot connect to {host}"):
+        robot.connect()
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_missing_franky_gives_the_install_hint(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "franky", None)  # makes `import franky` fail
+    robot = FrankaRobot(
+        sim_config("127.0.0.1"), cameras={"cam_high": SyntheticCamera(), "cam_wrist": SyntheticCamera()}
+    )
+    with pytest.raises(ImportError, match=r"oasis-client\[franka\]"):
+        robot.connect()
+
+
+def test_config_and_cameras_are_validated() -> None:
+    config = sim_config("127.0.0.1")
+    with pytest.raises(ValueError, match="unknown keys \\['dynamic_factor'\\]"):
+        FrankaSettings.from_adapter({"host": "127.0.0.1", "dynamic_factor": 0.3})
+    with pytest.raises(ValueError, match="missing key 'host'"):
+        FrankaSettings.from_adapter({})
+    with pytest.raises(ValueError, match="dynamics_factor"):
+        FrankaSettings.from_adapter({"host": "127.0.0.1", "dynamics_factor": 1.5})
+    with pytest.raises(ValueError, match="cam_wrist"):
+        FrankaRobot(config, cameras={"cam_high": SyntheticCamera()})
+    assert FrankaRobot(config, cameras={"cam_high": SyntheticCamera(), "cam_wrist": SyntheticCamera()}).settings.sim
