@@ -26,7 +26,7 @@ venv: $(VENV)/.installed
 # Stock openpi-client pins numpy<2, so it lives in a venv of its own; the tests run it as a subprocess.
 $(OPENPI_VENV)/.installed:
 	$(PYTHON) -m venv $(OPENPI_VENV)
-	$(OPENPI_VENV)/bin/python -m pip install -q openpi-client==0.1.2
+	$(OPENPI_VENV)/bin/python -m pip install -q openpi-client==0.1.2 typing_extensions
 	touch $@
 
 test: $(VENV)/.installed $(OPENPI_VENV)/.installed

@@ -3,25 +3,243 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from typing import Any
 
 
 # --- oasis-ckpt -------------------------------------------------------------------------------------------
 
 
+def _ckpt_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="oasis-ckpt",
+        description="Create, inspect and import OASIS checkpoints (one self-describing model.safetensors).",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    init = commands.add_parser("init", help="write a random-weight checkpoint for a model config")
+    init.add_argument("--config", required=True, help="model config YAML, e.g. configs/model/oasis-tiny.yaml")
+    init.add_argument("--out", required=True, help="checkpoint file to write")
+    init.add_argument("--seed", type=int, default=0, help="weight-init seed (same seed, same weights)")
+
+    inspect = commands.add_parser("inspect", help="describe a checkpoint from its header (fast on big files)")
+    inspect.add_argument("file", help="checkpoint file")
+    inspect.add_argument("--json", action="store_true", help="print the description as JSON")
+
+    params = commands.add_parser("params", help="parameter breakdown of a model config beside the paper's")
+    params.add_argument("--config", required=True, help="model config YAML")
+
+    upstream = commands.add_parser(
+        "import",
+        help="assemble a checkpoint from local upstream weights (Prismatic VLM + DA3METRIC-LARGE)",
+        description="Assemble a checkpoint from local upstream weights. Every key mapping is strict: any "
+        "missing or unexpected upstream key fails the import and is named.",
+    )
+    upstream.add_argument("--config", required=True, help="model config YAML, e.g. configs/model/oasis-base.yaml")
+    upstream.add_argument(
+        "--vlm", required=True,
+        help="Prismatic prism-qwen25-extra-dinosiglip-224px+0_5b directory: HF layout (model.safetensors) "
+        "or native layout (checkpoints/latest-checkpoint.pt)",
+    )
+    upstream.add_argument("--dino", help="native layout: timm vit_large_patch14_reg4_dinov2.lvd142m .safetensors")
+    upstream.add_argument("--siglip", help="native layout: timm vit_so400m_patch14_siglip_224.webli .safetensors")
+    upstream.add_argument("--tokenizer", help="tokenizer.json (default: the one in the --vlm directory)")
+    upstream.add_argument("--lora", help="peft LoRA adapter directory to merge into the VLM weights")
+    upstream.add_argument("--da3", required=True, help="DA3METRIC-LARGE directory or its model.safetensors")
+    upstream.add_argument(
+        "--heads", help="OASIS checkpoint to take the heads (and normalisation, cameras) from; default random"
+    )
+    upstream.add_argument("--stats", help="dataset_statistics.json giving the normalisation")
+    upstream.add_argument("--dataset", help="which dataset entry of --stats to use")
+    upstream.add_argument("--seed", type=int, default=0, help="seed of randomly initialised heads")
+    upstream.add_argument("--out", required=True, help="checkpoint file to write")
+    return parser
+
+
 def ckpt_main(argv: list[str] | None = None) -> int:
-    raise SystemExit("oasis-ckpt: not yet")
+    """oasis-ckpt: init | inspect | params | import. Problems print one line and exit with status 2."""
+    args = _ckpt_parser().parse_args(argv)
+    # Imported here so the other entry points do not pay for (or depend on) the model stack.
+    import yaml
+
+    from oasis_server import checkpoint
+
+    try:
+        if args.command == "init":
+            out = checkpoint.init_checkpoint(args.config, args.out, seed=args.seed)
+            print(f"wrote {out} (random weights, seed {args.seed})")
+        elif args.command == "inspect":
+            info = checkpoint.inspect_checkpoint(args.file)
+            print(json.dumps(info, indent=2) if args.json else checkpoint.format_inspection(info))
+        elif args.command == "params":
+            from oasis_server.model.config import OasisConfig
+            from oasis_server.model.params import format_breakdown, param_breakdown
+
+            print(format_breakdown(param_breakdown(OasisConfig.from_yaml(args.config))))
+        elif args.command == "import":
+            report = checkpoint.import_upstream(
+                args.config, args.out, vlm=args.vlm, da3=args.da3, dino=args.dino, siglip=args.siglip,
+                tokenizer=args.tokenizer, lora=args.lora, heads=args.heads, stats=args.stats,
+                dataset=args.dataset, seed=args.seed,
+            )
+            print(report.summary())
+    except (checkpoint.CheckpointError, FileNotFoundError, ValueError, yaml.YAMLError) as exc:
+        # open()'s own message reads "[Errno 2] No such file or directory: ..."; say it plainly.
+        message = f"no such file: {exc.filename}" if isinstance(exc, FileNotFoundError) and exc.filename else exc
+        print(f"oasis-ckpt {args.command}: error: {message}", file=sys.stderr)
+        return 2
+    return 0
 
 
 # --- oasis-serve ------------------------------------------------------------------------------------------
 
 
+def _serve_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="oasis-serve",
+        description="Serve an OASIS checkpoint over WebSocket: /v1/stream (native protocol v1), / (openpi), "
+        "GET /healthz /readyz /metadata /metrics.",
+    )
+    parser.add_argument("--ckpt", help="checkpoint file (model.safetensors)")
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=8000, help="port to bind; 0 picks a free one (default 8000)")
+    parser.add_argument("--token", help="bearer token clients must send (default: env OASIS_TOKEN)")
+    parser.add_argument("--insecure", action="store_true", help="allow a non-loopback bind without a token")
+    parser.add_argument("--rate-hz", type=float, default=20.0, help="max streaming inferences per session per second")
+    parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    parser.add_argument("--dtype", choices=["auto", "fp32", "bf16"], default="auto")
+    parser.add_argument("--max-sessions", type=int, default=8, help="concurrent sessions (more get 'busy')")
+    parser.add_argument("--max-frame-mb", type=float, default=8.0, help="largest frame accepted, MiB (default 8)")
+    parser.add_argument(
+        "--rerun", nargs="+", default=["off"], metavar="MODE",
+        help="Rerun logging: off | serve | connect URL | save FILE (default off)",
+    )  # fmt: skip
+    return parser
+
+
+def _check_rerun(parser: argparse.ArgumentParser, rerun: list[str]) -> None:
+    mode, args = rerun[0], rerun[1:]
+    arity = {"off": 0, "serve": 0, "connect": 1, "save": 1}
+    if mode not in arity or len(args) != arity[mode]:
+        parser.error(f"--rerun takes off | serve | connect URL | save FILE, got {' '.join(rerun)!r}")
+    if mode != "off":
+        parser.error(f"--rerun {mode}: not yet (Rerun logging comes with a later issue); use --rerun off")
+
+
 def serve_main(argv: list[str] | None = None) -> int:
-    raise SystemExit("oasis-serve: not yet")
+    """oasis-serve: bind, load + warm up the checkpoint, serve until SIGTERM/SIGINT (exit 0)."""
+    import gc
+    import logging
+    import os
+
+    parser = _serve_parser()
+    args = parser.parse_args(argv)
+    if args.ckpt is None:
+        parser.error("--ckpt is required (serving a bundled checkpoint comes later)")
+    if not os.path.isfile(args.ckpt):
+        parser.error(f"--ckpt {args.ckpt}: no such file")
+    _check_rerun(parser, args.rerun)
+
+    from oasis_server.server.config import ServerSettings
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    log = logging.getLogger("oasis_server")
+    try:
+        settings = ServerSettings(
+            host=args.host,
+            port=args.port,
+            token=args.token or os.environ.get("OASIS_TOKEN") or None,
+            insecure=args.insecure,
+            rate_hz=args.rate_hz,
+            max_sessions=args.max_sessions,
+            max_frame_bytes=int(args.max_frame_mb * (1 << 20)),
+        )
+        settings.check_bind_safety()
+        from oasis_server.server.app import bind_socket, run_server  # imports torch: after the cheap checks
+
+        sock = bind_socket(settings.host, settings.port)
+    except (ValueError, OSError) as exc:
+        print(f"oasis-serve: error: {exc}", file=sys.stderr)
+        return 2
+    host, port = sock.getsockname()[:2]
+    base = f"{host}:{port}" if ":" not in host else f"[{host}]:{port}"
+    log.info("oasis-serve: listening on http://%s, loading %s", base, args.ckpt)
+
+    def load_policy() -> Any:
+        from oasis_server.policy import Policy
+
+        policy = Policy.from_checkpoint(args.ckpt, device=args.device, dtype=args.dtype)
+        policy.warmup()
+        return policy
+
+    def on_ready(policy: Any) -> None:
+        meta = policy.metadata
+        log.info(
+            "oasis-serve: ready at ws://%s/v1/stream (openpi: ws://%s/) model %s (%d params, sha256 %s) "
+            "device %s dtype %s",
+            base, base, meta.name, meta.params, meta.sha256[:12], policy.device, str(policy.dtype).removeprefix("torch."),
+        )  # fmt: skip
+
+    exit_code = run_server(settings, load_policy, sock, on_ready=on_ready)
+    # The interpreter's final garbage collection walks torch's whole object graph (seconds on a small CPU);
+    # freezing skips it, so a stop signal ends the process promptly.
+    gc.freeze()
+    return exit_code
 
 
 # --- oasis-train ------------------------------------------------------------------------------------------
 
 
+def _train_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="oasis-train",
+        description="Train OASIS on a LeRobot v3 dataset and export one model.safetensors. A --recipe YAML holds "
+        "any of the options below (and an optional record: block that first records mock-expert demonstrations "
+        "into --dataset when it does not exist); flags given on the command line override it.",
+    )
+    parser.add_argument("--recipe", help="training recipe YAML, e.g. configs/train/oasis-tiny-mock.yaml")
+    parser.add_argument("--dataset", help="LeRobot v3 dataset directory")
+    parser.add_argument("--config", dest="model_config", help="model config YAML, e.g. configs/model/oasis-tiny.yaml")
+    parser.add_argument("--out", help="checkpoint to write; training state goes beside it as *.train.safetensors/json")
+    parser.add_argument("--steps", type=int, help="optimizer steps in all (default 2000)")
+    parser.add_argument("--resume", action="store_true", default=None, help="continue from the saved training state")
+    parser.add_argument("--batch-size", type=int, help="samples per step and process (default 32)")
+    parser.add_argument("--lr", type=float, help="peak learning rate (default 2e-4)")
+    parser.add_argument("--warmup-steps", type=int, help="linear warm-up steps (default 5%% of --steps)")
+    parser.add_argument("--seed", type=int, help="weight-init and data-order seed (default 0)")
+    parser.add_argument("--save-every", type=int, help="save the training state every N steps (default 500)")
+    parser.add_argument("--action-frame", choices=["ee", "base"], help="frame of the relative actions (default ee)")
+    parser.add_argument("--pose-source", choices=["state", "action"],
+                        help="poses the actions are derived from: measured state (default) or the action column")
+    parser.add_argument("--camera-map", nargs="+", metavar="MODEL=DATASET",
+                        help="dataset camera for each model camera when their names differ")
+    parser.add_argument("--extrinsic", help="JSON 4x4 base_from_camera of the trajectory camera (datasets without one)")
+    parser.add_argument("--init", help="checkpoint to fine-tune (e.g. from oasis-ckpt import): LoRA on the VLM")
+    parser.add_argument("--lora-rank", type=int, help="LoRA rank with --init (default 16)")
+    parser.add_argument("--threads", type=int, help="torch CPU threads")
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
+    return parser
+
+
 def train_main(argv: list[str] | None = None) -> int:
-    raise SystemExit("oasis-train: not yet (issue 6)")
+    from oasis_server.train.recipe import load_recipe, prepare_dataset
+    from oasis_server.train.trainer import train
+
+    parser = _train_parser()
+    args = parser.parse_args(argv)
+    overrides = {k: v for k, v in vars(args).items() if v is not None and k not in ("recipe", "quiet")}
+    if args.camera_map:
+        pairs = [item.split("=", 1) for item in args.camera_map]
+        if any(len(p) != 2 for p in pairs):
+            parser.error("--camera-map takes MODEL=DATASET pairs")
+        overrides["camera_map"] = dict(pairs)
+    try:
+        cfg, record = load_recipe(args.recipe, overrides)
+    except (OSError, ValueError) as exc:
+        parser.error(str(exc))
+    if record is not None:
+        prepare_dataset(cfg.dataset, record, progress=not args.quiet)
+    result = train(cfg, progress=not args.quiet)
+    print(f"wrote {result.out} ({result.steps} steps, loss {result.final_loss:.4f}, {result.wall_s:.0f} s)")
+    return 0

@@ -1,14 +1,29 @@
 """Policy: numpy in, numpy out. The only door from the server to the model.
 
-(Interface fixed first so the server can be built against it; the implementation lands with the model.)
+The interface (Observation, PolicyOutput, PolicyMetadata, PolicyLike) comes first; `Policy` implements it
+for OASIS: resize + per-tower normalisation, one forward pass per batch, un-normalised actions and absolute
+base-frame targets composed from the state.
 """
 
 from __future__ import annotations
 
+import time
+from collections import OrderedDict
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from os import PathLike
 from typing import Any, Protocol
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from oasis_client import se3
+from tokenizers import Tokenizer
+
+from oasis_server.checkpoint import load_checkpoint
+from oasis_server.model.config import OasisConfig
+from oasis_server.model.oasis import OASIS
+from oasis_server.tokenizer import END_OF_TEXT, prompt_ids, tokenizer_from_json
 
 
 @dataclass
@@ -56,3 +71,254 @@ class PolicyLike(Protocol):
     metadata: PolicyMetadata
 
     def infer(self, batch: list[Observation]) -> list[PolicyOutput]: ...
+
+
+# --- implementation ---------------------------------------------------------------------------------------
+
+GRIPPER = -1  # the gripper is the last action / state entry
+
+
+class Normalizer(Protocol):
+    """What the Policy needs of the checkpoint's normalisation (REFERENCE §2 formulas)."""
+
+    def normalize_state(self, state: np.ndarray) -> np.ndarray: ...
+
+    def unnormalize_actions(self, actions: np.ndarray) -> np.ndarray: ...
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """"auto" = the first CUDA device when there is one, else the CPU."""
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def resolve_dtype(dtype: str | torch.dtype, device: torch.device) -> torch.dtype:
+    """"auto" = bf16 on CUDA (as upstream serves), fp32 on CPU (bf16 matmuls are slow there)."""
+    if dtype == "auto":
+        return torch.bfloat16 if device.type == "cuda" else torch.float32
+    if isinstance(dtype, torch.dtype):
+        return dtype
+    names = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
+             "float16": torch.float16, "fp16": torch.float16}
+    if dtype not in names:
+        raise ValueError(f"unknown dtype {dtype!r}; use one of auto, {', '.join(names)}")
+    return names[dtype]
+
+
+def _cast_parameters(model: torch.nn.Module, device: torch.device, dtype: torch.dtype) -> None:
+    """Move everything to `device` but cast only parameters: buffers such as Qwen2's RoPE `inv_freq` stay
+    fp32, as they are upstream (`model.to(bf16)` would round the frequencies and skew long-range positions)."""
+    model.to(device)
+    for p in model.parameters():
+        p.data = p.data.to(dtype)
+
+
+def _check_image(name: str, image: Any, index: int) -> np.ndarray:
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        shape = getattr(image, "shape", None)
+        dtype = getattr(image, "dtype", type(image).__name__)
+        raise ValueError(f"observation {index}: image {name!r} must be an HxWx3 uint8 array, got {shape} {dtype}")
+    if image.shape[0] == 0 or image.shape[1] == 0:
+        raise ValueError(f"observation {index}: image {name!r} is empty ({image.shape})")
+    # Decoded wire arrays are read-only and flipped frames (LIBERO's img[::-1, ::-1]) have negative strides;
+    # torch.from_numpy wants writable, positively strided memory.
+    if not (image.flags.writeable and image.flags.c_contiguous):
+        image = np.array(image, order="C")
+    return image
+
+
+def resize_image(image: np.ndarray, size: int) -> torch.Tensor:
+    """HxWx3 uint8 -> (3, size, size) uint8: bicubic with antialias, no crop (matches PIL to 1 LSB)."""
+    chw = torch.from_numpy(image).permute(2, 0, 1)
+    if chw.shape[1:] == (size, size):
+        return chw
+    return F.interpolate(chw[None], size=(size, size), mode="bicubic", antialias=True)[0]
+
+
+class Policy:
+    """OASIS behind numpy: preprocess -> one forward pass per batch -> un-normalised actions and targets."""
+
+    def __init__(
+        self,
+        model: OASIS,
+        config: OasisConfig,
+        tokenizer: Tokenizer,
+        normalization: Normalizer,
+        action_space: Mapping[str, Any] | None = None,
+        cameras: Mapping[str, Any] | None = None,
+        sha256: str = "",
+        name: str | None = None,
+        device: str | torch.device = "auto",
+        dtype: str | torch.dtype = "auto",
+        compile_mode: str | None = None,
+        prompt_cache_size: int = 64,
+    ) -> None:
+        """Takes `model` over: it is moved to `device` and its parameters cast to `dtype`.
+
+        `cameras` is the checkpoint's camera record ({names, trajectory_frame, extrinsics, intrinsics});
+        `compile_mode` (e.g. "max-autotune", "reduce-overhead") wraps the forward in torch.compile.
+        """
+        if model.config.to_dict() != config.to_dict():
+            raise ValueError("Policy: the model was built from a different config than the one given")
+        self.config = config
+        self.device = resolve_device(device)
+        self.dtype = resolve_dtype(dtype, self.device)
+        self.model = model.eval()
+        _cast_parameters(self.model, self.device, self.dtype)
+        self._forward = torch.compile(self.model, mode=compile_mode) if compile_mode else self.model
+        self.tokenizer = tokenizer
+        self.normalization = normalization
+        self.action_space = dict(action_space or {"frame": "ee", "rotation": "axis_angle",
+                                                  "gripper": {"open": 0.0, "close": 1.0}})
+        if self.action_space.get("frame") not in ("ee", "base"):
+            raise ValueError(f"action_space.frame must be 'ee' or 'base', got {self.action_space.get('frame')!r}")
+        pad = tokenizer.token_to_id(END_OF_TEXT)
+        self._pad_id = 0 if pad is None else pad
+        self._prompts: OrderedDict[str, list[int]] = OrderedDict()
+        self._prompt_cache_size = prompt_cache_size
+        self._depth_views = [config.cameras.index(v) for v in config.depth_views]
+
+        def channel_stats(values: list[float]) -> torch.Tensor:
+            return torch.tensor(values, dtype=torch.float32, device=self.device).view(1, 1, 3, 1, 1)
+
+        self._dino = (channel_stats(config.featurizer.mean), channel_stats(config.featurizer.std))
+        self._siglip = (channel_stats(config.fused_featurizer.mean), channel_stats(config.fused_featurizer.std))
+        self._da3 = (channel_stats(config.depth.mean), channel_stats(config.depth.std))
+        cams = dict(cameras or {})
+        size = config.image_size
+        self._metadata = PolicyMetadata(
+            name=name or config.name,
+            sha256=sha256,
+            params=sum(p.numel() for p in self.model.parameters()),
+            cameras=list(config.cameras),
+            image_size=(size, size),
+            chunk_size=config.heads.chunk_size,
+            state_dim=config.heads.state_dim,
+            action_dim=config.heads.action_dim,
+            action_space=self.action_space,
+            trajectory_frame=config.trajectory_frame,
+            extrinsics={k: np.asarray(v, dtype=float).tolist() for k, v in cams.get("extrinsics", {}).items()},
+            intrinsics={k: np.asarray(v, dtype=float).tolist() for k, v in cams.get("intrinsics", {}).items()},
+        )
+
+    @classmethod
+    def from_checkpoint(cls, path: str | PathLike[str], device: str | torch.device = "auto",
+                        dtype: str | torch.dtype = "auto", compile_mode: str | None = None) -> Policy:
+        """Load and validate a checkpoint (oasis_server.checkpoint), then serve it on `device` in `dtype`."""
+        resolved = resolve_device(device)
+        ckpt = load_checkpoint(path, device=resolved)
+        return cls(
+            ckpt.model, ckpt.config, tokenizer_from_json(ckpt.tokenizer_json), ckpt.normalization,
+            action_space=ckpt.action_space, cameras=ckpt.cameras, sha256=ckpt.sha256, name=ckpt.name,
+            device=resolved, dtype=dtype, compile_mode=compile_mode,
+        )
+
+    @property
+    def metadata(self) -> PolicyMetadata:
+        return self._metadata
+
+    def prompt(self, instruction: str) -> list[int]:
+        """Cached token ids of the prompt for `instruction` (it repeats every frame of an episode)."""
+        ids = self._prompts.get(instruction)
+        if ids is None:
+            ids = prompt_ids(self.tokenizer, instruction)
+            self._prompts[instruction] = ids
+            if len(self._prompts) > self._prompt_cache_size:
+                self._prompts.popitem(last=False)
+        else:
+            self._prompts.move_to_end(instruction)
+        return ids
+
+    def warmup(self, iterations: int = 2) -> None:
+        """Run dummy frames so allocation, autotuning and compilation happen before serving."""
+        size = self.config.image_size
+        dummy = Observation(
+            images={c: np.zeros((size, size, 3), np.uint8) for c in self.config.cameras},
+            state=np.zeros(self.config.heads.state_dim, np.float32),
+            instruction="warm up",
+        )
+        for _ in range(iterations):
+            self.infer([dummy])
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def infer(self, batch: list[Observation]) -> list[PolicyOutput]:
+        """One forward pass for all of `batch`; timings are the batch's (shared by its items)."""
+        if not batch:
+            return []
+        start = time.perf_counter()
+        with torch.inference_mode():
+            inputs, states = self.preprocess(batch)
+            ready = time.perf_counter()
+            out = self._forward(*inputs)
+            trajectory = out.trajectory.float().cpu().numpy()  # the copy waits for the device
+            actions = out.actions.float().cpu().numpy()
+        done = time.perf_counter()
+        raw_actions, targets = self._postprocess(states, actions)
+        end = time.perf_counter()
+        pre_ms, model_ms, post_ms = (ready - start) * 1e3, (done - ready) * 1e3, (end - done) * 1e3
+        return [
+            PolicyOutput(actions=raw_actions[i], trajectory=trajectory[i].astype(np.float32), targets=targets[i],
+                         preprocess_ms=pre_ms, model_ms=model_ms, postprocess_ms=post_ms)
+            for i in range(len(batch))
+        ]
+
+    def _check_states(self, batch: list[Observation]) -> np.ndarray:
+        want = self.config.heads.state_dim
+        states = []
+        for i, obs in enumerate(batch):
+            state = np.asarray(obs.state, dtype=np.float32)
+            if state.shape != (want,):
+                raise ValueError(f"observation {i}: state must have shape ({want},), got {state.shape}")
+            if not np.all(np.isfinite(state)):
+                raise ValueError(f"observation {i}: state has non-finite values {state.tolist()}")
+            if not isinstance(obs.instruction, str):
+                raise ValueError(f"observation {i}: instruction must be a str, got {type(obs.instruction).__name__}")
+            states.append(state)
+        return np.stack(states)
+
+    def preprocess(self, batch: list[Observation]) -> tuple[tuple[torch.Tensor | None, ...], np.ndarray]:
+        """Validate and convert -> (OASIS.forward arguments on the device, raw states (B, 7)).
+
+        Raises ValueError naming the observation and the problem (missing camera, bad image or state).
+        """
+        states = self._check_states(batch)
+        size = self.config.image_size
+        frames = []
+        for i, obs in enumerate(batch):
+            missing = [c for c in self.config.cameras if c not in obs.images]
+            if missing:
+                raise ValueError(f"observation {i}: missing camera {missing[0]!r} (has {sorted(obs.images)}; "
+                                 f"the model needs {self.config.cameras})")
+            frames.append(torch.stack([resize_image(_check_image(c, obs.images[c], i), size)
+                                       for c in self.config.cameras]))
+        pixels = torch.stack(frames).to(self.device, non_blocking=True).float().div_(255.0)  # (B, V, 3, S, S)
+        dino = (pixels - self._dino[0]) / self._dino[1]
+        siglip = (pixels - self._siglip[0]) / self._siglip[1]
+        vlm_pixels = torch.cat([dino, siglip], dim=2).to(self.dtype)  # (B, V, 6, S, S)
+        depth = pixels[:, self._depth_views]
+        depth_pixels = ((depth - self._da3[0]) / self._da3[1]).to(self.dtype)  # (B, V_d, 3, S, S)
+
+        prompts = [self.prompt(obs.instruction) for obs in batch]
+        longest = max(len(p) for p in prompts)
+        ids = torch.full((len(batch), longest), self._pad_id, dtype=torch.long)
+        mask = torch.zeros((len(batch), longest), dtype=torch.long)
+        for i, p in enumerate(prompts):
+            ids[i, : len(p)] = torch.tensor(p)
+            mask[i, : len(p)] = 1
+        padded = any(len(p) != longest for p in prompts)
+        attention_mask = mask.to(self.device) if padded else None  # None keeps SDPA's unmasked causal path
+
+        normed = np.stack([self.normalization.normalize_state(s) for s in states]).astype(np.float32)
+        state = torch.from_numpy(normed).to(self.device, dtype=self.dtype)
+        return (vlm_pixels, depth_pixels, ids.to(self.device), attention_mask, state), states
+
+    def _postprocess(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised (B, H, 7) -> raw actions with the gripper clipped to [0, 1], and absolute targets."""
+        raw = np.stack([self.normalization.unnormalize_actions(a) for a in actions]).astype(np.float32)
+        raw[..., GRIPPER] = np.clip(raw[..., GRIPPER], 0.0, 1.0)
+        start = se3.pose_to_matrix(states[:, :6].astype(np.float64))  # (B, 4, 4)
+        poses = se3.apply_actions(start, raw[..., :6].astype(np.float64), frame=self.action_space["frame"])
+        targets = np.concatenate([se3.matrix_to_pose(poses), raw[..., GRIPPER:]], axis=-1).astype(np.float32)
+        return raw, targets

@@ -1,0 +1,102 @@
+"""OASIS: 3D-aware encoder -> SE(3) trajectory predictor -> action decoder (paper §4).
+
+h3D = [h_l, h_v, h_d] (language, visual, metric-depth hidden states, all projected to the heads' width D).
+The predictor's H queries cross-attend to h3D and a linear head reads a camera-frame trajectory (H x 6:
+position + axis-angle) off their hidden states h_traj; the decoder's H queries cross-attend to
+[h_traj, Linear(state)] and output H x 7 actions (6-DoF relative motion + gripper), in normalised units.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from .blocks import QueryTransformer
+from .config import OasisConfig
+from .depth import DepthAnything3
+from .vlm import PrismaticVLM
+
+TRAJECTORY_DIM = 6  # camera-frame position (3) + axis-angle (3)
+
+
+class OasisOutput(NamedTuple):
+    trajectory: torch.Tensor  # (B, H, 6) camera-frame end-effector poses
+    actions: torch.Tensor  # (B, H, 7) normalised relative actions + gripper
+    traj_hidden: torch.Tensor  # (B, H, D) the pose-supervised hidden states h_traj
+
+
+class TokenProjector(nn.Module):
+    """Per-tap 2-layer MLP from a depth feature width to D (fc1 GELU fc2)."""
+
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(in_dim, hidden_dim)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden_dim, out_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class ActionDecoder(QueryTransformer):
+    """QueryTransformer whose context is [h_traj, state token]."""
+
+    def __init__(self, cfg: OasisConfig) -> None:
+        h = cfg.heads
+        super().__init__(h.chunk_size, h.hidden_dim, h.num_heads, h.decoder_layers, h.mlp_ratio, h.action_dim,
+                         h.rope_theta)
+        self.state_proj = nn.Linear(h.state_dim, h.hidden_dim)  # the paper's linear state embedding
+
+    def decode(self, traj_hidden: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """(B, H, D), (B, state_dim) normalised -> actions (B, H, action_dim)."""
+        state_token = self.state_proj(state.to(traj_hidden.dtype))[:, None]
+        actions, _ = self(torch.cat([traj_hidden, state_token], dim=1))
+        return actions
+
+
+class OASIS(nn.Module):
+    def __init__(self, cfg: OasisConfig) -> None:
+        super().__init__()
+        self.config = cfg
+        d = cfg.heads.hidden_dim
+        self.vlm = PrismaticVLM(cfg)
+        self.depth = DepthAnything3(cfg.depth)
+        if cfg.depth.frozen:
+            self.depth.requires_grad_(False)
+        self.depth_proj = nn.ModuleList(
+            TokenProjector(c, cfg.depth.proj_hidden or c, d) for c in self.depth.tap_dims
+        )
+        self.lang_proj = nn.Linear(cfg.llm.hidden_size, d)
+        self.vis_proj = nn.Linear(cfg.llm.hidden_size, d)
+        h = cfg.heads
+        self.predictor = QueryTransformer(h.chunk_size, d, h.num_heads, h.predictor_layers, h.mlp_ratio,
+                                          TRAJECTORY_DIM, h.rope_theta)
+        self.decoder = ActionDecoder(cfg)
+
+    def encode(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
+               attention_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """-> h3D (B, T + V*N + N_d, D) and its key mask (B, L) bool (None when nothing is padded)."""
+        h_l, h_v = self.vlm(vlm_pixels, input_ids, attention_mask)
+        if self.config.depth.frozen:
+            with torch.no_grad():
+                depth_feats = self.depth.features(depth_pixels)
+        else:
+            depth_feats = self.depth.features(depth_pixels)
+        h_d = [proj(f) for proj, f in zip(self.depth_proj, depth_feats)]
+        h3d = torch.cat([self.lang_proj(h_l), self.vis_proj(h_v), *h_d], dim=1)
+        if attention_mask is None:
+            return h3d, None
+        keep = torch.ones(h3d.shape[:2], dtype=torch.bool, device=h3d.device)
+        keep[:, : attention_mask.shape[1]] = attention_mask.bool()
+        return h3d, keep
+
+    def forward(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
+                attention_mask: torch.Tensor | None, state: torch.Tensor) -> OasisOutput:
+        """vlm_pixels (B, V, 6, S, S); depth_pixels (B, V_d, 3, S, S); input_ids / attention_mask (B, T)
+        (mask None = no padding); state (B, 7) normalised."""
+        h3d, keep = self.encode(vlm_pixels, depth_pixels, input_ids, attention_mask)
+        trajectory, traj_hidden = self.predictor(h3d, keep)
+        actions = self.decoder.decode(traj_hidden, state)
+        return OasisOutput(trajectory, actions, traj_hidden)

@@ -1,0 +1,64 @@
+"""Tokenizers and the Prismatic/Qwen prompt.
+
+Real checkpoints carry Qwen2.5's `tokenizer.json` (loaded with `tokenizer_from_json`); tests and the tiny
+model use `build_byte_tokenizer`, a deterministic byte-level BPE with no merges (one token per UTF-8 byte)
+plus Qwen's three special tokens, so prompts are tokenised by the same code path either way.
+"""
+
+from __future__ import annotations
+
+from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers
+
+IM_START, IM_END, END_OF_TEXT = "<|im_start|>", "<|im_end|>", "<|endoftext|>"
+SPECIAL_TOKENS = (END_OF_TEXT, IM_START, IM_END)  # Qwen's order: 151643, 151644, 151645
+
+PROMPT_TEMPLATE = (
+    "<|im_start|>system\nYou are Qwen, created by Alibaba Cloud. You are a helpful assistant.<|im_end|>\n"
+    "<|im_start|>user\nWhat action should the robot take to {instruction}?<|im_end|>\n"
+    "<|im_start|>assistant\n"
+)
+
+
+def _byte_to_unicode() -> dict[int, str]:
+    """GPT-2's reversible byte -> printable character table (what the ByteLevel pre-tokenizer emits)."""
+    printable = [*range(ord("!"), ord("~") + 1), *range(ord("¡"), ord("¬") + 1), *range(ord("®"), ord("ÿ") + 1)]
+    table = {b: chr(b) for b in printable}
+    shifted = 0
+    for b in range(256):
+        if b not in table:
+            table[b] = chr(256 + shifted)
+            shifted += 1
+    return table
+
+
+def build_byte_tokenizer() -> Tokenizer:
+    """Ids 0-255 = bytes, then `<|endoftext|>` 256, `<|im_start|>` 257, `<|im_end|>` 258 (259 in all)."""
+    vocab = {char: byte for byte, char in _byte_to_unicode().items()}
+    tok = Tokenizer(models.BPE(vocab=vocab, merges=[]))
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
+    tok.decoder = decoders.ByteLevel()
+    tok.add_special_tokens([AddedToken(t, special=True, normalized=False) for t in SPECIAL_TOKENS])
+    return tok
+
+
+def tokenizer_from_json(text: str) -> Tokenizer:
+    """A tokenizer from the contents of a `tokenizer.json` (as stored in the checkpoint metadata)."""
+    try:
+        return Tokenizer.from_str(text)
+    except Exception as e:  # tokenizers raises a bare Exception on malformed input
+        raise ValueError(f"not a valid tokenizer.json: {e}") from None
+
+
+def prompt_text(instruction: str) -> str:
+    """The Qwen chat prompt Prismatic builds; the instruction is lower-cased."""
+    return PROMPT_TEMPLATE.format(instruction=instruction.lower())
+
+
+def prompt_ids(tok: Tokenizer, instruction: str) -> list[int]:
+    """Token ids of the prompt: no BOS, so the first id is `<|im_start|>`."""
+    ids = tok.encode(prompt_text(instruction), add_special_tokens=True).ids
+    start = tok.token_to_id(IM_START)
+    if start is None or not ids or ids[0] != start:
+        raise ValueError(f"tokenizer does not start the prompt with {IM_START}: it lacks the Qwen special tokens "
+                         "or adds a BOS token")
+    return ids

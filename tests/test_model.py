@@ -1,0 +1,288 @@
+"""The OASIS network at toy size: shapes through every part, the paper's parameter table, RoPE, loss, DA3."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from oasis_server.model.blocks import apply_rope, rope_tables
+from oasis_server.model.config import OasisConfig
+from oasis_server.model.depth import DepthAnything3, interpolate_pos_embed
+from oasis_server.model.losses import oasis_loss
+from oasis_server.model.oasis import OASIS, OasisOutput
+from oasis_server.model.params import format_breakdown, param_breakdown
+from oasis_server.model.vlm import tower_tokens
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "model"
+B, V, T = 2, 2, 40  # batch, views, prompt length
+
+
+@pytest.fixture(scope="module")
+def tiny_cfg() -> OasisConfig:
+    return OasisConfig.from_yaml(CONFIGS / "oasis-tiny.yaml")
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_cfg: OasisConfig) -> OASIS:
+    torch.manual_seed(0)
+    return OASIS(tiny_cfg).eval()
+
+
+def inputs(cfg: OasisConfig, batch: int = B, seed: int = 0) -> dict[str, torch.Tensor | None]:
+    g = torch.Generator().manual_seed(seed)
+    s = cfg.image_size
+    return {
+        "vlm_pixels": torch.randn(batch, V, 6, s, s, generator=g),
+        "depth_pixels": torch.randn(batch, len(cfg.depth_views), 3, s, s, generator=g),
+        "input_ids": torch.randint(0, 256, (batch, T), generator=g),
+        "attention_mask": None,
+        "state": torch.rand(batch, 7, generator=g) * 2 - 1,
+    }
+
+
+# --- config ------------------------------------------------------------------------------------------------
+
+
+def test_base_yaml_is_the_default_config_with_taps_spelled_out() -> None:
+    base = OasisConfig.from_yaml(CONFIGS / "oasis-base.yaml")
+    default = OasisConfig()
+    assert base.featurizer.tap_index == default.featurizer.tap_index == 22
+    assert base.fused_featurizer.tap_index == default.fused_featurizer.tap_index == 25
+    spelled = dataclasses.replace(
+        default,
+        featurizer=dataclasses.replace(default.featurizer, tap=22),
+        fused_featurizer=dataclasses.replace(default.fused_featurizer, tap=25),
+        projector=dataclasses.replace(default.projector, hidden_dim=8704),
+    )
+    assert base == spelled
+
+
+def test_config_round_trips_through_dict(tiny_cfg: OasisConfig) -> None:
+    assert OasisConfig.from_dict(tiny_cfg.to_dict()) == tiny_cfg
+
+
+def test_config_rejects_unknown_keys_by_name() -> None:
+    with pytest.raises(ValueError, match=r"heads\.mlp_ratoi"):
+        OasisConfig.from_dict({"heads": {"mlp_ratoi": 3.0}})
+    with pytest.raises(ValueError, match="colour"):
+        OasisConfig.from_dict({"colour": "red"})
+
+
+def test_config_rejects_inconsistent_settings() -> None:
+    with pytest.raises(ValueError, match="trajectory_frame 'top'"):
+        OasisConfig.from_dict({"trajectory_frame": "top"})
+    with pytest.raises(ValueError, match="depth.views"):
+        OasisConfig.from_dict({"depth": {"views": ["nope"]}})
+    with pytest.raises(ValueError, match="depth.taps"):
+        OasisConfig.from_dict({"depth": {"taps": "T9"}})
+
+
+# --- parameter table ---------------------------------------------------------------------------------------
+
+
+def test_param_breakdown_matches_the_paper_within_ten_percent() -> None:
+    rows = param_breakdown(OasisConfig.from_yaml(CONFIGS / "oasis-base.yaml"))
+    assert [r.name.split(" ")[0] for r in rows] == ["DA3METRIC-LARGE", "VLM", "Trajectory", "Linear", "Total"]
+    for row in rows:
+        assert 0.9 <= row.ratio <= 1.1, format_breakdown(rows)
+    by_name = {r.name.split(" ")[0]: r.params for r in rows}
+    assert round(by_name["DA3METRIC-LARGE"] / 1e5) == 3342  # REFERENCE §3: 334.2M
+    assert abs(by_name["VLM"] - 1.2523e9) < 1e6  # REFERENCE §5: 303.2 + 427.7 + 27.4 + 494.0 M
+    assert "DA3METRIC-LARGE" in format_breakdown(rows)
+
+
+# --- VLM ---------------------------------------------------------------------------------------------------
+
+
+def test_tower_tap_equals_timm_intermediate_layer(tiny: OASIS) -> None:
+    pixels = torch.randn(3, 3, 56, 56)
+    for tower, tap in ((tiny.vlm.featurizer, tiny.vlm.dino_tap), (tiny.vlm.fused_featurizer, tiny.vlm.siglip_tap)):
+        with torch.no_grad():
+            ours = tower_tokens(tower, tap, pixels)
+            timm = tower.get_intermediate_layers(pixels, n={tap})[0]
+        assert ours.shape == (3, 16, tower.embed_dim)  # prefix (cls + registers) dropped
+        torch.testing.assert_close(ours, timm)
+
+
+def test_vlm_shapes_and_patch_insertion(tiny: OASIS, tiny_cfg: OasisConfig) -> None:
+    x = inputs(tiny_cfg)
+    n_vis = V * tiny_cfg.tokens_per_image
+    with torch.no_grad():
+        patches = tiny.vlm.patch_embeddings(x["vlm_pixels"])
+        h_l, h_v = tiny.vlm(x["vlm_pixels"], x["input_ids"])
+        other_text = x["input_ids"].clone()
+        other_text[:, 1:] = (other_text[:, 1:] + 7) % 256
+        h_l2, h_v2 = tiny.vlm(x["vlm_pixels"], other_text)
+    assert patches.shape == (B, n_vis, 64)
+    assert h_l.shape == (B, T, 64) and h_v.shape == (B, n_vis, 64)
+    # Causal with the patches right after token 0: the text after them cannot change the visual states.
+    torch.testing.assert_close(h_v, h_v2)
+    torch.testing.assert_close(h_l[:, 0], h_l2[:, 0])
+    assert not torch.allclose(h_l[:, 1:], h_l2[:, 1:])
+
+
+def test_feature_layer_zero_reads_the_input_embeddings(tiny_cfg: OasisConfig) -> None:
+    cfg = dataclasses.replace(tiny_cfg, llm=dataclasses.replace(tiny_cfg.llm, feature_layer=0))
+    torch.manual_seed(1)
+    model = OASIS(cfg).eval()
+    x = inputs(cfg)
+    with torch.no_grad():
+        h_l, h_v = model.vlm(x["vlm_pixels"], x["input_ids"])
+        torch.testing.assert_close(h_l, model.vlm.llm.embed_tokens(x["input_ids"]))
+        torch.testing.assert_close(h_v, model.vlm.patch_embeddings(x["vlm_pixels"]))
+
+
+def test_right_padding_leaves_each_prompt_unchanged(tiny: OASIS, tiny_cfg: OasisConfig) -> None:
+    x = inputs(tiny_cfg)
+    short = 25
+    mask = torch.ones(B, T, dtype=torch.long)
+    mask[1, short:] = 0
+    with torch.no_grad():
+        batched = tiny(x["vlm_pixels"], x["depth_pixels"], x["input_ids"], mask, x["state"])
+        alone = tiny(x["vlm_pixels"][1:], x["depth_pixels"][1:], x["input_ids"][1:, :short], None, x["state"][1:])
+    torch.testing.assert_close(batched.actions[1:], alone.actions, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(batched.trajectory[1:], alone.trajectory, atol=1e-5, rtol=1e-4)
+
+
+# --- DA3 ---------------------------------------------------------------------------------------------------
+
+
+def test_pos_embed_interpolation_follows_dinov2() -> None:
+    m, dim = 8, 4
+    pos = torch.randn(1, 1 + m * m, dim)
+    assert interpolate_pos_embed(pos, m, m) is pos  # the stored grid is used as is
+    out = interpolate_pos_embed(pos, 4, 4)
+    assert out.shape == (1, 17, dim)
+    torch.testing.assert_close(out[:, 0], pos[:, 0])  # cls entry untouched
+    grid = pos[:, 1:].reshape(1, m, m, dim).permute(0, 3, 1, 2)
+    by_scale = F.interpolate(grid, scale_factor=(4.1 / m, 4.1 / m), mode="bicubic", antialias=False)
+    by_size = F.interpolate(grid, size=(4, 4), mode="bicubic", antialias=False)
+    torch.testing.assert_close(out[:, 1:], by_scale.permute(0, 2, 3, 1).reshape(1, 16, dim))
+    assert not torch.allclose(out[:, 1:], by_size.permute(0, 2, 3, 1).reshape(1, 16, dim))  # size= is not it
+    constant = torch.ones(1, 1 + m * m, dim)
+    torch.testing.assert_close(interpolate_pos_embed(constant, 5, 3), torch.ones(1, 16, dim))
+
+
+def test_da3_taps_are_normed_and_views_independent(tiny_cfg: OasisConfig) -> None:
+    torch.manual_seed(2)
+    da3 = DepthAnything3(tiny_cfg.depth).eval()
+    pixels = torch.randn(1, 2, 3, 56, 56)
+    changed = pixels.clone()
+    changed[:, 1] = torch.randn(3, 56, 56)
+    with torch.no_grad():
+        taps = da3.backbone(pixels)
+        taps_changed = da3.backbone(changed)
+        depth, sky = da3(pixels)
+    assert len(taps) == 4
+    for (tokens, cls), (tokens2, _) in zip(taps, taps_changed):
+        assert tokens.shape == (1, 2, 16, 32) and cls.shape == (1, 2, 32)
+        mean, std = tokens.mean(-1), tokens.std(-1, unbiased=False)  # final norm at every tap (weight 1, bias 0)
+        torch.testing.assert_close(mean, torch.zeros_like(mean), atol=1e-5, rtol=0)
+        torch.testing.assert_close(std, torch.ones_like(std), atol=1e-2, rtol=0)
+        torch.testing.assert_close(tokens[:, 0], tokens2[:, 0])  # no cross-view attention
+    assert not torch.allclose(taps[0][1].std(-1), torch.ones(1, 2))  # cls is handed out un-normed
+    assert depth.shape == sky.shape == (1, 2, 56, 56)
+    # DA3's layout: 6 backbone tensors + 14 per block + 64 in the DPT head (406 at DA3METRIC-LARGE's 24 blocks)
+    assert len(da3.state_dict()) == 6 + 14 * tiny_cfg.depth.depth + 64
+    assert bool((depth > 0).all()) and bool((sky >= 0).all())  # exp / relu activations
+
+
+def test_resampled_pos_embed_follows_weight_updates(tiny_cfg: OasisConfig) -> None:
+    da3 = DepthAnything3(tiny_cfg.depth).eval()
+    pixels = torch.randn(1, 1, 3, 56, 56)
+    with torch.no_grad():
+        before = da3.backbone(pixels)[0][0]
+        da3.load_state_dict({**da3.state_dict(), "backbone.pos_embed": torch.randn_like(da3.backbone.pos_embed)})
+        after = da3.backbone(pixels)[0][0]
+    assert not torch.allclose(before, after)  # a stale cached resample would leave the output unchanged
+    fresh = DepthAnything3(tiny_cfg.depth).eval()
+    with torch.no_grad():
+        fresh.load_state_dict(da3.state_dict())
+        torch.testing.assert_close(fresh.backbone(pixels)[0][0], after)
+
+
+@pytest.mark.parametrize("taps, shapes", [
+    ("T1", [(1, 32, 32)] * 4),
+    ("T2", [(1, 2 * 256, 8), (1, 2 * 64, 16), (1, 2 * 16, 32), (1, 2 * 4, 32)]),
+    ("T3", [(1, 2 * 1024, 16)]),  # refinenet1 upsamples x2: 8x the patch grid
+])
+def test_da3_feature_taps(tiny_cfg: OasisConfig, taps: str, shapes: list[tuple[int, ...]]) -> None:
+    cfg = dataclasses.replace(tiny_cfg.depth, taps=taps)
+    da3 = DepthAnything3(cfg).eval()
+    with torch.no_grad():
+        feats = da3.features(torch.randn(1, 2, 3, 56, 56))
+    assert [tuple(f.shape) for f in feats] == shapes
+    assert da3.tap_dims == [s[-1] for s in shapes]
+
+
+# --- heads -------------------------------------------------------------------------------------------------
+
+
+def test_rope_scores_depend_only_on_position_difference() -> None:
+    g = torch.Generator().manual_seed(3)
+    q, k = torch.randn(16, generator=g), torch.randn(16, generator=g)
+    cos, sin = rope_tables(12, 16, 10_000.0, torch.device("cpu"), torch.float32)
+
+    def score(m: int, n: int) -> torch.Tensor:
+        return apply_rope(q, cos[m], sin[m]) @ apply_rope(k, cos[n], sin[n])
+
+    torch.testing.assert_close(score(1, 4), score(6, 9))
+    torch.testing.assert_close(score(7, 2), score(10, 5))
+    assert not torch.allclose(score(1, 4), score(1, 5))
+    torch.testing.assert_close(apply_rope(q, cos[5], sin[5]).norm(), q.norm())  # a rotation
+    torch.testing.assert_close(apply_rope(q, cos[0], sin[0]), q)  # position 0 is the identity
+
+
+def test_forward_shapes_and_query_order_matters(tiny: OASIS, tiny_cfg: OasisConfig) -> None:
+    x = inputs(tiny_cfg)
+    with torch.no_grad():
+        out = tiny(**x)
+        context, keep = tiny.encode(x["vlm_pixels"], x["depth_pixels"], x["input_ids"], None)
+    assert isinstance(out, OasisOutput)
+    assert out.trajectory.shape == (B, 8, 6)
+    assert out.actions.shape == (B, 8, 7)
+    assert out.traj_hidden.shape == (B, 8, 64)
+    n_d = 4 * len(tiny_cfg.depth_views) * 16
+    assert context.shape == (B, T + V * 16 + n_d, 64) and keep is None
+    # Each of the H outputs is its own step: the learned queries differ and RoPE orders them.
+    assert not torch.allclose(out.actions[:, 0], out.actions[:, 1])
+
+
+def test_decoder_reads_the_state(tiny: OASIS, tiny_cfg: OasisConfig) -> None:
+    x = inputs(tiny_cfg)
+    with torch.no_grad():
+        a = tiny(**x).actions
+        x["state"] = -x["state"]
+        b = tiny(**x).actions
+    assert not torch.allclose(a, b)
+
+
+def test_loss_is_weighted_l1_per_step(tiny_cfg: OasisConfig) -> None:
+    traj = torch.zeros(1, 2, 6)
+    actions = torch.zeros(1, 2, 7)
+    out = OasisOutput(traj, actions, torch.zeros(1, 2, 4))
+    traj_target = torch.tensor([[[1.0, -1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 2]]])  # L1 per step: 2 and 2
+    action_target = torch.tensor([[[0.5] * 7, [0.0] * 6 + [1.0]]])  # 3.5 and 1
+    parts = oasis_loss(out, traj_target, action_target)
+    torch.testing.assert_close(parts.trajectory, torch.tensor(2.0))
+    torch.testing.assert_close(parts.actions, torch.tensor(2.25))
+    torch.testing.assert_close(parts.total, torch.tensor(0.1 * 2.0 + 2.25))
+    torch.testing.assert_close(oasis_loss(out, traj_target, action_target, lam=1.0).total, torch.tensor(4.25))
+    with pytest.raises(ValueError, match="differ in shape"):
+        oasis_loss(out, traj_target[:, :1], action_target)
+
+
+def test_gradients_reach_every_trained_part_but_not_frozen_depth(tiny_cfg: OasisConfig) -> None:
+    torch.manual_seed(4)
+    model = OASIS(tiny_cfg).train()
+    x = inputs(tiny_cfg, batch=1)
+    out = model(**x)
+    oasis_loss(out, torch.zeros(1, 8, 6), torch.zeros(1, 8, 7)).total.backward()
+    assert all(p.grad is None for p in model.depth.parameters())
+    for part in (model.vlm.projector, model.vlm.llm.layers[0], model.depth_proj, model.lang_proj,
+                 model.predictor.blocks[0], model.decoder.state_proj, model.decoder.head):
+        assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in part.parameters())
