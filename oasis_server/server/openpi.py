@@ -1,0 +1,112 @@
+"""The openpi-compatible endpoint at ``/``: stock ``openpi-client`` works against it unchanged.
+
+openpi's sequence: the server's metadata map first, then lockstep observation map -> result map. Errors are
+text frames (openpi-client raises ``RuntimeError`` with the text). Unlike upstream openpi, a malformed
+observation does not close the connection: the next observation is served as usual.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from fastapi import WebSocket
+from oasis_client import wire
+from oasis_client.wire import ErrorCode, ProtocolError
+
+from oasis_server.server.config import OpenpiKeys
+from oasis_server.server.session import Frame, Outbox, ServingContext, Session, observation_from_obs, run_connection
+from oasis_server.server.worker import Result
+
+
+@dataclass
+class _OpenpiState:
+    next_seq: int = 0  # openpi frames carry no ids: number them for logs and errors
+    prev_total_ms: float | None = None  # worker thread only
+
+
+def obs_from_openpi(obj: Any, keys: OpenpiKeys, cameras: list[str], seq: int) -> wire.Obs:
+    """An openpi observation map as a sync obs frame (the server's cameras take the image keys in order)."""
+    if not isinstance(obj, dict):
+        raise ProtocolError(
+            ErrorCode.BAD_MESSAGE, f"an openpi observation must be a msgpack map, got {type(obj).__name__}"
+        )
+    if len(keys.images) < len(cameras):
+        raise ProtocolError(
+            ErrorCode.BAD_OBSERVATION,
+            f"the server maps {len(keys.images)} openpi image keys to the model's {len(cameras)} cameras {cameras}",
+        )
+    images: dict[str, Any] = {}
+    for key, camera in zip(keys.images, cameras, strict=False):  # extra keys: unused
+        if key not in obj:
+            raise ProtocolError(
+                ErrorCode.BAD_OBSERVATION, f"openpi observation is missing '{key}' (camera '{camera}')", seq
+            )
+        images[camera] = obj[key]
+    if keys.state not in obj:
+        raise ProtocolError(ErrorCode.BAD_OBSERVATION, f"openpi observation is missing '{keys.state}' (the state)", seq)
+    prompt = obj.get(keys.prompt)
+    if prompt is None:
+        raise ProtocolError(
+            ErrorCode.NO_INSTRUCTION, f"openpi observation is missing '{keys.prompt}' (the instruction)", seq
+        )
+    # RoboArena-style "endpoint" and any other extra keys are ignored
+    frame = {
+        "type": "obs",
+        "seq": seq,
+        "t": 0.0,
+        "images": images,
+        "state": obj[keys.state],
+        "instruction": prompt,
+        "sync": True,
+    }
+    return wire.Obs.from_dict(frame)
+
+
+def _reply(state: _OpenpiState, result: Result) -> bytes | str:
+    """Worker thread: openpi's result map, or a text frame when inference failed."""
+    if result.output is None:
+        return f"{ErrorCode.INTERNAL.value}: inference failed: {type(result.error).__name__}: {result.error}"
+    out = result.output
+    server_timing: dict[str, float] = {"infer_ms": (result.finished_at - result.started_at) * 1e3}
+    if state.prev_total_ms is not None:
+        server_timing["prev_total_ms"] = state.prev_total_ms
+    data = wire.packb(
+        {
+            "actions": out.actions,
+            "trajectory": out.trajectory,
+            "targets": out.targets,
+            "server_timing": server_timing,
+            "policy_timing": {"infer_ms": out.model_ms},
+        }
+    )
+    state.prev_total_ms = (time.monotonic() - result.frame.received_at) * 1e3
+    return data
+
+
+async def serve_openpi(websocket: WebSocket, ctx: ServingContext) -> None:
+    """openpi at / (auth, Bearer or Api-Key, is checked by the route before the upgrade)."""
+    state = _OpenpiState()
+
+    def greet(session: Session, outbox: Outbox) -> None:
+        assert ctx.hello is not None
+        session.on_result = lambda result: outbox.put_threadsafe(_reply(state, result))
+        outbox.put(wire.packb(ctx.hello.to_dict()))
+
+    def handle(session: Session, outbox: Outbox, message: dict, arrived: float) -> None:
+        assert ctx.worker is not None and ctx.metadata is not None
+        seq, state.next_seq = state.next_seq, state.next_seq + 1
+        try:
+            data = message.get("bytes")
+            if data is None:
+                raise ProtocolError(ErrorCode.BAD_MESSAGE, "text frames are not part of the protocol: send msgpack")
+            obs = obs_from_openpi(wire.unpackb(data), ctx.settings.openpi, ctx.metadata.cameras, seq)
+            session.instruction = obs.instruction
+            observation = observation_from_obs(obs, obs.instruction or "", ctx.metadata, ctx.settings.max_image_side)
+            ctx.worker.submit(session, Frame(seq, obs.t, session.epoch, observation, arrived, sync=True))
+        except ProtocolError as e:
+            ctx.counters.error(e.code)
+            outbox.put(f"{e.code.value}: {e.message}")
+
+    await run_connection(websocket, ctx, "openpi", greet, handle)

@@ -1,0 +1,475 @@
+"""One client's session: its mailbox (latest frame wins), its epoch, and the native protocol loop.
+
+Threading: the mailbox fields of ``Session`` are shared with the inference worker and are only touched with
+the worker's lock held (the worker's methods take it). Everything else runs on the event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+from fastapi import WebSocket, WebSocketDisconnect
+from oasis_client import wire
+from oasis_client.wire import ErrorCode, ProtocolError
+
+from oasis_server.policy import Observation, PolicyMetadata
+from oasis_server.server.config import ServerSettings
+
+if TYPE_CHECKING:
+    from oasis_server.server.worker import InferenceWorker, Result
+
+log = logging.getLogger("oasis_server.session")
+
+# Stop reading a client's frames while this many replies wait to be written to it: a client that sends
+# without reading gets TCP back-pressure instead of growing the server's memory.
+OUTBOX_HIGH_WATER = 32
+
+
+@dataclass
+class Frame:
+    """An accepted observation waiting for (or in) inference."""
+
+    seq: int
+    t: float  # the client's capture time, echoed back
+    epoch: int
+    observation: Observation
+    received_at: float  # server monotonic time the frame's bytes arrived
+    sync: bool
+    dropped: int = 0  # frames superseded since the session's previous chunk; set when the worker takes it
+
+
+@dataclass
+class ServingCounters:
+    """Totals for /metrics; incremented from the event loop and the worker thread."""
+
+    frames_received: int = 0
+    frames_dropped: int = 0
+    frames_inferred: int = 0
+    sessions_opened: int = 0
+    errors: dict[str, int] = field(default_factory=lambda: {code.value: 0 for code in ErrorCode})
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            setattr(self, name, getattr(self, name) + n)
+
+    def error(self, code: ErrorCode) -> None:
+        with self._lock:
+            self.errors[code.value] += 1
+
+
+class Session:
+    """A client's state. Mailbox: at most one streaming frame (latest wins) plus a short FIFO of sync frames."""
+
+    def __init__(self, session_id: int, kind: str, max_sync_pending: int) -> None:
+        self.id = session_id
+        self.kind = kind  # "native" | "openpi"
+        self.max_sync_pending = max_sync_pending
+        self.epoch = 0
+        self.instruction: str | None = None
+        self.client_hello: wire.ClientHello | None = None
+        self.finished = asyncio.Event()  # set when the connection handler has returned
+        # set by the connection handler: called on the worker thread with each inference result
+        self.on_result: Callable[[Result], None] = lambda result: None
+        # set by the connection handler: asks it to close the connection (event loop only)
+        self.request_close: Callable[[int, str], None] = lambda code, reason: None
+        # mailbox, guarded by the worker's lock
+        self.pending: Frame | None = None
+        self.sync_queue: deque[Frame] = deque()
+        self.dropped_unreported = 0
+        self.next_due = 0.0  # monotonic time the next streaming inference may start
+        self.closed = False
+
+    # --- mailbox (worker lock held) ------------------------------------------------------------------------
+
+    def put(self, frame: Frame) -> int:
+        """Queue a frame; returns how many frames it superseded (0 or 1)."""
+        if frame.sync:
+            if len(self.sync_queue) >= self.max_sync_pending:
+                raise ProtocolError(
+                    ErrorCode.BAD_MESSAGE,
+                    f"sync frame refused: {self.max_sync_pending} sync frames already wait for replies",
+                    frame.seq,
+                )
+            self.sync_queue.append(frame)
+            return 0
+        superseded = int(self.pending is not None)
+        self.dropped_unreported += superseded
+        self.pending = frame
+        return superseded
+
+    def ready(self, now: float) -> bool:
+        return bool(self.sync_queue) or (self.pending is not None and now >= self.next_due)
+
+    def due_at(self) -> float | None:
+        """When this session becomes ready without new input, if it is waiting on its rate limit."""
+        return self.next_due if self.pending is not None and not self.sync_queue else None
+
+    def oldest_arrival(self) -> float:
+        arrivals = [
+            frame.received_at for frame in (self.sync_queue[0] if self.sync_queue else None, self.pending) if frame
+        ]
+        return min(arrivals)
+
+    def take(self, now: float, period_s: float) -> Frame:
+        """The next frame to infer: sync frames in order first, else the newest streaming frame."""
+        if self.sync_queue:
+            frame = self.sync_queue.popleft()
+        else:
+            assert self.pending is not None, "take() on a session that is not ready"
+            frame, self.pending = self.pending, None
+            self.next_due = now + period_s
+        frame.dropped, self.dropped_unreported = self.dropped_unreported, 0
+        return frame
+
+    def return_dropped(self, frame: Frame) -> None:
+        """The frame's inference failed: its drop count goes to the next chunk so the totals still add up."""
+        self.dropped_unreported += frame.dropped
+
+    def begin_epoch(self, instruction: str) -> tuple[int, int]:
+        """Start an episode: returns (new epoch, streaming frames dropped because they belong to the old one)."""
+        self.epoch += 1
+        self.instruction = instruction
+        stale = int(self.pending is not None)
+        self.pending = None
+        self.dropped_unreported += stale
+        return self.epoch, stale
+
+    def close(self) -> None:
+        self.closed = True
+        self.pending = None
+        self.sync_queue.clear()
+
+
+class SessionTable:
+    """The session slots (``busy`` when none is free)."""
+
+    def __init__(self, max_sessions: int, max_sync_pending: int) -> None:
+        self.max_sessions = max_sessions
+        self.max_sync_pending = max_sync_pending
+        self._sessions: dict[int, Session] = {}
+        self._next_id = 1
+
+    def open(self, kind: str) -> Session | None:
+        if len(self._sessions) >= self.max_sessions:
+            return None
+        session = Session(self._next_id, kind, self.max_sync_pending)
+        self._next_id += 1
+        self._sessions[session.id] = session
+        return session
+
+    def remove(self, session: Session) -> None:
+        self._sessions.pop(session.id, None)
+
+    def sessions(self) -> list[Session]:
+        return list(self._sessions.values())
+
+    def __len__(self) -> int:
+        return len(self._sessions)
+
+
+@dataclass
+class ServingContext:
+    """What every connection handler shares. Created by the app; ``worker`` and ``hello`` exist once ready."""
+
+    settings: ServerSettings
+    table: SessionTable
+    counters: ServingCounters
+    ready: asyncio.Event
+    stopping: asyncio.Event
+    metadata: PolicyMetadata | None = None
+    hello: wire.ServerHello | None = None
+    worker: InferenceWorker | None = None
+
+    async def wait_ready(self) -> bool:
+        """Wait until the model is warm (True) or the server is stopping (False)."""
+        if not self.ready.is_set() and not self.stopping.is_set():
+            waiters = [asyncio.ensure_future(self.ready.wait()), asyncio.ensure_future(self.stopping.wait())]
+            await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+            for waiter in waiters:
+                waiter.cancel()
+        return self.ready.is_set() and not self.stopping.is_set()
+
+
+# --- observations -----------------------------------------------------------------------------------------
+
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # frame headers (DHT, JPG, DAC excluded)
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.10 decodes straight to RGB (~35 us less)
+
+
+def jpeg_dimensions(data: bytes) -> tuple[int, int]:
+    """(height, width) from a JPEG's frame header, read without decoding. Raises ValueError naming the defect."""
+    if data[:2] != b"\xff\xd8":
+        raise ValueError("not a JPEG (no start-of-image marker)")
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            raise ValueError(f"corrupt JPEG: expected a marker at byte {i}")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _SOF_MARKERS:
+            if i + 9 > len(data):
+                break
+            return int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(data[i + 7 : i + 9], "big")
+        if marker in (0xDA, 0xD9):  # scan data or end of image before any frame header
+            break
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    raise ValueError("corrupt JPEG: no frame header")
+
+
+def decode_jpeg(data: bytes, max_side: int) -> np.ndarray:
+    """JPEG bytes -> HxWx3 uint8 RGB; the claimed size is checked before anything is allocated."""
+    height, width = jpeg_dimensions(data)
+    if not (1 <= height <= max_side and 1 <= width <= max_side):
+        raise ValueError(f"JPEG claims {height}x{width} pixels; each side must be 1..{max_side}")
+    if not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
+        raise ValueError("JPEG is truncated (no end-of-image marker)")
+    buffer = np.frombuffer(data, dtype=np.uint8)
+    if _IMREAD_RGB is not None:
+        rgb = cv2.imdecode(buffer, _IMREAD_RGB)
+    else:
+        bgr = cv2.imdecode(buffer, cv2.IMREAD_COLOR)
+        rgb = None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if rgb is None:
+        raise ValueError("corrupt JPEG: the decoder rejected it")
+    return rgb
+
+
+def _check_image(name: str, image: np.ndarray, max_side: int, seq: int) -> np.ndarray:
+    if image.dtype != np.uint8:
+        raise ProtocolError(
+            ErrorCode.BAD_OBSERVATION, f"image '{name}' must be uint8, got dtype {image.dtype.str}", seq
+        )
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ProtocolError(
+            ErrorCode.BAD_OBSERVATION, f"image '{name}' must be HxWx3, got shape {list(image.shape)}", seq
+        )
+    if not (1 <= image.shape[0] <= max_side and 1 <= image.shape[1] <= max_side):
+        raise ProtocolError(
+            ErrorCode.BAD_OBSERVATION,
+            f"image '{name}' is {image.shape[0]}x{image.shape[1]}; each side must be 1..{max_side}",
+            seq,
+        )
+    # decoded arrays are read-only views of the frame; the policy may hand them to torch, which wants to own them
+    return image if image.flags.writeable else image.copy()
+
+
+def observation_from_obs(obs: wire.Obs, instruction: str, metadata: PolicyMetadata, max_side: int) -> Observation:
+    """Check a decoded obs frame against the served model and turn it into what the policy eats."""
+    missing = [name for name in metadata.cameras if name not in obs.images]
+    unknown = [name for name in obs.images if name not in metadata.cameras]
+    if missing or unknown:
+        problem = f"missing camera(s) {missing}" if missing else f"unknown camera(s) {unknown}"
+        raise ProtocolError(ErrorCode.BAD_OBSERVATION, f"{problem}; this model takes {metadata.cameras}", obs.seq)
+    images: dict[str, np.ndarray] = {}
+    for name, image in obs.images.items():
+        if isinstance(image, wire.Jpeg):
+            try:
+                image = decode_jpeg(image.data, max_side)
+            except ValueError as e:
+                raise ProtocolError(ErrorCode.BAD_OBSERVATION, f"image '{name}': {e}", obs.seq) from None
+        images[name] = _check_image(name, image, max_side, obs.seq)
+    if obs.state.shape != (metadata.state_dim,):
+        raise ProtocolError(
+            ErrorCode.BAD_OBSERVATION,
+            f"state must have {metadata.state_dim} values [x, y, z, rx, ry, rz, gripper], got {obs.state.shape[0]}",
+            obs.seq,
+        )
+    return Observation(images=images, state=obs.state, instruction=instruction)
+
+
+# --- the connection's single writer -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Close:
+    code: int
+    reason: str
+
+
+class Outbox:
+    """The one writer of a WebSocket. Frames come from the event loop or, thread-safely, from the worker."""
+
+    def __init__(self, websocket: WebSocket, loop: asyncio.AbstractEventLoop) -> None:
+        self._websocket = websocket
+        self._loop = loop
+        self._queue: asyncio.Queue[bytes | str | _Close] = asyncio.Queue()
+        self._closing = False
+
+    def put(self, frame: bytes | str) -> None:
+        if not self._closing:
+            self._queue.put_nowait(frame)
+
+    def put_threadsafe(self, frame: bytes | str) -> None:
+        try:
+            self._loop.call_soon_threadsafe(self.put, frame)
+        except RuntimeError:  # the loop is gone: the server is exiting and nobody is listening
+            pass
+
+    def close(self, code: int, reason: str) -> None:
+        """Send what is queued, then close with ``code``; later frames are discarded."""
+        if not self._closing:
+            self._queue.put_nowait(_Close(code, reason))
+            self._closing = True
+
+    async def wait_for_room(self) -> None:
+        if self._queue.qsize() >= OUTBOX_HIGH_WATER:
+            await self._queue.join()
+
+    async def run(self) -> None:
+        while True:
+            item = await self._queue.get()
+            try:
+                if isinstance(item, _Close):
+                    await self._websocket.close(item.code, item.reason)
+                    return
+                if isinstance(item, str):
+                    await self._websocket.send_text(item)
+                else:
+                    await self._websocket.send_bytes(item)
+            except (WebSocketDisconnect, RuntimeError, OSError):
+                return  # the client went away mid-send; the receive loop sees the disconnect
+            finally:
+                self._queue.task_done()
+
+
+async def run_connection(
+    websocket: WebSocket,
+    ctx: ServingContext,
+    kind: str,
+    greet: Callable[[Session, Outbox], None],
+    handle: Callable[[Session, Outbox, dict, float], None],
+) -> None:
+    """What both endpoints share: accept, wait for the model, take a slot, read frames until the client leaves."""
+    await websocket.accept()
+    if not await ctx.wait_ready():
+        await websocket.close(1001, "server shutting down")
+        return
+    assert ctx.worker is not None
+    session = ctx.table.open(kind)
+    if session is None:
+        ctx.counters.error(ErrorCode.BUSY)
+        message = f"busy: all {ctx.table.max_sessions} session slots are in use; try again later"
+        if kind == "native":
+            await websocket.send_bytes(wire.encode(wire.Error(ErrorCode.BUSY.value, message, fatal=True)))
+        await websocket.close(4409, message[:120])
+        return
+    ctx.counters.add("sessions_opened")
+    outbox = Outbox(websocket, asyncio.get_running_loop())
+    session.request_close = outbox.close
+    sender = asyncio.create_task(outbox.run())
+    ctx.worker.attach(session)
+    log.info("session %d (%s) opened", session.id, kind)
+    try:
+        greet(session, outbox)
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                if message.get("code") == 1009:
+                    ctx.counters.error(ErrorCode.TOO_LARGE)
+                return
+            handle(session, outbox, message, time.monotonic())
+            await outbox.wait_for_room()
+    finally:
+        # the slot is freed the moment the client goes, whatever is still queued for it
+        ctx.worker.detach(session)
+        ctx.table.remove(session)
+        sender.cancel()  # the client is gone: nothing queued can reach it
+        session.finished.set()
+        log.info("session %d (%s) closed", session.id, kind)
+
+
+# --- the native protocol ----------------------------------------------------------------------------------
+
+
+def _chunk_frame(result: Result) -> bytes:
+    """Worker thread: a result as a chunk (or an internal error) frame."""
+    frame = result.frame
+    if result.output is None:
+        message = f"inference failed: {type(result.error).__name__}: {result.error}"
+        return wire.encode(wire.Error(ErrorCode.INTERNAL.value, message, seq=frame.seq))
+    out = result.output
+    timing = wire.Timing(
+        queue_ms=(result.started_at - frame.received_at) * 1e3,
+        preprocess_ms=out.preprocess_ms,
+        model_ms=out.model_ms,
+        postprocess_ms=out.postprocess_ms,
+        server_ms=(time.monotonic() - frame.received_at) * 1e3,
+    )
+    chunk = wire.Chunk(
+        seq=frame.seq,
+        t=frame.t,
+        epoch=frame.epoch,
+        actions=out.actions,
+        trajectory=out.trajectory,
+        targets=out.targets,
+        timing=timing,
+        dropped=frame.dropped,
+    )
+    return wire.encode(chunk)
+
+
+async def serve_native(websocket: WebSocket, ctx: ServingContext) -> None:
+    """Protocol v1 at /v1/stream (auth is checked by the route, before the upgrade)."""
+
+    def greet(session: Session, outbox: Outbox) -> None:
+        assert ctx.hello is not None
+        session.on_result = lambda result: outbox.put_threadsafe(_chunk_frame(result))
+        outbox.put(wire.encode(ctx.hello))
+
+    def handle(session: Session, outbox: Outbox, message: dict, arrived: float) -> None:
+        try:
+            reply = _handle_native(ctx, session, message, arrived)
+        except ProtocolError as e:
+            ctx.counters.error(e.code)
+            reply = e.to_error()
+        except Exception as e:  # a bug must not take the connection down: report it and keep serving
+            log.exception("session %d: internal error", session.id)
+            ctx.counters.error(ErrorCode.INTERNAL)
+            reply = wire.Error(ErrorCode.INTERNAL.value, f"internal error: {type(e).__name__}: {e}")
+        if reply is not None:
+            outbox.put(wire.encode(reply))
+
+    await run_connection(websocket, ctx, "native", greet, handle)
+
+
+def _handle_native(ctx: ServingContext, session: Session, message: dict, arrived: float) -> wire.ServerMessage | None:
+    assert ctx.worker is not None and ctx.metadata is not None
+    data = message.get("bytes")
+    if data is None:
+        raise ProtocolError(
+            ErrorCode.BAD_MESSAGE, "text frames are not part of the protocol: send msgpack in binary frames"
+        )
+    msg = wire.decode_client_message(data)
+    if isinstance(msg, wire.Ping):
+        return wire.Pong(t=msg.t, server_time=time.time())
+    if isinstance(msg, wire.Reset):
+        epoch = ctx.worker.begin_epoch(session, msg.instruction)
+        log.info("session %d: epoch %d, instruction %r", session.id, epoch, msg.instruction)
+        return wire.ResetAck(epoch=epoch, instruction=msg.instruction)
+    if isinstance(msg, wire.ClientHello):
+        session.client_hello = msg
+        log.info("session %d: client %s, robot %s at %.0f Hz", session.id, msg.client, msg.robot, msg.control_hz)
+        return None
+    assert isinstance(msg, wire.Obs)
+    if msg.instruction is not None:
+        session.instruction = msg.instruction
+    if session.instruction is None:
+        raise ProtocolError(
+            ErrorCode.NO_INSTRUCTION, "no instruction yet: send a reset (or an obs with 'instruction') first", msg.seq
+        )
+    observation = observation_from_obs(msg, session.instruction, ctx.metadata, ctx.settings.max_image_side)
+    frame = Frame(msg.seq, msg.t, session.epoch, observation, arrived, msg.sync)
+    ctx.worker.submit(session, frame)
+    return None
