@@ -1,0 +1,453 @@
+"""``oasis-robot``: drive a robot with a served OASIS policy (``run``), or record mock demonstrations (``record``).
+
+Thin: parse, check, build the parts, then hand over to :class:`~oasis_client.runner.EpisodeRunner` or
+:func:`~oasis_client.record.record_episodes`. Problems an operator can fix (server unreachable, token refused,
+bad config, cameras that do not match the model) are one line on stderr and exit status 2. Ctrl-C holds the arm,
+closes the connection and exits 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import signal
+import sys
+import threading
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+import yaml
+
+from oasis_client import __version__, wire
+from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, StreamClient, stream_url
+from oasis_client.executor import MODES, ChunkExecutor
+from oasis_client.robots.base import Robot, RobotConfig
+from oasis_client.runner import EpisodeRunner, EpisodeSummary, StatusLine
+from oasis_client.safety import Safety
+from oasis_client.viz import ExecutionViz, add_rerun_argument, new_recording_id, parse_rerun_spec
+
+log = logging.getLogger("oasis_client.cli")
+
+ROBOTS = ("mock", "franka", "kinova")
+DEFAULT_CONFIG_FILES = {"mock": "mock.yaml", "franka": "franka-fr3.yaml", "kinova": "kinova-gen3.yaml"}
+EXIT_FAILED = 1  # the run broke off (a robot or driver error)
+EXIT_USAGE = 2  # an operator-fixable problem
+EXIT_INTERRUPTED = 130  # the shell's code for SIGINT
+CAMERA_WAIT_S = 5.0
+JPEG_QUALITY = 90  # REFERENCE §11: 8x smaller than raw at ~35 dB
+
+
+class CliError(Exception):
+    """A problem the operator can fix; printed as one line, exit status 2."""
+
+
+# --- parsing ----------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="oasis-robot", description="Drive a robot with a served OASIS policy, or record mock demonstrations."
+    )
+    parser.add_argument("--version", action="version", version=f"oasis-robot {__version__}")
+    common = argparse.ArgumentParser(add_help=False)
+    verbosity = common.add_mutually_exclusive_group()
+    verbosity.add_argument("-v", "--verbose", action="store_true", help="debug logging (every refused chunk, clamp)")
+    verbosity.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = commands.add_parser(
+        "run", parents=[common], help="run episodes on a robot with the policy served at --server"
+    )
+    run.add_argument("--server", required=True, metavar="ws://HOST:PORT", help="oasis-serve address")
+    run.add_argument("--robot", required=True, choices=ROBOTS)
+    run.add_argument("--config", help="robot config YAML (default: configs/robot/<robot's file>)")
+    run.add_argument("--instruction", help="the task; the mock samples one per episode without it")
+    run.add_argument("--mode", choices=MODES, default="stream", help="chunk execution (default stream)")
+    run.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
+    run.add_argument("--seed", type=int, default=0, help="mock scene seed; episode i uses seed + i (default 0)")
+    run.add_argument("--token", help="bearer token for the server (default: env OASIS_TOKEN)")
+    run.add_argument("--jpeg", action="store_true", help="send JPEG images (slow links) instead of raw ones")
+    run.add_argument("--max-steps", type=int, help="control ticks per episode at most (default: the mock's "
+                     "episode length; unlimited on a real robot)")  # fmt: skip
+    run.add_argument(
+        "--camera-map", nargs="+", default=[], metavar="SERVER=ROBOT",
+        help="feed the model's camera SERVER from the robot's camera ROBOT (default: same names, else in order)",
+    )  # fmt: skip
+    run.add_argument("--connect-timeout", type=float, default=10.0, help="seconds to reach the server (default 10)")
+    add_rerun_argument(run)
+    run.set_defaults(func=run_command)
+
+    record = commands.add_parser(
+        "record", parents=[common], help="record scripted-expert demonstrations on the mock robot"
+    )
+    record.add_argument("--out", required=True, help="new dataset directory (LeRobot v3)")
+    record.add_argument("--episodes", type=int, default=10, help="successful episodes to record (default 10)")
+    record.add_argument("--seed", type=int, default=0, help="first scene seed (default 0)")
+    record.add_argument("--config", help="mock robot config YAML (default: configs/robot/mock.yaml)")
+    record.add_argument("--fps", type=int, help="dataset frame rate (default: the robot's control_hz)")
+    record.set_defaults(func=record_command)
+    return parser
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``oasis-robot`` console script."""
+    args = build_parser().parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM (docker stop, systemd) stops like Ctrl-C: hold the arm, close the link, exit.
+        signal.signal(signal.SIGTERM, _interrupt)
+    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    line_format = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+    if sys.stderr.isatty():
+        line_format = "\r\x1b[K" + line_format  # a log line first wipes the live status line it interrupts
+    logging.basicConfig(level=level, format=line_format, stream=sys.stderr)
+    try:
+        return int(args.func(args))
+    except CliError as e:
+        print(f"oasis-robot: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("oasis-robot: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+# --- config and parts -------------------------------------------------------------------------------------
+
+
+def default_config_path(robot: str) -> Path:
+    """``configs/robot/<file>`` from the working directory, else from the source checkout this package is in."""
+    relative = Path("configs") / "robot" / DEFAULT_CONFIG_FILES[robot]
+    for base in (Path.cwd(), Path(__file__).resolve().parents[2]):
+        if (base / relative).is_file():
+            return base / relative
+    raise CliError(f"no --config given and {relative} is not here; pass --config FILE")
+
+
+def load_config(robot: str, path: str | None) -> RobotConfig:
+    config_path = Path(path) if path is not None else default_config_path(robot)
+    if not config_path.is_file():
+        raise CliError(f"--config {config_path}: no such file")
+    try:
+        config = RobotConfig.from_yaml(config_path)
+    except (ValueError, TypeError, OSError) as e:
+        raise CliError(f"bad robot config: {e}") from None
+    except yaml.YAMLError as e:
+        raise CliError(f"bad robot config {config_path}: not valid YAML: {e}") from None
+    if config.robot != robot:
+        raise CliError(f"{config_path} configures robot {config.robot!r}, not --robot {robot}")
+    if config.control_hz <= 0:
+        raise CliError(f"{config_path}: control_hz must be positive, got {config.control_hz}")
+    return config
+
+
+def map_cameras(server: Sequence[str], robot: Sequence[str], overrides: Sequence[str] = ()) -> dict[str, str]:
+    """Server camera name -> robot camera name: ``SERVER=ROBOT`` overrides, then equal names, then in order."""
+    mapping: dict[str, str] = {}
+    for item in overrides:
+        server_name, sep, robot_name = item.partition("=")
+        if not sep or server_name not in server or robot_name not in robot:
+            raise CliError(
+                f"--camera-map {item!r}: expected SERVER=ROBOT with SERVER one of {list(server)} "
+                f"and ROBOT one of {list(robot)}"
+            )
+        mapping[server_name] = robot_name
+    for name in server:
+        if name not in mapping and name in robot and name not in mapping.values():
+            mapping[name] = name
+    unmatched_server = [name for name in server if name not in mapping]
+    unused_robot = [name for name in robot if name not in mapping.values()]
+    if len(unused_robot) < len(unmatched_server):
+        raise CliError(
+            f"the model takes cameras {list(server)} but the robot has {list(robot)}; "
+            f"map them with --camera-map SERVER=ROBOT"
+        )
+    if unmatched_server:
+        paired = dict(zip(unmatched_server, unused_robot))
+        log.warning(
+            "cameras paired by order: %s (choose with --camera-map SERVER=ROBOT)",
+            ", ".join(f"model {s} <- robot {r}" for s, r in paired.items()),
+        )
+        mapping.update(paired)
+    return {name: mapping[name] for name in server}
+
+
+def probe_server(url: str, token: str | None, timeout_s: float) -> wire.ServerHello:
+    """Connect once to read the server's hello (and fail fast with a message that says why it cannot)."""
+    client = PolicyClient(url, token=token, connect_timeout_s=timeout_s, timeout_s=timeout_s)
+    try:
+        return client.connect()
+    except AuthenticationError as e:
+        raise CliError(f"{e} (check --token or OASIS_TOKEN)") from None
+    except ServerError as e:
+        raise CliError(f"the server at {client.url} refused the session: {e.error.code}: {e.error.message}") from None
+    except wire.ProtocolError as e:
+        raise CliError(f"the server at {client.url} does not speak this client's protocol: {e}") from None
+    except (OSError, TimeoutError, ConnectionError) as e:
+        raise CliError(f"cannot reach the server at {client.url}: {type(e).__name__}: {e}") from None
+    except Exception as e:  # websockets' handshake errors (wrong path: HTTP 404, not a WebSocket server, ...)
+        raise CliError(f"cannot open a session at {client.url}: {type(e).__name__}: {e}") from None
+    finally:
+        client.close()
+
+
+def check_hello(hello: wire.ServerHello) -> None:
+    if hello.state_dim != 7 or hello.action_dim != 7:
+        raise CliError(
+            f"the served model has state_dim {hello.state_dim} and action_dim {hello.action_dim}; "
+            f"this client drives [x, y, z, rx, ry, rz, gripper] (7 and 7)"
+        )
+    if hello.chunk_size < 1:
+        raise CliError(f"the server announces chunk_size {hello.chunk_size}")
+
+
+@contextlib.contextmanager
+def open_cameras(config: RobotConfig) -> Iterator[dict[str, Any]]:
+    """Start an OpenCV source per configured camera and wait for each one's first frame."""
+    from oasis_client.cameras import CameraError, OpenCVCamera
+
+    sources: dict[str, Any] = {}
+    try:
+        try:
+            for cam in config.cameras:
+                if cam.device is None:
+                    raise CliError(f"camera {cam.name!r} has no 'device' in the robot config")
+                source = OpenCVCamera(cam.device, cam.width, cam.height)
+                sources[cam.name] = source
+                source.start()
+                source.wait_for_frame(CAMERA_WAIT_S)
+        except (CameraError, TimeoutError, ImportError) as e:
+            raise CliError(f"camera: {e}") from None
+        yield sources
+    finally:
+        for source in sources.values():
+            source.stop()
+
+
+def make_robot(config: RobotConfig, seed: int, stack: contextlib.ExitStack) -> Robot:
+    if config.robot == "mock":
+        from oasis_client.robots.mock import MockRobot
+
+        # The runner advances the sim by the real elapsed time, so the episode runs against real time.
+        config.adapter["advance_on_command"] = False
+        try:
+            return MockRobot(config, seed=seed)
+        except ValueError as e:
+            raise CliError(f"bad mock robot config: {e}") from None
+    cameras = stack.enter_context(open_cameras(config))
+    try:
+        if config.robot == "franka":
+            from oasis_client.robots.franka import FrankaRobot
+
+            return FrankaRobot(config, cameras=cameras)
+        from oasis_client.robots.kinova import KinovaRobot
+
+        return KinovaRobot(config, cameras=cameras)
+    except ValueError as e:
+        raise CliError(f"bad {config.robot} config: {e}") from None
+
+
+def check_mock_instruction(instruction: str | None) -> None:
+    """The mock can only judge its own tasks: an instruction must be one of them (or a family name)."""
+    if instruction is None:
+        return
+    from oasis_client.robots.mock_scene import FAMILIES, MockTask
+
+    if instruction in FAMILIES:
+        return
+    try:
+        MockTask.from_instruction(instruction)
+    except ValueError as e:
+        raise CliError(f"--instruction for the mock: {e}; or a family name {list(FAMILIES)}; or omit it") from None
+
+
+# --- oasis-robot run --------------------------------------------------------------------------------------
+
+
+def run_command(args: argparse.Namespace) -> int:
+    if args.episodes < 1:
+        raise CliError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise CliError(f"--max-steps must be at least 1, got {args.max_steps}")
+    try:
+        stream_url(args.server)
+    except ValueError as e:
+        raise CliError(f"--server: {e}") from None
+    config = load_config(args.robot, args.config)
+    simulated = args.robot == "mock"
+    if simulated:
+        check_mock_instruction(args.instruction)
+    elif not args.instruction:
+        raise CliError(f"--instruction is required for --robot {args.robot}")
+    try:
+        sink = parse_rerun_spec(args.rerun)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    if args.jpeg:
+        from oasis_client.cameras import encode_jpeg
+
+        try:
+            encode_jpeg(np.zeros((8, 8, 3), np.uint8))
+        except ImportError as e:
+            raise CliError(f"--jpeg: {e}") from None
+    token = args.token or os.environ.get("OASIS_TOKEN") or None
+
+    hello = probe_server(args.server, token, args.connect_timeout)
+    check_hello(hello)
+    cameras = map_cameras(hello.cameras, [c.name for c in config.cameras], args.camera_map)
+    log.info(
+        "server %s: model %s (%s params), cameras %s, chunk %d, action frame %s",
+        hello.server, hello.model.get("name"), hello.model.get("params"), hello.cameras, hello.chunk_size,
+        hello.action_space.get("frame"),
+    )  # fmt: skip
+
+    with contextlib.ExitStack() as stack:
+        robot = make_robot(config, args.seed, stack)
+        safety = Safety(config.safety, chunk_size=hello.chunk_size, action_dim=hello.action_dim)
+        executor = ChunkExecutor(config.control_hz, args.mode, safety=safety, chunk_size=hello.chunk_size)
+        # Fixed cameras' calibration, under the names the server knows them by (wrist cameras have none).
+        robot_extrinsics = {cam.name: cam.extrinsic for cam in config.cameras if cam.extrinsic is not None}
+        client_hello = wire.ClientHello(
+            client=f"oasis-robot {__version__}", robot=config.robot, control_hz=config.control_hz,
+            camera_extrinsics={
+                server_name: np.asarray(robot_extrinsics[robot_name], dtype=np.float64)
+                for server_name, robot_name in cameras.items() if robot_name in robot_extrinsics
+            },
+        )  # fmt: skip
+        stream = StreamClient(args.server, token=token, client_hello=client_hello, connect_timeout_s=args.connect_timeout)
+        stack.callback(_close_stream, stream)
+        stream.start()
+        try:
+            stream.wait_connected(args.connect_timeout)
+        except AuthenticationError as e:
+            raise CliError(f"{e} (check --token or OASIS_TOKEN)") from None
+        except (TimeoutError, ConnectionError) as e:
+            raise CliError(f"cannot reach the server at {stream.url}: {e}") from None
+        viz = None
+        if sink.enabled:
+            try:
+                viz = ExecutionViz(sink, new_recording_id())
+            except (ImportError, OSError, RuntimeError) as e:
+                raise CliError(f"--rerun: {e}") from None
+            stack.callback(viz.close)
+        try:
+            robot.connect()
+        except ImportError as e:
+            raise CliError(str(e)) from None
+        stack.callback(_disconnect_robot, robot)
+        try:
+            summaries = run_episodes(args, robot, stream, executor, cameras, viz, simulated)
+        except KeyboardInterrupt:
+            # Interrupted between episodes (the runner handles it inside one): the arm must not be left moving.
+            robot.hold("operator interrupt (Ctrl-C)")
+            print("oasis-robot: interrupted: the robot holds; disconnecting", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except CliError:
+            raise
+        except Exception as e:  # the robot or its driver failed mid-episode: stop it if it still listens
+            with contextlib.suppress(Exception):
+                robot.hold(f"client error: {e}")
+            log.debug("the episode failed", exc_info=True)
+            print(f"oasis-robot: error: {config.robot}: {type(e).__name__}: {e}", file=sys.stderr)
+            return EXIT_FAILED
+    if len(summaries) > 1:
+        print(totals_line(summaries), flush=True)
+    if summaries and summaries[-1].stopped == "interrupted":
+        print("oasis-robot: interrupted: the robot holds; disconnected", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0
+
+
+def run_episodes(
+    args: argparse.Namespace,
+    robot: Robot,
+    stream: StreamClient,
+    executor: ChunkExecutor,
+    cameras: dict[str, str],
+    viz: ExecutionViz | None,
+    simulated: bool,
+) -> list[EpisodeSummary]:
+    status = None if args.quiet else StatusLine(sys.stderr)
+    summaries: list[EpisodeSummary] = []
+    first_tick = 0
+    for index in range(args.episodes):
+        if simulated:
+            from oasis_client.robots.mock import MockRobot
+
+            # The mock samples (or poses) the task and reports whether it was done.
+            instruction = cast(MockRobot, robot).reset(task=args.instruction, seed=args.seed + index)
+        else:
+            instruction = args.instruction
+            if index > 0 and sys.stdin.isatty():
+                input(f"episode {index + 1}/{args.episodes}: reset the scene, then press Enter ")
+        log.info("episode %d/%d: %r", index + 1, args.episodes, instruction)
+        runner = EpisodeRunner(
+            robot, stream, executor, instruction, viz, status, cameras=cameras,
+            jpeg_quality=JPEG_QUALITY if args.jpeg else None, simulated=simulated, max_steps=args.max_steps,
+            episode=index + 1, episodes=args.episodes, first_tick=first_tick,
+        )  # fmt: skip
+        try:
+            summary = runner.run()
+        except TimeoutError as e:
+            raise CliError(f"episode {index + 1}: {e} (is the server still up?)") from None
+        first_tick += summary.steps
+        summaries.append(summary)
+        print(summary.line(args.episodes), flush=True)
+        if summary.stopped == "interrupted":
+            break
+    return summaries
+
+
+def totals_line(summaries: Sequence[EpisodeSummary]) -> str:
+    judged = [s for s in summaries if s.success is not None]
+    successes = sum(1 for s in judged if s.success)
+    rate = f"{successes}/{len(judged)} ({100.0 * successes / len(judged):.0f}%)" if judged else "n/a"
+    latencies = [ms for s in summaries for ms in s.latencies_ms]
+    mean = sum(latencies) / len(latencies) if latencies else float("nan")
+    return (
+        f"total: episodes={len(summaries)} success={rate} steps={sum(s.steps for s in summaries)} "
+        f"holds={sum(s.holds for s in summaries)} mean_latency_ms={mean:.1f}"
+    )
+
+
+def _close_stream(stream: StreamClient) -> None:
+    stream.close()
+    log.info("disconnected from %s", stream.url)
+
+
+def _disconnect_robot(robot: Robot) -> None:
+    robot.disconnect()
+    log.info("robot disconnected")
+
+
+# --- oasis-robot record -----------------------------------------------------------------------------------
+
+
+def record_command(args: argparse.Namespace) -> int:
+    from oasis_client.record import record_episodes
+    from oasis_client.robots.mock import MockRobot
+
+    if args.episodes < 1:
+        raise CliError(f"--episodes must be at least 1, got {args.episodes}")
+    config = load_config("mock", args.config)
+    try:
+        robot = MockRobot(config, seed=args.seed)
+    except ValueError as e:
+        raise CliError(f"bad mock robot config: {e}") from None
+    try:
+        summary = record_episodes(robot, args.episodes, args.out, args.seed, fps=args.fps, progress=not args.quiet)
+    except (FileExistsError, ValueError, ImportError) as e:
+        raise CliError(str(e)) from None
+    families = ", ".join(f"{name} {n}" for name, n in summary.per_family.items())
+    print(
+        f"recorded {summary.episodes} episodes ({summary.frames} frames; {summary.failed} failed expert episodes "
+        f"left out; {families}) to {summary.out_dir} in {summary.wall_s:.1f} s",
+        flush=True,
+    )
+    return 0

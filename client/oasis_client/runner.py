@@ -1,0 +1,428 @@
+"""EpisodeRunner: the robot-side control loop that runs one episode against a policy stream at ``control_hz``.
+
+One tick, in this order: (simulated robots only) advance the sim by the real elapsed time; read the state; hand
+fresh chunks to the executor; ``executor.tick``; send the command or hold; then, when the executor wants one,
+capture the images and send the frame. Commanding before rendering keeps the image cost off the command path.
+
+Holds are edge-triggered: the robot's ``hold`` is called when the arm stops (not on every held tick), and the
+reason is logged then. The loop is paced against absolute deadlines (sleep until about a millisecond before,
+then spin), so the average rate is exact however the per-tick work jitters.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, TextIO, cast
+
+import numpy as np
+
+from oasis_client import wire
+from oasis_client.connection import ChunkArrival
+from oasis_client.executor import Chunk, ChunkExecutor, Command, Hold
+from oasis_client.robots.base import Robot, RobotObservation
+from oasis_client.viz import ExecutionViz
+
+log = logging.getLogger("oasis_client.runner")
+
+SPIN_S = 0.001  # the last stretch before a deadline is spun, not slept: sleep overshoots by up to a millisecond
+RESET_TIMEOUT_S = 10.0
+
+
+class PolicyStream(Protocol):
+    """What the runner needs of a connection (:class:`~oasis_client.connection.StreamClient` is one)."""
+
+    @property
+    def connected(self) -> bool: ...
+
+    def reset(self, instruction: str, episode: str | None = None, timeout_s: float = 5.0) -> int: ...
+
+    def send(
+        self, images: Mapping[str, wire.Image], state: Any, *, t: float | None = None, instruction: str | None = None
+    ) -> int | None: ...
+
+    def get_chunk(self, timeout_s: float | None = None) -> ChunkArrival | None: ...
+
+
+class SimulatedRobot(Robot, Protocol):
+    """A robot whose world the runner advances in real time (the mock)."""
+
+    def step(self, dt: float) -> None: ...
+
+    def success(self) -> bool: ...
+
+    @property
+    def episode_over(self) -> bool: ...
+
+    def get_observation(self, render: bool = True) -> RobotObservation: ...
+
+
+class Pacer:
+    """Absolute-deadline pacing at ``hz``: a tick up to two periods late is caught up (the next one fires at once,
+    so the average rate holds through a hiccup); a longer stall re-anchors the schedule instead of bursting."""
+
+    def __init__(self, hz: float, spin_s: float = SPIN_S) -> None:
+        if hz <= 0:
+            raise ValueError(f"pacer: hz must be positive, got {hz}")
+        self.period = 1.0 / hz
+        self.spin_s = spin_s
+        self.late = 0  # stalls that re-anchored the schedule (their slots were skipped)
+        self._deadline: float | None = None
+
+    def wait(self) -> float:
+        """Wait for the next deadline (the first returns at once); returns the clock at the tick."""
+        if self._deadline is None:
+            now = time.monotonic()
+            self._deadline = now + self.period
+            return now
+        remaining = self._deadline - time.monotonic()
+        if remaining > self.spin_s:
+            time.sleep(remaining - self.spin_s)
+        while time.monotonic() < self._deadline:
+            pass
+        now = time.monotonic()
+        self._deadline += self.period
+        if now > self._deadline + self.period:
+            # Catching up more than one slot would fire a burst of ticks back to back: skip them instead.
+            self.late += 1
+            self._deadline = now + self.period
+        return now
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """What happened at one control tick (for tests and tools watching the loop)."""
+
+    index: int
+    time: float  # client monotonic time of the tick
+    outcome: Command | Hold
+    accepted: tuple[Chunk, ...]  # chunks the executor took this tick
+    sent_seq: int | None  # the frame sent this tick
+    connected: bool
+
+
+@dataclass
+class EpisodeSummary:
+    """One episode as the operator wants to read it."""
+
+    episode: int
+    instruction: str
+    steps: int = 0  # control ticks
+    commands: int = 0
+    hold_ticks: int = 0
+    holds: int = 0  # times the arm stopped after it had started moving
+    hold_reasons: Counter[str] = field(default_factory=Counter)  # reason kind -> times
+    chunks: int = 0  # accepted by the executor
+    chunks_refused: int = 0
+    frames_sent: int = 0
+    safety_events: int = 0
+    late_ticks: int = 0
+    latencies_ms: list[float] = field(default_factory=list)  # capture -> chunk arrival, per accepted chunk
+    first_command_s: float | None = None  # episode start -> first command
+    wall_s: float = 0.0  # first tick -> last tick
+    success: bool | None = None  # None: the robot cannot tell
+    stopped: str = ""  # "success" | "episode over" | "step limit" | "stopped" | "interrupted"
+
+    @property
+    def rate_hz(self) -> float:
+        return (self.steps - 1) / self.wall_s if self.steps > 1 and self.wall_s > 0 else float("nan")
+
+    @property
+    def mean_latency_ms(self) -> float:
+        return float(np.mean(self.latencies_ms)) if self.latencies_ms else float("nan")
+
+    def line(self, episodes: int | None = None) -> str:
+        """The one-line summary printed after each episode."""
+        of = f"/{episodes}" if episodes else ""
+        success = "n/a" if self.success is None else ("yes" if self.success else "no")
+        reasons = ", ".join(f"{kind} x{n}" for kind, n in self.hold_reasons.most_common()) or "-"
+        first = "n/a" if self.first_command_s is None else f"{self.first_command_s:.2f}"
+        return (
+            f"episode {self.episode}{of}: success={success} stopped={self.stopped} steps={self.steps} "
+            f"commands={self.commands} holds={self.holds} hold_ticks={self.hold_ticks} chunks={self.chunks} "
+            f"mean_latency_ms={self.mean_latency_ms:.1f} rate_hz={self.rate_hz:.2f} late_ticks={self.late_ticks} "
+            f"first_command_s={first} wall_s={self.wall_s:.2f} hold_reasons=[{reasons}] "
+            f"instruction={self.instruction!r}"
+        )
+
+
+def hold_kind(reason: str) -> str:
+    """A hold reason without its numbers, for counting: ``"watchdog: no fresh chunk for 512 ms"`` -> ``"watchdog"``."""
+    head = reason.split(":", 1)[0].split(" (", 1)[0]
+    return re.sub(r"\d+", "N", head).strip()
+
+
+class StatusLine:
+    """A live status: rewritten in place on a terminal, a plain line every ``interval_s`` otherwise."""
+
+    def __init__(
+        self, stream: TextIO = sys.stderr, interactive: bool | None = None, interval_s: float | None = None
+    ) -> None:
+        self.stream = stream
+        self.interactive = stream.isatty() if interactive is None else interactive
+        self.interval_s = interval_s if interval_s is not None else (0.25 if self.interactive else 2.0)
+        self._next = -math.inf
+        self._width = 0
+
+    def update(self, now: float, text: str) -> None:
+        if now < self._next:
+            return
+        self._next = now + self.interval_s
+        if self.interactive:
+            # Pad over the previous text: a shorter line must not leave its tail on screen.
+            self.stream.write("\r" + text.ljust(self._width))
+            self._width = len(text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def finish(self) -> None:
+        """End the live line so the next output starts on a fresh one."""
+        if self.interactive and self._width:
+            self.stream.write("\n")
+            self.stream.flush()
+        self._width = 0
+        self._next = -math.inf
+
+
+class EpisodeRunner:
+    """Runs one episode: resets the server's episode, then ticks at the executor's ``control_hz`` until done.
+
+    ``cameras`` maps the server's camera names to the robot's (default: the robot's names as they are).
+    ``jpeg_quality`` sends JPEG images instead of raw ones. ``simulated``: the runner advances the robot's world
+    by the real elapsed time each tick and reports ``robot.success()`` (the mock; its ``advance_on_command``
+    must be off). ``max_steps`` bounds the ticks (a simulated robot also ends at its own episode length or on
+    success). :meth:`stop` ends the episode from another thread; Ctrl-C holds the arm and ends it as
+    ``"interrupted"``. Every time is ``time.monotonic()``: the robot's observation timestamps must be too, since
+    chunks are anchored to them.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        client: PolicyStream,
+        executor: ChunkExecutor,
+        instruction: str,
+        viz: ExecutionViz | None = None,
+        status: StatusLine | None = None,
+        *,
+        cameras: Mapping[str, str] | None = None,
+        jpeg_quality: int | None = None,
+        simulated: bool = False,
+        max_steps: int | None = None,
+        episode: int = 1,
+        episodes: int | None = None,
+        first_tick: int = 0,
+        on_tick: Callable[[TickRecord], None] | None = None,
+    ) -> None:
+        if max_steps is not None and max_steps < 1:
+            raise ValueError(f"runner: max_steps must be at least 1, got {max_steps}")
+        if not simulated and max_steps is None:
+            log.info("runner: no step limit: the episode runs until stopped (Ctrl-C)")
+        self.robot = robot
+        self.client = client
+        self.executor = executor
+        self.instruction = instruction
+        self.viz = viz
+        self.status = status
+        self.cameras = dict(cameras) if cameras is not None else {c.name: c.name for c in robot.config.cameras}
+        self.jpeg_quality = jpeg_quality
+        self._sim = cast(SimulatedRobot, robot) if simulated else None
+        self.max_steps = max_steps
+        self.episode = episode
+        self.episodes = episodes
+        self.first_tick = first_tick
+        self.on_tick = on_tick
+        self._stop = threading.Event()
+        self.summary = EpisodeSummary(episode, instruction)
+        # the loop's own state
+        self._holding: str | None = None  # the reason of the current hold, None while commanding
+        self._moved = False  # a command was sent this episode
+        self._last_chunk: Chunk | None = None
+        self._connected = True
+        self._started = 0.0  # clock at the reset's ack
+
+    def stop(self) -> None:
+        """End the episode at the next tick (thread-safe)."""
+        self._stop.set()
+
+    def run(self) -> EpisodeSummary:
+        """Run the episode to its end; the arm is left holding."""
+        summary = self.summary
+        number = self.client.reset(self.instruction, episode=f"episode-{self.episode}", timeout_s=RESET_TIMEOUT_S)
+        # StreamClient's episode numbers keep counting across reconnects (the server's epochs restart per
+        # connection), so they are the epochs the executor compares chunks against.
+        self.executor.start_episode(number)
+        pacer = Pacer(self.executor.control_hz)
+        self._started = time.monotonic()
+        first_tick_at = previous = None
+        try:
+            while True:
+                now = pacer.wait()
+                if self._stop.is_set():
+                    summary.stopped = "stopped"
+                    break
+                if first_tick_at is None:
+                    first_tick_at = now
+                elif self._sim is not None:
+                    self._sim.step(now - previous)
+                previous = now
+                self._tick(now)
+                summary.wall_s = now - first_tick_at
+                stopped = self._episode_end()
+                if stopped is not None:
+                    summary.stopped = stopped
+                    break
+        except KeyboardInterrupt:
+            summary.stopped = "interrupted"
+            self._hold_robot("operator interrupt (Ctrl-C)")
+        else:
+            self._hold_robot(f"episode ended ({summary.stopped})")
+        finally:
+            summary.late_ticks = pacer.late
+            if self.status is not None:
+                self.status.finish()
+        if self._sim is not None:
+            summary.success = bool(self._sim.success())
+        return summary
+
+    # --- one tick ---------------------------------------------------------------------------------------------
+
+    def _tick(self, now: float) -> None:
+        summary = self.summary
+        index = summary.steps
+        obs = self._sim.get_observation(render=False) if self._sim is not None else self.robot.get_observation()
+        self._follow_link(now)
+        accepted = self._take_chunks(now)
+        outcome = self.executor.tick(now, obs.pose, obs.gripper)
+        tick = self.first_tick + index
+        if isinstance(outcome, Command):
+            self._command(outcome, now, tick, obs)
+        else:
+            self._hold(outcome, now, tick, obs)
+        sent = None
+        if self.executor.wants_observation(now):
+            sent = self._send_frame(obs)
+            if sent is not None:
+                self.executor.observation_sent(sent, now)
+                summary.frames_sent += 1
+        summary.steps += 1
+        if self.on_tick is not None:
+            self.on_tick(TickRecord(index, now, outcome, accepted, sent, self._connected))
+        if self.status is not None:
+            self.status.update(now, self._status_text(now))
+
+    def _follow_link(self, now: float) -> None:
+        connected = self.client.connected
+        if connected == self._connected:
+            return
+        self._connected = connected
+        if connected:
+            log.info("link restored: waiting for a fresh chunk")
+            self.executor.link_restored()
+        else:
+            self.executor.link_lost("connection to the server closed")
+
+    def _take_chunks(self, now: float) -> tuple[Chunk, ...]:
+        arrival = self.client.get_chunk(0)
+        if arrival is None:
+            return ()
+        msg = arrival.chunk
+        chunk = Chunk(
+            seq=msg.seq, epoch=arrival.episode, t=msg.t, targets=msg.targets, actions=msg.actions,
+            trajectory=msg.trajectory, received_at=arrival.received_at,
+        )  # fmt: skip
+        refused = self.executor.add_chunk(chunk, now)
+        if refused is not None:
+            self.summary.chunks_refused += 1
+            log.debug("chunk refused: %s", refused)
+            return ()
+        self.summary.chunks += 1
+        self.summary.latencies_ms.append((arrival.received_at - msg.t) * 1e3)
+        self._last_chunk = chunk
+        return (chunk,)
+
+    def _command(self, command: Command, now: float, tick: int, obs: RobotObservation) -> None:
+        summary = self.summary
+        if not self._moved:
+            summary.first_command_s = now - self._started
+            log.info("episode %d: first command %.2f s after the reset", self.episode, summary.first_command_s)
+        elif self._holding is not None:
+            log.info("resumed: commanding again (chunk seq %d)", command.seq)
+        self._holding = None
+        self._moved = True
+        self.robot.send_target(command.pose, command.gripper)
+        summary.commands += 1
+        summary.safety_events += len(command.events)
+        for event in command.events:
+            log.debug("safety %s: %s", event.rule, event.reason)
+        if self.viz is not None:
+            self.viz.log_executed(tick, now, obs.pose, obs.gripper, commanded=command.pose)
+            for event in command.events:
+                self.viz.log_safety(tick, now, event.reason)
+
+    def _hold(self, hold: Hold, now: float, tick: int, obs: RobotObservation) -> None:
+        summary = self.summary
+        summary.hold_ticks += 1
+        if self._holding is None:
+            # The arm stops now: tell the robot once, and say why.
+            if self._moved:
+                summary.holds += 1
+                summary.hold_reasons[hold_kind(hold.reason)] += 1
+                log.warning("hold (episode %d, step %d): %s", self.episode, summary.steps, hold.reason)
+            else:
+                log.info("holding at the start of episode %d: %s", self.episode, hold.reason)
+            self.robot.hold(hold.reason)
+            if self.viz is not None:
+                self.viz.log_hold(tick, now, hold.reason)
+        self._holding = hold.reason
+        if self.viz is not None:
+            self.viz.log_executed(tick, now, obs.pose, obs.gripper)
+
+    def _send_frame(self, obs: RobotObservation) -> int | None:
+        # A simulated robot renders only when a frame goes out; its state has not changed since the read above.
+        images = self._sim.get_observation().images if self._sim is not None else obs.images
+        frame: dict[str, wire.Image] = {}
+        for server_name, robot_name in self.cameras.items():
+            image = images[robot_name]
+            if self.jpeg_quality is not None:
+                from oasis_client.cameras import encode_jpeg  # needs OpenCV: only imported with --jpeg
+
+                frame[server_name] = wire.Jpeg(encode_jpeg(image, self.jpeg_quality))
+            else:
+                frame[server_name] = image
+        return self.client.send(frame, obs.state, t=obs.timestamp)
+
+    def _episode_end(self) -> str | None:
+        if self.max_steps is not None and self.summary.steps >= self.max_steps:
+            return "step limit"
+        if self._sim is not None:
+            if self._sim.success():
+                return "success"
+            if self._sim.episode_over:
+                return "episode over"
+        return None
+
+    def _hold_robot(self, reason: str) -> None:
+        self._holding = reason
+        self.robot.hold(reason)
+
+    def _status_text(self, now: float) -> str:
+        summary = self.summary
+        of = f"/{self.episodes}" if self.episodes else ""
+        limit = f"/{self.max_steps}" if self.max_steps else ""
+        latency = f"{summary.latencies_ms[-1]:.0f} ms" if summary.latencies_ms else "-"
+        age = f"{(now - self._last_chunk.t) * 1e3:.0f} ms" if self._last_chunk is not None else "-"
+        state = "run" if self._holding is None else f"HOLD ({hold_kind(self._holding)})"
+        link = "" if self._connected else " | link DOWN"
+        return (
+            f"ep {self.episode}{of} step {summary.steps}{limit} | {state} | latency {latency} | chunk age {age} "
+            f"| holds {summary.holds}{link}"
+        )

@@ -1,0 +1,191 @@
+"""LeRobot v3 writer (oasis_client.recording), mock-expert recorder (oasis_client.record), and the reader reading both."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from oasis_client import se3
+from oasis_client.record import record_episodes
+from oasis_client.recording import DatasetWriter
+from oasis_client.robots.base import CameraConfig, RobotConfig
+from oasis_client.robots.mock import MockRobot
+
+from oasis_server.train.dataset import DatasetError, DemonstrationDataset
+
+REPO = Path(__file__).resolve().parents[1]
+K = [[40.0, 0.0, 16.0], [0.0, 40.0, 12.0], [0.0, 0.0, 1.0]]
+
+
+def _extrinsic() -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = se3.so3_exp(np.array([2.5, 0.1, -0.2]))
+    pose[:3, 3] = [-0.15, 0.02, 0.75]
+    return pose
+
+
+def _cameras() -> list[CameraConfig]:
+    return [CameraConfig("front", 32, 24, K, _extrinsic().tolist()), CameraConfig("hand", 16, 16, K)]
+
+
+def _write(root: Path, lengths: list[int], video: bool = False) -> dict[str, list[np.ndarray]]:
+    """Episodes of distinct random frames; returns what was written, per feature, frame by frame."""
+    rng = np.random.default_rng(7)
+    written: dict[str, list[np.ndarray]] = {"front": [], "hand": [], "state": [], "action": []}
+    with DatasetWriter(root, 10, _cameras(), "test", video=video) as writer:
+        for e, length in enumerate(lengths):
+            for t in range(length):
+                if video:  # flat frames survive lossy MP4 to within a few levels
+                    front = np.full((24, 32, 3), 20 * t + 5 * e, np.uint8)
+                    hand = np.full((16, 16, 3), 200 - 10 * t, np.uint8)
+                else:
+                    front = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+                    hand = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+                state = np.r_[0.4 + 0.01 * t, 0.02 * e, 0.2 - 0.01 * t, np.pi, 0.0, 0.05 * t, float(t > 2)]
+                action = state + 0.001
+                writer.add_frame({"front": front, "hand": hand}, state, action)
+                for key, value in (("front", front), ("hand", hand), ("state", state), ("action", action)):
+                    written[key].append(np.asarray(value))
+            writer.save_episode(["put the red block in the bowl", "push the blue block to the left"][e % 2],
+                                {"seed": 100 + e})  # fmt: skip
+    return written
+
+
+def test_written_dataset_has_the_lerobot_v3_layout(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    _write(root, [5, 4, 6])
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0"
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"], info["fps"]) == (3, 15, 2, 10)
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    front = info["features"]["observation.images.front"]
+    assert front["dtype"] == "image" and front["shape"] == [24, 32, 3]
+    assert np.allclose(front["info"]["camera.extrinsic"], _extrinsic())
+    assert front["info"]["camera.intrinsics"] == K
+    assert info["features"]["observation.images.hand"]["info"]["camera.extrinsic"] is None
+    assert set(info["features"]) >= {"observation.state", "action", "timestamp", "frame_index", "episode_index",
+                                     "index", "task_index"}  # fmt: skip
+
+    data = pq.read_table(root / "data/chunk-000/file-000.parquet")
+    assert data.column("index").to_pylist() == list(range(15))
+    assert data.column("episode_index").to_pylist() == [0] * 5 + [1] * 4 + [2] * 6
+    assert data.column("frame_index").to_pylist()[5:9] == [0, 1, 2, 3]
+    assert data.column("timestamp").to_pylist()[1] == pytest.approx(0.1)
+    assert data.schema.field("observation.images.front").type.names == ["bytes", "path"]
+
+    tasks = pq.read_table(root / "meta/tasks.parquet")
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
+    assert tasks.column("task").to_pylist() == ["put the red block in the bowl", "push the blue block to the left"]
+
+    episodes = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [e["length"] for e in episodes] == [5, 4, 6]
+    assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in episodes] == [(0, 5), (5, 9), (9, 15)]
+    assert episodes[1]["tasks"] == ["push the blue block to the left"] and episodes[2]["seed"] == 102
+    assert len(episodes[0]["stats/observation.state/mean"]) == 7
+
+    stats = json.loads((root / "meta/stats.json").read_text())
+    assert stats["observation.state"]["count"] == [15]
+    assert np.array(stats["observation.images.front"]["mean"]).shape == (3, 1, 1)
+    assert stats["action"]["q99"][0] == pytest.approx(np.quantile([0.401 + 0.01 * t for t in range(6)], 0.99), abs=0.011)
+
+
+def test_reader_reads_back_exactly_what_the_writer_wrote(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    written = _write(root, [5, 4, 6])
+    ds = DemonstrationDataset(root, chunk_size=3)
+    assert len(ds) == 15 and [c.name for c in ds.cameras] == ["front", "hand"]
+    assert np.array_equal(ds.images["front"], np.stack(written["front"]))  # PNG is lossless
+    assert np.array_equal(ds.images["hand"], np.stack(written["hand"]))
+    assert np.allclose(ds.states, np.stack(written["state"]), atol=1e-6)
+    assert np.allclose(ds.commanded, np.stack(written["action"]), atol=1e-6)
+    assert [ds.instruction(i) for i in (0, 5, 9)] == [
+        "put the red block in the bowl", "push the blue block to the left", "put the red block in the bowl"]
+    assert np.allclose(ds.extrinsic, _extrinsic())
+    assert ds.episode_seeds() == [100, 102]
+    sample = ds[6]
+    assert sample["actions"].shape == (3, 7) and sample["trajectory"].shape == (3, 6)
+    assert sample["images"]["front"].shape == (24, 32, 3)
+
+
+def test_video_features_are_read_frame_by_frame_from_mp4(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    written = _write(root, [5, 7], video=True)
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["features"]["observation.images.front"]["dtype"] == "video"
+    assert (root / "videos/observation.images.front/chunk-000/file-000.mp4").exists()
+    episodes = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert episodes[1]["videos/observation.images.front/from_timestamp"] == pytest.approx(0.5)
+    ds = DemonstrationDataset(root)
+    means = ds.images["front"].reshape(12, -1).mean(axis=1)
+    expected = np.stack(written["front"]).reshape(12, -1).mean(axis=1)
+    assert np.abs(means - expected).max() < 6  # lossy, but every frame is the right one (levels differ by >= 5)
+    assert np.allclose(ds.states, np.stack(written["state"]), atol=1e-6)
+
+
+def test_writer_refuses_a_directory_that_holds_something_else(tmp_path: Path) -> None:
+    (tmp_path / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="not empty"):
+        DatasetWriter(tmp_path, 10, _cameras(), "test")
+    with pytest.raises(FileExistsError, match="no LeRobot dataset"):
+        DatasetWriter(tmp_path, 10, _cameras(), "test", overwrite=True)
+    assert (tmp_path / "notes.txt").read_text() == "keep me"
+
+
+def test_writer_rejects_frames_that_do_not_match_the_cameras(tmp_path: Path) -> None:
+    writer = DatasetWriter(tmp_path / "ds", 10, _cameras(), "test")
+    good = {"front": np.zeros((24, 32, 3), np.uint8), "hand": np.zeros((16, 16, 3), np.uint8)}
+    with pytest.raises(ValueError, match="no image for camera"):
+        writer.add_frame({"front": good["front"]}, np.zeros(7), np.zeros(7))
+    with pytest.raises(ValueError, match="'hand' image must be uint8"):
+        writer.add_frame({**good, "hand": np.zeros((16, 15, 3), np.uint8)}, np.zeros(7), np.zeros(7))
+    with pytest.raises(ValueError, match="float32\\[7\\]"):
+        writer.add_frame(good, np.zeros(6), np.zeros(7))
+    with pytest.raises(ValueError, match="no frames"):
+        writer.save_episode("a task")
+
+
+def test_reader_names_what_is_wrong(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="info.json is missing"):
+        DemonstrationDataset(tmp_path)
+    root = tmp_path / "ds"
+    _write(root, [3])
+    with pytest.raises(DatasetError, match="has no recorded extrinsic: pass one"):
+        DemonstrationDataset(root, cameras=["hand"])
+    with pytest.raises(DatasetError, match=r"camera\(s\) \['top'\] not in the dataset"):
+        DemonstrationDataset(root, cameras=["top"])
+    info = json.loads((root / "meta/info.json").read_text())
+    (root / "meta/info.json").write_text(json.dumps({**info, "codebase_version": "v2.1"}))
+    with pytest.raises(DatasetError, match="is not LeRobot v3"):
+        DemonstrationDataset(root)
+
+
+def _small_mock_config() -> RobotConfig:
+    """configs/robot/mock.yaml with 32 px cameras (intrinsics scaled), so rendering is cheap."""
+    config = RobotConfig.from_yaml(REPO / "configs/robot/mock.yaml")
+    for cam in config.cameras:
+        scale = 32 / cam.width
+        cam.intrinsics = (np.diag([scale, scale, 1.0]) @ np.asarray(cam.intrinsics)).tolist()
+        cam.width = cam.height = 32
+    return config
+
+
+def test_record_episodes_writes_balanced_successful_expert_demonstrations(tmp_path: Path) -> None:
+    robot = MockRobot(_small_mock_config(), seed=3)
+    summary = record_episodes(robot, 3, tmp_path / "demos", seed=500, progress=False)
+    assert summary.episodes == 3 and summary.failed == 0
+    assert summary.per_family == {"put_in_bowl": 1, "push": 1, "stack": 1}
+    ds = DemonstrationDataset(tmp_path / "demos")
+    assert len(ds) == summary.frames and [c.name for c in ds.cameras] == ["cam_high", "cam_wrist"]
+    assert np.allclose(ds.extrinsic, robot.config.cameras[0].extrinsic)
+    tasks = sorted(ds.tasks.values())
+    assert [t.split()[0] for t in tasks] == ["push", "put", "stack"]
+    info = json.loads((tmp_path / "demos/meta/info.json").read_text())
+    assert info["fps"] == 20 and info["robot_type"] == "mock"
+    # The expert ends every episode with the gripper open after placing or pushing: the last command says so.
+    ends = np.flatnonzero(np.diff(np.r_[ds.episode_index, -1]))
+    assert ds.commanded[ends[0], 6] == 0.0
+    # The recorded motion is the expert's: steps never exceed its 1.5 cm per tick.
+    assert np.abs(ds.actions[:, :, :3]).max() <= 0.0151

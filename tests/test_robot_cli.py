@@ -1,0 +1,236 @@
+"""``oasis-robot`` as a real console-script subprocess against a real ``oasis-serve`` (tiny random checkpoint)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Iterator
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+ROBOT_CLI = Path(sys.executable).with_name("oasis-robot")
+MOCK_CONFIG = REPO / "configs" / "robot" / "mock.yaml"
+FRANKA_CONFIG = REPO / "configs" / "robot" / "franka-fr3.yaml"
+CONTROL_HZ = 20.0  # configs/robot/mock.yaml
+TIMEOUT_S = 90.0
+
+
+def cli_env(**extra: str) -> dict[str, str]:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    env.pop("OASIS_TOKEN", None)  # only the test decides which token the client has
+    env.update(extra)
+    return env
+
+
+def run_cli(*args: str, env: dict[str, str] | None = None, cwd: Path = REPO) -> subprocess.CompletedProcess[str]:
+    assert ROBOT_CLI.exists(), f"{ROBOT_CLI} missing: install the client (pip install -e client)"
+    return subprocess.run(
+        [str(ROBOT_CLI), *args], capture_output=True, text=True, timeout=TIMEOUT_S, env=env or cli_env(), cwd=cwd,
+        stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+
+
+def fields(line: str) -> dict[str, str]:
+    """``key=value`` pairs of a summary line."""
+    return dict(re.findall(r"(\w+)=(\S+)", line))
+
+
+def summary_lines(stdout: str) -> list[str]:
+    return [line for line in stdout.splitlines() if line.startswith("episode ")]
+
+
+def error_lines(stderr: str) -> list[str]:
+    return [line for line in stderr.splitlines() if line.startswith("oasis-robot: error:")]
+
+
+def assert_clean_error(result: subprocess.CompletedProcess[str], pattern: str) -> None:
+    """Exit status 2 and exactly one error line matching ``pattern``, no traceback."""
+    assert result.returncode == 2, f"exit {result.returncode}\nstdout: {result.stdout}\nstderr: {result.stderr}"
+    errors = error_lines(result.stderr)
+    assert len(errors) == 1 and re.search(pattern, errors[0]), result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def address(server: Any) -> str:
+    """The ``--server`` argument for a server of the fixtures (both listen on loopback)."""
+    return f"ws://127.0.0.1:{server.port}"
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(served: Any, tiny_checkpoint: Path) -> Iterator[Any]:
+    # 10 inferences a second keep the shared 2-core test machine free enough for the 20 Hz loop under test.
+    with served(tiny_checkpoint, "--rate-hz", "10") as running:
+        yield running
+
+
+# --- whole episodes -----------------------------------------------------------------------------------------
+
+
+def test_mock_episode_against_the_real_server_ticks_at_control_hz(server: Any) -> None:
+    steps = 60
+    started = time.monotonic()
+    result = run_cli("run", "--server", address(server), "--robot", "mock", "--max-steps", str(steps), "--seed", "3")
+    elapsed = time.monotonic() - started
+    assert result.returncode == 0, result.stderr
+    lines = summary_lines(result.stdout)
+    assert len(lines) == 1 and lines[0].startswith("episode 1/1: success="), result.stdout
+    summary = fields(lines[0])
+    assert summary["stopped"] == "step" and int(summary["steps"]) == steps  # "stopped=step limit"
+    assert summary["success"] in ("yes", "no")
+    rate = float(summary["rate_hz"])
+    assert abs(rate - CONTROL_HZ) <= 0.1 * CONTROL_HZ, f"ticked at {rate} Hz"
+    # The episode ran in real time: the process cannot have been faster than the ticks it reports.
+    assert elapsed >= (steps - 1) / CONTROL_HZ
+    assert int(summary["chunks"]) >= 10 and int(summary["commands"]) >= steps // 2
+    assert 0.0 < float(summary["mean_latency_ms"]) < 1000.0
+    assert "cameras paired by order: model third_person <- robot cam_high" in result.stderr
+    # Not a terminal: the live status comes as plain periodic lines.
+    status = [line for line in result.stderr.splitlines() if line.startswith("ep 1/1 step ")]
+    assert status and all(re.search(rf"step \d+/{steps} \| (run|HOLD .*) \| latency ", line) for line in status)
+    assert "disconnected from" in result.stderr and "robot disconnected" in result.stderr
+    print(f"\ncli episode: {lines[0]}")
+
+
+def test_sync_mode_with_jpeg_and_a_rerun_recording(server: Any, tmp_path: Path) -> None:
+    rrd = tmp_path / "robot.rrd"
+    result = run_cli(
+        "run", "--server", address(server), "--robot", "mock", "--mode", "sync", "--jpeg", "--max-steps", "30",
+        "--episodes", "2", "--rerun", "save", str(rrd),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    lines = summary_lines(result.stdout)
+    assert [line.split(":")[0] for line in lines] == ["episode 1/2", "episode 2/2"]
+    for line in lines:
+        summary = fields(line)
+        assert int(summary["steps"]) == 30 and int(summary["chunks"]) >= 1
+    assert re.search(r"^total: episodes=2 success=\d/2", result.stdout, re.M), result.stdout
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        entities = {chunk.entity_path for chunk in RrdReader(rrd).stream()}
+    assert {"/world/executed/ee", "/world/executed/path", "/events/hold"} <= entities
+
+
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_holds_the_robot_disconnects_and_exits_130(server: Any, stop_signal: int) -> None:
+    proc = subprocess.Popen(
+        [str(ROBOT_CLI), "run", "--server", address(server), "--robot", "mock", "--max-steps", "5000"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True, env=cli_env(),
+    )  # fmt: skip
+    lines: list[str] = []
+    cond = threading.Condition()
+
+    def collect() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            with cond:
+                lines.append(line)
+                cond.notify_all()
+        with cond:
+            cond.notify_all()
+
+    collector = threading.Thread(target=collect, daemon=True)
+    collector.start()
+    try:
+        with cond:
+            commanding = cond.wait_for(
+                lambda: any("first command" in line for line in lines) or proc.poll() is not None, TIMEOUT_S
+            )
+        assert commanding and proc.poll() is None, "".join(lines)
+        proc.send_signal(stop_signal)
+        proc.wait(30)
+        assert proc.stdout is not None
+        stdout = proc.stdout.read()  # a few lines: the pipe never filled
+        collector.join(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    stderr = "".join(lines)
+    assert proc.returncode == 130, stderr
+    assert "stopped=interrupted" in stdout
+    assert "the robot holds" in stderr
+    assert "robot disconnected" in stderr, stderr
+    assert "disconnected from" in stderr, stderr
+    assert "Traceback" not in stderr
+
+
+def test_token_from_the_environment_is_sent_and_a_wrong_one_is_a_clean_error(standin_server: Any) -> None:
+    with standin_server(token="s3cret") as server:
+        refused = run_cli("run", "--server", address(server), "--robot", "mock", "--token", "wrong", "--max-steps", "5")
+        accepted = run_cli(
+            "run", "--server", address(server), "--robot", "mock", "--max-steps", "10", env=cli_env(OASIS_TOKEN="s3cret")
+        )
+    assert_clean_error(refused, r"refused the connection: HTTP 40[13].*--token or OASIS_TOKEN")
+    assert accepted.returncode == 0, accepted.stderr
+    assert int(fields(summary_lines(accepted.stdout)[0])["chunks"]) >= 1
+
+
+# --- refusals -------------------------------------------------------------------------------------------------
+
+
+def test_unreachable_server_is_one_line_and_exit_2() -> None:
+    port = free_port()  # nothing listens there any more
+    result = run_cli("run", "--server", f"ws://127.0.0.1:{port}", "--robot", "mock", "--connect-timeout", "2")
+    assert_clean_error(result, rf"cannot reach the server at ws://127\.0\.0\.1:{port}/v1/stream")
+
+
+def test_bad_configs_and_arguments_are_one_line_and_exit_2(tmp_path: Path) -> None:
+    unreachable = f"ws://127.0.0.1:{free_port()}"
+    typo = tmp_path / "typo.yaml"
+    typo.write_text(MOCK_CONFIG.read_text() + "\ncontrol_rate: 30\n")
+    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(typo)),
+                       r"bad robot config: .*unknown keys \['control_rate'\]")  # fmt: skip
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("robot: mock\ncameras: [\n")
+    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(broken)),
+                       r"not valid YAML")  # fmt: skip
+    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(FRANKA_CONFIG)),
+                       r"configures robot 'franka', not --robot mock")  # fmt: skip
+    missing = tmp_path / "missing.yaml"
+    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(missing)),
+                       r"no such file")  # fmt: skip
+    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--instruction", "dance"),
+                       r"--instruction for the mock: not a mock task instruction")  # fmt: skip
+    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "franka"), r"--instruction is required")
+    assert_clean_error(run_cli("run", "--server", "http://example", "--robot", "mock"), r"ws:// or wss://")
+    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--episodes", "0"),
+                       r"--episodes must be at least 1")  # fmt: skip
+
+
+def test_cameras_the_model_cannot_take_are_refused(standin_server: Any) -> None:
+    with standin_server() as server:  # the stand-in model takes cameras front and wrist
+        result = run_cli("run", "--server", address(server), "--robot", "mock", "--camera-map", "front=nope")
+    assert_clean_error(result, r"--camera-map 'front=nope': expected SERVER=ROBOT")
+
+
+# --- record ---------------------------------------------------------------------------------------------------
+
+
+def test_record_writes_a_dataset_and_refuses_to_overwrite_it(tmp_path: Path) -> None:
+    out = tmp_path / "demos"
+    result = run_cli("record", "--out", str(out), "--episodes", "1", "--seed", "0", "--quiet")
+    assert result.returncode == 0, result.stderr
+    assert re.search(r"^recorded 1 episodes \(\d+ frames", result.stdout, re.M), result.stdout
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 1 and info["robot_type"] == "mock"
+    again = run_cli("record", "--out", str(out), "--episodes", "1", "--quiet")
+    assert_clean_error(again, r"is not empty")
