@@ -227,10 +227,11 @@ def test_cameras_the_model_cannot_take_are_refused(standin_server: Any) -> None:
 
 def test_record_writes_a_dataset_and_refuses_to_overwrite_it(tmp_path: Path) -> None:
     out = tmp_path / "demos"
-    result = run_cli("record", "--out", str(out), "--episodes", "1", "--seed", "0", "--quiet")
+    result = run_cli("record", "--robot", "mock", "--expert", "--out", str(out), "--episodes", "1", "--seed", "0", "--quiet")
     assert result.returncode == 0, result.stderr
     assert re.search(r"^recorded 1 episodes \(\d+ frames", result.stdout, re.M), result.stdout
     info = json.loads((out / "meta" / "info.json").read_text())
     assert info["total_episodes"] == 1 and info["robot_type"] == "mock"
-    again = run_cli("record", "--out", str(out), "--episodes", "1", "--quiet")
+    again = run_cli("record", "--expert", "--out", str(out), "--episodes", "1", "--quiet")
     assert_clean_error(again, r"is not empty")
+    assert_clean_error(run_cli("record", "--out", str(tmp_path / "other"), "--quiet"), r"record needs --expert")

@@ -84,6 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
     record = commands.add_parser(
         "record", parents=[common], help="record scripted-expert demonstrations on the mock robot"
     )
+    record.add_argument(
+        "--robot", choices=["mock"], default="mock", help="robot to record on (only the mock has a scripted expert)"
+    )
+    record.add_argument(
+        "--expert", action="store_true", help="drive the robot with the scripted expert (the only demonstrator so far)"
+    )
     record.add_argument("--out", required=True, help="new dataset directory (LeRobot v3)")
     record.add_argument("--episodes", type=int, default=10, help="successful episodes to record (default 10)")
     record.add_argument("--seed", type=int, default=0, help="first scene seed (default 0)")
@@ -433,6 +439,8 @@ def record_command(args: argparse.Namespace) -> int:
     from oasis_client.record import record_episodes
     from oasis_client.robots.mock import MockRobot
 
+    if not args.expert:
+        raise CliError("record needs --expert: the scripted expert is the only demonstrator (no teleoperation yet)")
     if args.episodes < 1:
         raise CliError(f"--episodes must be at least 1, got {args.episodes}")
     config = load_config("mock", args.config)
