@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from oasis_client.viz import RerunSink, add_rerun_argument, parse_rerun_spec
+
+if TYPE_CHECKING:
+    from oasis_server.viz import InferenceViz
 
 
 # --- oasis-ckpt -------------------------------------------------------------------------------------------
@@ -111,20 +116,43 @@ def _serve_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dtype", choices=["auto", "fp32", "bf16"], default="auto")
     parser.add_argument("--max-sessions", type=int, default=8, help="concurrent sessions (more get 'busy')")
     parser.add_argument("--max-frame-mb", type=float, default=8.0, help="largest frame accepted, MiB (default 8)")
-    parser.add_argument(
-        "--rerun", nargs="+", default=["off"], metavar="MODE",
-        help="Rerun logging: off | serve | connect URL | save FILE (default off)",
-    )  # fmt: skip
+    add_rerun_argument(parser)
     return parser
 
 
-def _check_rerun(parser: argparse.ArgumentParser, rerun: list[str]) -> None:
-    mode, args = rerun[0], rerun[1:]
-    arity = {"off": 0, "serve": 0, "connect": 1, "save": 1}
-    if mode not in arity or len(args) != arity[mode]:
-        parser.error(f"--rerun takes off | serve | connect URL | save FILE, got {' '.join(rerun)!r}")
-    if mode != "off":
-        parser.error(f"--rerun {mode}: not yet (Rerun logging comes with a later issue); use --rerun off")
+def _check_ports_free(sink: RerunSink) -> None:
+    """``--rerun serve``: Rerun only logs (and carries on) when its ports are taken, so refuse up front."""
+    import socket
+
+    for port, what in ((sink.grpc_port, "gRPC server"), (sink.web_port, "web viewer")):
+        try:
+            socket.create_server(("0.0.0.0", port)).close()
+        except OSError as exc:
+            raise OSError(f"--rerun serve: port {port} for Rerun's {what} is not free: {exc.strerror}") from None
+
+
+def _open_viz(sink: RerunSink) -> InferenceViz:
+    """One visualiser for the whole process, in a fresh recording whose id every hello announces."""
+    from oasis_client.viz import new_recording_id
+
+    from oasis_server.viz import InferenceViz
+
+    if sink.mode == "serve":
+        _check_ports_free(sink)
+    try:
+        return InferenceViz(sink, new_recording_id())
+    except RuntimeError as exc:  # rerun-sdk's error for a sink it cannot open (e.g. an unwritable file)
+        raise OSError(f"--rerun {sink.mode}: {exc}") from None
+
+
+def _describe_viz(viz: InferenceViz | None) -> str:
+    """The ready line's note on where the visualisation goes."""
+    if viz is None:
+        return ""
+    if viz.sink.mode == "serve":
+        return f"; Rerun viewer {viz.viewer_url}"
+    verb = "saved to" if viz.sink.mode == "save" else "sent to"
+    return f"; Rerun recording {viz.recording_id} {verb} {viz.sink.target}"
 
 
 def serve_main(argv: list[str] | None = None) -> int:
@@ -139,7 +167,10 @@ def serve_main(argv: list[str] | None = None) -> int:
         parser.error("--ckpt is required (serving a bundled checkpoint comes later)")
     if not os.path.isfile(args.ckpt):
         parser.error(f"--ckpt {args.ckpt}: no such file")
-    _check_rerun(parser, args.rerun)
+    try:
+        sink = parse_rerun_spec(args.rerun)
+    except ValueError as exc:
+        parser.error(str(exc))
 
     from oasis_server.server.config import ServerSettings
 
@@ -159,9 +190,16 @@ def serve_main(argv: list[str] | None = None) -> int:
         from oasis_server.server.app import bind_socket, run_server  # imports torch: after the cheap checks
 
         sock = bind_socket(settings.host, settings.port)
-    except (ValueError, OSError) as exc:
+        viz = _open_viz(sink) if sink.enabled else None
+    except (ImportError, ValueError, OSError) as exc:
         print(f"oasis-serve: error: {exc}", file=sys.stderr)
         return 2
+    if sink.mode == "serve":
+        log.warning(
+            "--rerun serve: Rerun binds 0.0.0.0 (ports %d and %d) without auth: anyone who can reach this host sees "
+            "the cameras; firewall those ports or reach them through an SSH tunnel",
+            sink.grpc_port, sink.web_port,
+        )  # fmt: skip
     host, port = sock.getsockname()[:2]
     base = f"{host}:{port}" if ":" not in host else f"[{host}]:{port}"
     log.info("oasis-serve: listening on http://%s, loading %s", base, args.ckpt)
@@ -177,11 +215,16 @@ def serve_main(argv: list[str] | None = None) -> int:
         meta = policy.metadata
         log.info(
             "oasis-serve: ready at ws://%s/v1/stream (openpi: ws://%s/) model %s (%d params, sha256 %s) "
-            "device %s dtype %s",
+            "device %s dtype %s%s",
             base, base, meta.name, meta.params, meta.sha256[:12], policy.device, str(policy.dtype).removeprefix("torch."),
+            _describe_viz(viz),
         )  # fmt: skip
 
-    exit_code = run_server(settings, load_policy, sock, on_ready=on_ready)
+    try:
+        exit_code = run_server(settings, load_policy, sock, on_ready=on_ready, viz=viz)
+    finally:
+        if viz is not None:
+            viz.close()  # logs what is queued and flushes: a saved .rrd is complete once the process exits
     # The interpreter's final garbage collection walks torch's whole object graph (seconds on a small CPU);
     # freezing skips it, so a stop signal ends the process promptly.
     gc.freeze()

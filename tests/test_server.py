@@ -318,8 +318,8 @@ def test_busy_when_no_slot_is_free_and_a_vanished_client_frees_its_slot(secured,
         ([], "--ckpt is required"),
         (["--ckpt", "missing.safetensors"], "no such file"),
         (["--ckpt", __file__, "--host", "0.0.0.0"], "refusing to bind 0.0.0.0 without a token"),
-        (["--ckpt", __file__, "--rerun", "save", "x.rrd"], "--rerun save: not yet"),
-        (["--ckpt", __file__, "--rerun", "sideways"], "--rerun takes off | serve | connect URL | save FILE"),
+        (["--ckpt", __file__, "--rerun", "save", "x.txt"], "--rerun save: 'x.txt' must end in .rrd"),
+        (["--ckpt", __file__, "--rerun", "sideways"], "--rerun: unknown mode 'sideways'"),
     ],
 )
 def test_cli_refuses_with_a_clear_message(launch_serve, args: list[str], needle: str) -> None:

@@ -330,7 +330,7 @@ def run_command(args: argparse.Namespace) -> int:
         stack.callback(_close_stream, stream)
         stream.start()
         try:
-            stream.wait_connected(args.connect_timeout)
+            hello = stream.wait_connected(args.connect_timeout)
         except AuthenticationError as e:
             raise CliError(f"{e} (check --token or OASIS_TOKEN)") from None
         except (TimeoutError, ConnectionError) as e:
@@ -338,7 +338,8 @@ def run_command(args: argparse.Namespace) -> int:
         viz = None
         if sink.enabled:
             try:
-                viz = ExecutionViz(sink, new_recording_id())
+                # Join the server's recording when it has one, so predicted and executed paths share a view.
+                viz = ExecutionViz(sink, hello.rerun_recording_id or new_recording_id())
             except (ImportError, OSError, RuntimeError) as e:
                 raise CliError(f"--rerun: {e}") from None
             stack.callback(viz.close)

@@ -269,11 +269,17 @@ class ServerHello:
     max_frame_bytes: int
     extrinsics: dict[str, list[list[float]]] = field(default_factory=dict)  # camera -> 4x4 world_from_camera
     intrinsics: dict[str, list[list[float]]] = field(default_factory=dict)  # camera -> 3x3 K at image_size
+    # The server's Rerun recording when it visualises (``--rerun``), so the robot can log into the same one.
+    # Absent from the frame when off; clients that predate it ignore the key.
+    rerun_recording_id: str | None = None
     protocol: int = PROTOCOL_VERSION
     type: str = field(default="hello", init=False)
 
     def to_dict(self) -> dict[str, Any]:
-        return _dataclass_dict(self)
+        d = _dataclass_dict(self)
+        if self.rerun_recording_id is None:
+            del d["rerun_recording_id"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ServerHello:
@@ -285,6 +291,9 @@ class ServerHello:
         cameras = _require(d, "cameras", "list of names")
         if not isinstance(cameras, list) or not all(isinstance(c, str) for c in cameras):
             raise ProtocolError(ErrorCode.BAD_MESSAGE, "'cameras' must be a list of names")
+        recording_id = d.get("rerun_recording_id")
+        if recording_id is not None:
+            recording_id = _str(recording_id, "rerun_recording_id", max_chars=256)
         return cls(
             server=_str(_require(d, "server", "str"), "server"),
             model=dict(_require(d, "model", "map")),
@@ -299,6 +308,7 @@ class ServerHello:
             max_frame_bytes=_int(_require(d, "max_frame_bytes", "int"), "max_frame_bytes"),
             extrinsics=dict(d.get("extrinsics") or {}),
             intrinsics=dict(d.get("intrinsics") or {}),
+            rerun_recording_id=recording_id,
             protocol=protocol,
         )
 

@@ -11,6 +11,7 @@ import threading
 from collections.abc import AsyncIterator, Callable, Mapping
 from contextlib import asynccontextmanager
 from types import FrameType
+from typing import TYPE_CHECKING
 
 import uvicorn
 from fastapi import FastAPI, WebSocket
@@ -24,12 +25,17 @@ from oasis_server.server.openpi import serve_openpi
 from oasis_server.server.session import ServingContext, ServingCounters, SessionTable, serve_native
 from oasis_server.server.worker import InferenceWorker
 
+if TYPE_CHECKING:
+    from oasis_server.viz import InferenceViz
+
 log = logging.getLogger("oasis_server.app")
 
 PolicyLoader = Callable[[], PolicyLike]  # loads and warms up the policy; runs on a background thread
 
 
-def build_hello(metadata: PolicyMetadata, settings: ServerSettings) -> wire.ServerHello:
+def build_hello(
+    metadata: PolicyMetadata, settings: ServerSettings, rerun_recording_id: str | None = None
+) -> wire.ServerHello:
     return wire.ServerHello(
         server=f"oasis-serve {__version__}",
         model={"name": metadata.name, "sha256": metadata.sha256, "params": metadata.params},
@@ -44,6 +50,7 @@ def build_hello(metadata: PolicyMetadata, settings: ServerSettings) -> wire.Serv
         max_frame_bytes=settings.max_frame_bytes,
         extrinsics=metadata.extrinsics,
         intrinsics=metadata.intrinsics,
+        rerun_recording_id=rerun_recording_id,
     )
 
 
@@ -89,6 +96,14 @@ def render_metrics(ctx: ServingContext) -> str:
     lines += ["# HELP oasis_errors_total Error frames sent, by code.", "# TYPE oasis_errors_total counter"]
     lines += [f'oasis_errors_total{{code="{code}"}} {n}' for code, n in sorted(c.errors.items())]
     lines += ["# HELP oasis_sessions Open sessions.", "# TYPE oasis_sessions gauge", f"oasis_sessions {len(ctx.table)}"]
+    if ctx.viz is not None:
+        for name, help_text, value in (
+            ("viz_inferences", "Inferences handed to the Rerun logger (the dropped ones included).", ctx.viz_step),
+            ("viz_dropped", "Inferences not visualised because the Rerun logger fell behind.", ctx.viz.dropped),
+            ("viz_errors", "Inferences the Rerun logger failed to log.", ctx.viz.errors),
+        ):
+            lines += [f"# HELP oasis_{name}_total {help_text}", f"# TYPE oasis_{name}_total counter"]
+            lines.append(f"oasis_{name}_total {value}")
     return "\n".join(lines) + "\n"
 
 
@@ -112,8 +127,13 @@ def create_app(
     *,
     on_ready: Callable[[PolicyLike], None] = lambda policy: None,
     on_load_failure: Callable[[BaseException], None] = lambda error: None,
+    viz: InferenceViz | None = None,
 ) -> FastAPI:
-    """The app; the policy loads on a background thread once the app starts, so /healthz answers meanwhile."""
+    """The app; the policy loads on a background thread once the app starts, so /healthz answers meanwhile.
+
+    ``viz`` (owned and closed by the caller) gets every inference once its reply is sent; its recording id
+    goes into the hello.
+    """
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -121,7 +141,7 @@ def create_app(
 
         def became_ready(policy: PolicyLike) -> None:
             ctx.metadata = policy.metadata
-            ctx.hello = build_hello(policy.metadata, settings)
+            ctx.hello = build_hello(policy.metadata, settings, viz.recording_id if viz is not None else None)
             ctx.worker = InferenceWorker(
                 policy, rate_hz=settings.rate_hz, max_batch=settings.max_batch, counters=ctx.counters
             )
@@ -150,6 +170,7 @@ def create_app(
         counters=ServingCounters(),
         ready=asyncio.Event(),
         stopping=asyncio.Event(),
+        viz=viz,
     )
     app = FastAPI(title="oasis-serve", version=__version__, lifespan=lifespan)
     app.state.ctx = ctx
@@ -250,8 +271,9 @@ def run_server(
     sock: socket.socket,
     *,
     on_ready: Callable[[PolicyLike], None] = lambda policy: None,
+    viz: InferenceViz | None = None,
 ) -> int:
-    """Serve on ``sock`` until SIGTERM/SIGINT (exit status 0) or a failed model load (1)."""
+    """Serve on ``sock`` until SIGTERM/SIGINT (exit status 0) or a failed model load (1); see ``create_app``."""
     exit_code = 0
 
     def on_load_failure(error: BaseException) -> None:
@@ -260,7 +282,7 @@ def run_server(
         exit_code = 1
         server.should_exit = True
 
-    app = create_app(settings, load_policy, on_ready=on_ready, on_load_failure=on_load_failure)
+    app = create_app(settings, load_policy, on_ready=on_ready, on_load_failure=on_load_failure, viz=viz)
     server = GracefulServer(uvicorn_config(app, settings), app.state.ctx)
     server.run(sockets=[sock])
     return exit_code

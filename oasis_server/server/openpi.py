@@ -16,7 +16,16 @@ from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
 
 from oasis_server.server.config import OpenpiKeys
-from oasis_server.server.session import Frame, Outbox, ServingContext, Session, observation_from_obs, run_connection
+from oasis_server.server.session import (
+    Frame,
+    Outbox,
+    ServingContext,
+    Session,
+    images_as_received,
+    observation_from_obs,
+    run_connection,
+    visualise_after_send,
+)
 from oasis_server.server.worker import Result
 
 
@@ -89,9 +98,13 @@ async def serve_openpi(websocket: WebSocket, ctx: ServingContext) -> None:
     """openpi at / (auth, Bearer or Api-Key, is checked by the route before the upgrade)."""
     state = _OpenpiState()
 
+    def deliver(session: Session, outbox: Outbox, result: Result) -> None:
+        """Worker thread: the reply to the client; the visualiser sees the inference once it is sent."""
+        outbox.put_threadsafe(_reply(state, result), visualise_after_send(ctx, session, result))
+
     def greet(session: Session, outbox: Outbox) -> None:
         assert ctx.hello is not None
-        session.on_result = lambda result: outbox.put_threadsafe(_reply(state, result))
+        session.on_result = lambda result: deliver(session, outbox, result)
         outbox.put(wire.packb(ctx.hello.to_dict()))
 
     def handle(session: Session, outbox: Outbox, message: dict, arrived: float) -> None:
@@ -104,7 +117,10 @@ async def serve_openpi(websocket: WebSocket, ctx: ServingContext) -> None:
             obs = obs_from_openpi(wire.unpackb(data), ctx.settings.openpi, ctx.metadata.cameras, seq)
             session.instruction = obs.instruction
             observation = observation_from_obs(obs, obs.instruction or "", ctx.metadata, ctx.settings.max_image_side)
-            ctx.worker.submit(session, Frame(seq, obs.t, session.epoch, observation, arrived, sync=True))
+            frame = Frame(seq, obs.t, session.epoch, observation, arrived, sync=True)
+            if ctx.viz is not None:
+                frame.received_images = images_as_received(obs, observation)
+            ctx.worker.submit(session, frame)
         except ProtocolError as e:
             ctx.counters.error(e.code)
             outbox.put(f"{e.code.value}: {e.message}")

@@ -13,6 +13,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import TYPE_CHECKING
 
 import cv2
@@ -21,11 +22,12 @@ from fastapi import WebSocket, WebSocketDisconnect
 from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
 
-from oasis_server.policy import Observation, PolicyMetadata
+from oasis_server.policy import Observation, PolicyMetadata, PolicyOutput
 from oasis_server.server.config import ServerSettings
 
 if TYPE_CHECKING:
     from oasis_server.server.worker import InferenceWorker, Result
+    from oasis_server.viz import CameraInfo, InferenceViz
 
 log = logging.getLogger("oasis_server.session")
 
@@ -45,6 +47,8 @@ class Frame:
     received_at: float  # server monotonic time the frame's bytes arrived
     sync: bool
     dropped: int = 0  # frames superseded since the session's previous chunk; set when the worker takes it
+    # the images as they came (JPEG bytes stay bytes, so the visualiser never re-encodes); kept only when visualising
+    received_images: dict[str, np.ndarray | bytes] | None = None
 
 
 @dataclass
@@ -189,6 +193,8 @@ class ServingContext:
     metadata: PolicyMetadata | None = None
     hello: wire.ServerHello | None = None
     worker: InferenceWorker | None = None
+    viz: InferenceViz | None = None  # Rerun visualiser; None when --rerun is off
+    viz_step: int = 0  # the next inference's number on the recording's "step" timeline (event loop only)
 
     async def wait_ready(self) -> bool:
         """Wait until the model is warm (True) or the server is stopping (False)."""
@@ -289,6 +295,57 @@ def observation_from_obs(obs: wire.Obs, instruction: str, metadata: PolicyMetada
     return Observation(images=images, state=obs.state, instruction=instruction)
 
 
+def images_as_received(obs: wire.Obs, observation: Observation) -> dict[str, np.ndarray | bytes]:
+    """What the visualiser logs: a JPEG's own bytes, else the checked array the policy sees (no copy)."""
+    return {
+        name: image.data if isinstance(image, wire.Jpeg) else observation.images[name]
+        for name, image in obs.images.items()
+    }
+
+
+# --- visualisation (after the reply is on the wire) -------------------------------------------------------
+
+
+def trajectory_camera(metadata: PolicyMetadata, client_hello: wire.ClientHello | None) -> CameraInfo | None:
+    """The camera the predicted trajectory lives in, with the robot's own extrinsic when its hello sent one.
+
+    None when the checkpoint lacks the intrinsics or the extrinsic: the visualiser then draws no pinhole.
+    """
+    name = metadata.trajectory_frame
+    sent = client_hello.camera_extrinsics if client_hello is not None else {}
+    base_from_camera = sent.get(name, metadata.extrinsics.get(name))
+    K = metadata.intrinsics.get(name)
+    if base_from_camera is None or K is None:
+        return None
+    height, width = metadata.image_size
+    return {"name": name, "K": K, "width": width, "height": height, "base_from_camera": base_from_camera}
+
+
+def log_inference(
+    ctx: ServingContext, session: Session, frame: Frame, output: PolicyOutput, timing: wire.Timing
+) -> None:
+    """Event loop, once the reply has been written: hand the inference to the visualiser (it only enqueues)."""
+    assert ctx.viz is not None and ctx.metadata is not None
+    step, ctx.viz_step = ctx.viz_step, ctx.viz_step + 1
+    images = frame.received_images if frame.received_images is not None else frame.observation.images
+    camera = trajectory_camera(ctx.metadata, session.client_hello)
+    state = frame.observation.state
+    ctx.viz.log(step, frame.t, images, camera, output.trajectory, output.targets, state, timing.to_dict())
+
+
+def visualise_after_send(
+    ctx: ServingContext, session: Session, result: Result, timing: wire.Timing | None = None
+) -> Callable[[], None] | None:
+    """Worker thread: the callback that logs ``result`` once its reply is sent, or None when not visualising.
+
+    ``timing`` is the reply's own, when it has one (default: measured now).
+    """
+    if ctx.viz is None or result.output is None:
+        return None
+    timing = timing if timing is not None else result_timing(result)
+    return partial(log_inference, ctx, session, result.frame, result.output, timing)
+
+
 # --- the connection's single writer -----------------------------------------------------------------------
 
 
@@ -298,22 +355,29 @@ class _Close:
     reason: str
 
 
+AfterSend = Callable[[], None]
+
+
 class Outbox:
-    """The one writer of a WebSocket. Frames come from the event loop or, thread-safely, from the worker."""
+    """The one writer of a WebSocket. Frames come from the event loop or, thread-safely, from the worker.
+
+    A frame may carry an ``after_send`` callback, run on the event loop once the frame has been written (work
+    that must stay off the reply's path, such as visualisation); it is skipped when the client is gone.
+    """
 
     def __init__(self, websocket: WebSocket, loop: asyncio.AbstractEventLoop) -> None:
         self._websocket = websocket
         self._loop = loop
-        self._queue: asyncio.Queue[bytes | str | _Close] = asyncio.Queue()
+        self._queue: asyncio.Queue[tuple[bytes | str, AfterSend | None] | _Close] = asyncio.Queue()
         self._closing = False
 
-    def put(self, frame: bytes | str) -> None:
+    def put(self, frame: bytes | str, after_send: AfterSend | None = None) -> None:
         if not self._closing:
-            self._queue.put_nowait(frame)
+            self._queue.put_nowait((frame, after_send))
 
-    def put_threadsafe(self, frame: bytes | str) -> None:
+    def put_threadsafe(self, frame: bytes | str, after_send: AfterSend | None = None) -> None:
         try:
-            self._loop.call_soon_threadsafe(self.put, frame)
+            self._loop.call_soon_threadsafe(self.put, frame, after_send)
         except RuntimeError:  # the loop is gone: the server is exiting and nobody is listening
             pass
 
@@ -334,14 +398,20 @@ class Outbox:
                 if isinstance(item, _Close):
                     await self._websocket.close(item.code, item.reason)
                     return
-                if isinstance(item, str):
-                    await self._websocket.send_text(item)
+                frame, after_send = item
+                if isinstance(frame, str):
+                    await self._websocket.send_text(frame)
                 else:
-                    await self._websocket.send_bytes(item)
+                    await self._websocket.send_bytes(frame)
             except (WebSocketDisconnect, RuntimeError, OSError):
                 return  # the client went away mid-send; the receive loop sees the disconnect
             finally:
                 self._queue.task_done()
+            if after_send is not None:
+                try:
+                    after_send()
+                except Exception:  # the reply is out: a failing side task must not stop the writer
+                    log.exception("after sending a frame")
 
 
 async def run_connection(
@@ -393,20 +463,23 @@ async def run_connection(
 # --- the native protocol ----------------------------------------------------------------------------------
 
 
-def _chunk_frame(result: Result) -> bytes:
-    """Worker thread: a result as a chunk (or an internal error) frame."""
-    frame = result.frame
-    if result.output is None:
-        message = f"inference failed: {type(result.error).__name__}: {result.error}"
-        return wire.encode(wire.Error(ErrorCode.INTERNAL.value, message, seq=frame.seq))
-    out = result.output
-    timing = wire.Timing(
+def result_timing(result: Result) -> wire.Timing:
+    """Worker thread: where the frame's time went, up to now (its reply is about to go out)."""
+    assert result.output is not None
+    out, frame = result.output, result.frame
+    return wire.Timing(
         queue_ms=(result.started_at - frame.received_at) * 1e3,
         preprocess_ms=out.preprocess_ms,
         model_ms=out.model_ms,
         postprocess_ms=out.postprocess_ms,
         server_ms=(time.monotonic() - frame.received_at) * 1e3,
     )
+
+
+def _chunk_frame(result: Result, timing: wire.Timing) -> bytes:
+    """Worker thread: a result as a chunk frame."""
+    frame, out = result.frame, result.output
+    assert out is not None
     chunk = wire.Chunk(
         seq=frame.seq,
         t=frame.t,
@@ -420,12 +493,23 @@ def _chunk_frame(result: Result) -> bytes:
     return wire.encode(chunk)
 
 
+def _deliver_native(ctx: ServingContext, session: Session, outbox: Outbox, result: Result) -> None:
+    """Worker thread: the chunk (or an internal error) to the client; the visualiser sees it once sent."""
+    if result.output is None:
+        message = f"inference failed: {type(result.error).__name__}: {result.error}"
+        outbox.put_threadsafe(wire.encode(wire.Error(ErrorCode.INTERNAL.value, message, seq=result.frame.seq)))
+        return
+    timing = result_timing(result)
+    after_send = visualise_after_send(ctx, session, result, timing)
+    outbox.put_threadsafe(_chunk_frame(result, timing), after_send)
+
+
 async def serve_native(websocket: WebSocket, ctx: ServingContext) -> None:
     """Protocol v1 at /v1/stream (auth is checked by the route, before the upgrade)."""
 
     def greet(session: Session, outbox: Outbox) -> None:
         assert ctx.hello is not None
-        session.on_result = lambda result: outbox.put_threadsafe(_chunk_frame(result))
+        session.on_result = partial(_deliver_native, ctx, session, outbox)
         outbox.put(wire.encode(ctx.hello))
 
     def handle(session: Session, outbox: Outbox, message: dict, arrived: float) -> None:
@@ -471,5 +555,7 @@ def _handle_native(ctx: ServingContext, session: Session, message: dict, arrived
         )
     observation = observation_from_obs(msg, session.instruction, ctx.metadata, ctx.settings.max_image_side)
     frame = Frame(msg.seq, msg.t, session.epoch, observation, arrived, msg.sync)
+    if ctx.viz is not None:
+        frame.received_images = images_as_received(msg, observation)
     ctx.worker.submit(session, frame)
     return None
