@@ -32,8 +32,9 @@ $(OPENPI_VENV)/.installed:
 test: $(VENV)/.installed $(OPENPI_VENV)/.installed
 	OASIS_OPENPI_PYTHON=$(OPENPI_VENV)/bin/python $(PY) -m pytest -q
 
+# The server (with Rerun's web viewer) and the mock robot on loopback; settings in scripts/demo.sh's header.
 demo: $(VENV)/.installed
-	@echo "make demo: not yet (needs the server and the bundled checkpoint)"
+	@VENV=$(VENV) bash scripts/demo.sh
 
 clean:
 	rm -rf $(VENV) $(OPENPI_VENV) .pytest_cache

@@ -116,6 +116,10 @@ def _serve_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dtype", choices=["auto", "fp32", "bf16"], default="auto")
     parser.add_argument("--max-sessions", type=int, default=8, help="concurrent sessions (more get 'busy')")
     parser.add_argument("--max-frame-mb", type=float, default=8.0, help="largest frame accepted, MiB (default 8)")
+    parser.add_argument(
+        "--threads", type=int, default=0,
+        help="torch CPU threads (default 0: torch's choice; 1 is fastest for small models on a busy CPU)",
+    )  # fmt: skip
     add_rerun_argument(parser)
     return parser
 
@@ -205,8 +209,12 @@ def serve_main(argv: list[str] | None = None) -> int:
     log.info("oasis-serve: listening on http://%s, loading %s", base, args.ckpt)
 
     def load_policy() -> Any:
+        import torch
+
         from oasis_server.policy import Policy
 
+        if args.threads > 0:
+            torch.set_num_threads(args.threads)
         policy = Policy.from_checkpoint(args.ckpt, device=args.device, dtype=args.dtype)
         policy.warmup()
         return policy
