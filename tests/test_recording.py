@@ -1,4 +1,4 @@
-"""LeRobot v3 writer (oasis_client.recording), mock-expert recorder (oasis_client.record), and the reader reading both."""
+"""LeRobot v3 writer (oasis_client.recording), the mock-expert recorder (oasis_client.record), read back."""
 
 from __future__ import annotations
 
@@ -89,7 +89,8 @@ def test_written_dataset_has_the_lerobot_v3_layout(tmp_path: Path) -> None:
     stats = json.loads((root / "meta/stats.json").read_text())
     assert stats["observation.state"]["count"] == [15]
     assert np.array(stats["observation.images.front"]["mean"]).shape == (3, 1, 1)
-    assert stats["action"]["q99"][0] == pytest.approx(np.quantile([0.401 + 0.01 * t for t in range(6)], 0.99), abs=0.011)
+    first_coordinates = [0.401 + 0.01 * t for t in range(6)]
+    assert stats["action"]["q99"][0] == pytest.approx(np.quantile(first_coordinates, 0.99), abs=0.011)
 
 
 def test_reader_reads_back_exactly_what_the_writer_wrote(tmp_path: Path) -> None:
@@ -108,6 +109,8 @@ def test_reader_reads_back_exactly_what_the_writer_wrote(tmp_path: Path) -> None
     sample = ds[6]
     assert sample["actions"].shape == (3, 7) and sample["trajectory"].shape == (3, 6)
     assert sample["images"]["front"].shape == (24, 32, 3)
+    numbers_only = DemonstrationDataset(root, chunk_size=3, load_images=False)
+    assert numbers_only.images == {} and np.array_equal(numbers_only.actions, ds.actions)
 
 
 def test_video_features_are_read_frame_by_frame_from_mp4(tmp_path: Path) -> None:

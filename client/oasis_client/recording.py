@@ -259,7 +259,8 @@ class DatasetWriter:
             episode.update(self._write_video(length))
         else:
             for cam in self.cameras:
-                columns[self._image_keys[cam.name]] = [{"bytes": encode_png(f[cam.name]), "path": None} for f in self._frames]
+                pngs = [{"bytes": encode_png(f[cam.name]), "path": None} for f in self._frames]
+                columns[self._image_keys[cam.name]] = pngs
         for cam in self.cameras:
             for f in self._frames:
                 self._image_moments[cam.name].add(f[cam.name])
@@ -319,7 +320,8 @@ class DatasetWriter:
 
     def _build_schema(self) -> Any:
         pa = self.pa
-        fields = [pa.field(name, pa.float32() if dtype == "float32" else pa.int64()) for name, dtype in INDEX_FEATURES.items()]
+        types = {"float32": pa.float32(), "int64": pa.int64()}
+        fields = [pa.field(name, types[dtype]) for name, dtype in INDEX_FEATURES.items()]
         fields += [pa.field(STATE_KEY, pa.list_(pa.float32(), 7)), pa.field(ACTION_KEY, pa.list_(pa.float32(), 7))]
         if not self.video:
             image = pa.struct([pa.field("bytes", pa.binary()), pa.field("path", pa.string())])
@@ -377,7 +379,8 @@ class DatasetWriter:
 
     def _roll_video_files_if_full(self) -> None:
         for cam in self.cameras:
-            path = self.root / VIDEO_PATH.format(video_key=self._image_keys[cam.name], **self._chunk_file(self._video_file))
+            key = self._image_keys[cam.name]
+            path = self.root / VIDEO_PATH.format(video_key=key, **self._chunk_file(self._video_file))
             if path.exists() and path.stat().st_size >= self.video_file_size_bytes:
                 self._close_videos()
                 self._video_file += 1
@@ -398,8 +401,8 @@ class DatasetWriter:
             "index_columns": ["task"],
             "column_indexes": [],
             "columns": [
-                {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
-                {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
+                {"name": name, "field_name": name, "pandas_type": pandas, "numpy_type": numpy, "metadata": None}
+                for name, pandas, numpy in (("task_index", "int64", "int64"), ("task", "unicode", "object"))
             ],
             "creator": {"library": "pyarrow", "version": pa.__version__},
             "pandas_version": "2.2.0",

@@ -1,0 +1,69 @@
+"""Ablation: OASIS vs *w/o Traj.* (no trajectory supervision, the decoder reads h3D) on the mock suite.
+
+Both variants train on the same demonstrations with the same recipe, budget and seed; then each runs closed-loop
+on the same unseen episodes, beside the scripted expert and the zero-action policy measured in the same run.
+Prints success per task family side by side (and the training loss / time of each variant).
+
+    python benchmarks/ablation.py [--recipe configs/train/oasis-tiny-mock.yaml] [--steps N] [--episodes 30]
+
+The recipe's ``record:`` block records the demonstrations first if its dataset does not exist yet. Training
+state goes to --work (default: a temporary directory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+from oasis_client.robots.base import RobotConfig
+from oasis_client.robots.mock import MockRobot
+
+from oasis_server.train.evaluate import evaluate_with_baselines, format_table
+from oasis_server.train.recipe import load_recipe, prepare_dataset
+from oasis_server.train.trainer import train
+
+REPO = Path(__file__).resolve().parents[1]
+VARIANTS = {"OASIS": "oasis", "w/o Traj.": "no_traj"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--recipe", default=str(REPO / "configs/train/oasis-tiny-mock.yaml"))
+    parser.add_argument("--steps", type=int, help="training steps per variant (default: the recipe's)")
+    parser.add_argument("--episodes", type=int, default=30, help="closed-loop episodes per policy")
+    parser.add_argument("--seed", type=int, default=900_000, help="first evaluation scene seed (unseen in training)")
+    parser.add_argument("--robot", default=str(REPO / "configs/robot/mock.yaml"), help="robot config to evaluate on")
+    parser.add_argument("--work", help="directory for the training state (default: a temporary one)")
+    args = parser.parse_args(argv)
+
+    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="oasis-ablation-"))
+    overrides = {"out": str(work / "unused.safetensors")}
+    if args.steps:
+        overrides["steps"] = args.steps
+    base, record = load_recipe(args.recipe, overrides)
+    if record is not None:
+        prepare_dataset(base.dataset, record)
+    torch.set_num_threads(base.threads or torch.get_num_threads())
+
+    policies, notes = {}, []
+    for label, variant in VARIANTS.items():
+        cfg = dataclasses.replace(base, variant=variant, out=str(work / f"{variant}.safetensors"))
+        print(f"training {label} ({cfg.steps} steps)", file=sys.stderr)
+        result = train(cfg)
+        policies[label] = result.policy()
+        notes.append(f"{label}: final loss {result.final_loss:.4f}, {result.wall_s:.0f} s")
+
+    robot = MockRobot(RobotConfig.from_yaml(args.robot), seed=args.seed)
+    results = evaluate_with_baselines(robot, policies, args.episodes, args.seed)
+    print(f"closed-loop success, {args.episodes} unseen episodes from seed {args.seed} (sync execution)")
+    print(format_table(results))
+    print("\n".join(notes))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,84 @@
+# OASIS tiny for the mock robot: oasis-tiny's sizes (same classes, so the same key names) with the mock's camera
+# names, so a checkpoint trained on mock demonstrations serves `oasis-robot run --robot mock` directly. The bundled
+# checkpoint oasis_server/assets/oasis-tiny-mock.safetensors is this model (configs/train/oasis-tiny-mock.yaml).
+name: oasis-tiny-mock
+image_size: 56
+cameras: [cam_high, cam_wrist]
+trajectory_frame: cam_high
+
+featurizer:                      # DINO-like: cls + 4 registers, LayerScale
+  embed_dim: 32
+  depth: 3
+  num_heads: 2
+  mlp_ratio: 4.0
+  patch_size: 14
+  class_token: true
+  reg_tokens: 4
+  no_embed_class: true
+  init_values: 1.0e-5
+  global_pool: token
+  tap: 1                         # second-to-last
+  mean: [0.484375, 0.455078125, 0.40625]
+  std: [0.228515625, 0.2236328125, 0.224609375]
+  timm_id: ""
+
+fused_featurizer:                # SigLIP-like: no cls, attention-pool head (unused)
+  embed_dim: 48
+  depth: 3
+  num_heads: 2
+  mlp_ratio: 3.7362
+  patch_size: 14
+  class_token: false
+  reg_tokens: 0
+  no_embed_class: false
+  init_values: null
+  global_pool: map
+  tap: 1
+  mean: [0.5, 0.5, 0.5]
+  std: [0.5, 0.5, 0.5]
+  timm_id: ""
+
+projector:
+  hidden_dim: 320                # 80 -> 320 -> 64 -> 64
+
+llm:
+  vocab_size: 320                # byte tokenizer: 259 tokens padded to a multiple of 64
+  hidden_size: 64
+  intermediate_size: 128
+  num_hidden_layers: 2
+  num_attention_heads: 4
+  num_key_value_heads: 2
+  rope_theta: 1000000.0
+  rms_norm_eps: 1.0e-6
+  max_position_embeddings: 32768
+  tie_word_embeddings: true
+  feature_layer: -1
+
+depth:
+  embed_dim: 32
+  depth: 4
+  num_heads: 2
+  mlp_ratio: 4.0
+  patch_size: 14
+  pos_grid: 8                    # stored at 112 px, so 56 px inputs exercise the pos-embed resampling
+  init_values: 1.0
+  out_layers: [0, 1, 2, 3]
+  features: 16
+  out_channels: [8, 16, 32, 32]
+  taps: T1
+  views: null
+  proj_hidden: null
+  frozen: true
+  mean: [0.485, 0.456, 0.406]
+  std: [0.229, 0.224, 0.225]
+
+heads:
+  hidden_dim: 64
+  num_heads: 2
+  predictor_layers: 4
+  decoder_layers: 2
+  mlp_ratio: 3.0
+  chunk_size: 8
+  state_dim: 7
+  action_dim: 7
+  rope_theta: 10000.0

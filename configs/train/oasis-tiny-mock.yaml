@@ -1,0 +1,25 @@
+# The bundled checkpoint (oasis_server/assets/oasis-tiny-mock.safetensors): a tiny OASIS trained from scratch on
+# scripted-expert demonstrations of the mock suite. From the repository root, one command records the
+# demonstrations (into out/mock-demos, unless they are already there) and trains:
+#
+#   oasis-train --recipe configs/train/oasis-tiny-mock.yaml
+#
+# Demonstration scenes use seeds 1,000,000 .. 1,000,399: any evaluation seed range below that is unseen.
+record:
+  robot: configs/robot/mock.yaml
+  episodes: 400       # scene variety is what makes the policy generalise to new layouts
+  seed: 1000000
+  image_size: 112     # rendered at 112 px (half of mock.yaml's 224: 2x cheaper); training resizes to 56 anyway
+dataset: out/mock-demos
+model_config: configs/model/oasis-tiny-mock.yaml
+out: oasis_server/assets/oasis-tiny-mock.safetensors
+steps: 3500
+batch_size: 32
+lr: 2.0e-3            # the paper's 2e-4 suits a pretrained 1.7B model; this tiny one learns from scratch
+warmup_steps: 100
+traj_weight: 0.1      # lambda
+seed: 0
+save_every: 500
+action_frame: base    # motion in the base frame: the same for every gripper yaw, so far easier for a tiny model
+pose_source: state
+threads: 2

@@ -1,0 +1,89 @@
+"""Training recipes: a YAML of TrainConfig fields, plus an optional ``record:`` block for mock demonstrations.
+
+``record: {robot: configs/robot/mock.yaml, episodes: N, seed: S, image_size: P}`` makes ``oasis-train --recipe``
+record N scripted-expert episodes (scene seeds from S) into ``dataset`` first, unless a dataset is already there.
+So one command goes from nothing to a trained checkpoint. ``image_size`` (optional) renders the cameras at P x P
+(intrinsics scaled): cheaper to record, and still above the model's input size, which training resizes to.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from oasis_server.train.export import scale_intrinsics
+from oasis_server.train.trainer import TrainConfig
+
+
+@dataclass(frozen=True)
+class RecordSpec:
+    robot: str  # robot config YAML (a mock robot)
+    episodes: int
+    seed: int
+    image_size: int | None = None  # render the cameras at this square size instead of the config's
+
+
+def load_recipe(path: str | None, overrides: dict[str, Any]) -> tuple[TrainConfig, RecordSpec | None]:
+    """TrainConfig from the recipe at ``path`` (if any) with ``overrides`` on top; dataset/config/out required."""
+    data: dict[str, Any] = {}
+    record = None
+    if path is not None:
+        import yaml
+
+        with open(path) as f:
+            loaded = yaml.safe_load(f)
+        if not isinstance(loaded, dict):
+            raise ValueError(f"{path}: a training recipe must be a YAML mapping")
+        data = dict(loaded)
+        block = data.pop("record", None)
+        if block is not None:
+            known = {"robot", "episodes", "seed", "image_size"}
+            unknown = set(block) - known
+            if unknown:
+                raise ValueError(f"{path}: record: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+            size = block.get("image_size")
+            record = RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
+                                None if size is None else int(size))  # fmt: skip
+    data.update(overrides)
+    missing = [key for key in ("dataset", "model_config", "out") if not data.get(key)]
+    if missing:
+        flags = {"dataset": "--dataset", "model_config": "--config", "out": "--out"}
+        raise ValueError(f"missing {', '.join(flags[k] for k in missing)} (on the command line or in the recipe)")
+    try:
+        return TrainConfig.from_dict(data), record
+    except TypeError as exc:
+        raise ValueError(f"training recipe: {exc}") from None
+
+
+def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = True) -> Path:
+    """Record the recipe's mock demonstrations into ``dataset`` unless a dataset already exists there."""
+    from oasis_client.record import record_episodes
+    from oasis_client.robots.base import RobotConfig
+    from oasis_client.robots.mock import MockRobot
+
+    root = Path(dataset)
+    info = root / "meta" / "info.json"
+    if info.exists():
+        episodes = json.loads(info.read_text()).get("total_episodes")
+        if episodes != record.episodes:
+            raise ValueError(
+                f"{root} already holds a dataset of {episodes} episodes, the recipe records {record.episodes}: "
+                "delete it or point --dataset elsewhere"
+            )
+        return root
+    config = RobotConfig.from_yaml(record.robot)
+    if record.image_size is not None:
+        for cam in config.cameras:
+            if cam.intrinsics is not None:
+                scaled = scale_intrinsics(np.asarray(cam.intrinsics), cam.height, cam.width, record.image_size)
+                cam.intrinsics = scaled.tolist()
+            cam.width = cam.height = record.image_size
+    if config.robot != "mock":
+        raise ValueError(f"{record.robot}: a recipe can only record the mock robot's expert, not {config.robot!r}")
+    robot = MockRobot(config, seed=record.seed)
+    record_episodes(robot, record.episodes, root, seed=record.seed, progress=progress)
+    return root

@@ -1,0 +1,464 @@
+"""oasis-train: fit OASIS to a LeRobot v3 dataset (paper App. B: AdamW, warm-up + cosine, L = 0.1 L_traj + L_act).
+
+From scratch (default) every part trains except the frozen depth model; from an imported checkpoint
+(``init``) the VLM gets LoRA adapters (merged again before export) and the heads train fully. Under ``torchrun``
+(WORLD_SIZE > 1) it runs DDP: one process per device, a DistributedSampler, logging and saving on rank 0.
+
+Training state (weights, AdamW moments, RNG, step) is saved every ``save_every`` steps beside ``out`` as
+``<stem>.train.safetensors`` + ``<stem>.train.json`` (no pickle); ``resume`` continues from it bit-exactly.
+The final model is exported to ``out`` as the single-file checkpoint (see :mod:`oasis_server.train.export`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, TextIO
+
+import numpy as np
+import safetensors.torch
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DistributedSampler
+from tqdm import tqdm
+
+from oasis_server.checkpoint import Normalization, build_random_model, default_action_space, load_checkpoint
+from oasis_server.model.config import OasisConfig
+from oasis_server.model.losses import oasis_loss
+from oasis_server.model.oasis import OASIS, OasisOutput
+from oasis_server.policy import Policy, resize_image
+from oasis_server.tokenizer import END_OF_TEXT, build_byte_tokenizer, prompt_ids, tokenizer_from_json
+from oasis_server.train.dataset import DemonstrationDataset, load_extrinsic
+from oasis_server.train.export import camera_record, export_checkpoint
+from oasis_server.train.lora import apply_lora, merge_lora
+
+Variant = Literal["oasis", "no_traj"]
+_NORM_EPS = 1e-8  # the epsilon of the checkpoint's (un)normalisation formulas
+
+
+@dataclass
+class TrainConfig:
+    """Everything one training run depends on (saved with the training state, so a resume can check it)."""
+
+    dataset: str
+    model_config: str  # YAML path; ignored when ``init`` gives a checkpoint (its config is used)
+    out: str
+    steps: int = 2000
+    batch_size: int = 32  # per process
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    warmup_steps: int | None = None  # None = 5% of steps
+    min_lr_ratio: float = 0.0  # the cosine ends at lr * min_lr_ratio
+    traj_weight: float = 0.1  # lambda
+    grad_clip: float = 1.0
+    seed: int = 0
+    save_every: int = 500
+    action_frame: Literal["ee", "base"] = "ee"
+    pose_source: Literal["state", "action"] = "state"
+    camera_map: dict[str, str] = field(default_factory=dict)  # model camera -> dataset camera (default: same name)
+    extrinsic: str | None = None  # JSON file with the trajectory camera's base_from_camera
+    init: str | None = None  # a checkpoint to fine-tune (LoRA on the VLM)
+    lora_rank: int = 16
+    lora_alpha: float = 32.0
+    variant: Variant = "oasis"  # "no_traj": the w/o Traj. ablation
+    shift_pixels: int = 0  # random image translation (augmentation), in model pixels
+    threads: int | None = None  # torch CPU threads
+    resume: bool = False  # continue from the training state beside ``out``
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"train config: unknown keys {unknown}")
+        return cls(**data)
+
+    @property
+    def warmup(self) -> int:
+        return self.warmup_steps if self.warmup_steps is not None else max(1, self.steps // 20)
+
+
+def train_state_paths(out: str | Path) -> tuple[Path, Path]:
+    """``model.safetensors`` -> (``model.train.safetensors``, ``model.train.json``)."""
+    out = Path(out)
+    stem = out.name.removesuffix(".safetensors")
+    return out.with_name(f"{stem}.train.safetensors"), out.with_name(f"{stem}.train.json")
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up to ``lr``, then cosine down to ``lr * min_lr_ratio`` at ``steps``."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    cosine = 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+    return cfg.lr * (cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * cosine)
+
+
+class OasisWithoutTrajectory(OASIS):
+    """The paper's *w/o Traj.* ablation: no trajectory supervision; the decoder cross-attends to [h3D, state]."""
+
+    def forward(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
+                attention_mask: torch.Tensor | None, state: torch.Tensor) -> OasisOutput:  # fmt: skip
+        h3d, keep = self.encode(vlm_pixels, depth_pixels, input_ids, attention_mask)
+        state_token = self.decoder.state_proj(state.to(h3d.dtype))[:, None]
+        if keep is not None:
+            keep = torch.cat([keep, keep.new_ones(keep.shape[0], 1)], dim=1)
+        actions, hidden = self.decoder(torch.cat([h3d, state_token], dim=1), keep)
+        trajectory = actions.new_zeros(actions.shape[0], actions.shape[1], 6)
+        return OasisOutput(trajectory, actions, hidden)
+
+
+def build_model(config: OasisConfig, variant: Variant, seed: int) -> OASIS:
+    """A freshly initialised model of ``variant`` (deterministic per seed)."""
+    if variant == "oasis":
+        return build_random_model(config, seed)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)  # the same initial weights as OASIS of this seed
+        return OasisWithoutTrajectory(config)
+
+
+# --- batches -----------------------------------------------------------------------------------------------
+
+
+class BatchMaker:
+    """Dataset samples -> the model's inputs and normalised targets, exactly as the Policy preprocesses.
+
+    Images were resized to the model's size at load (with the Policy's own resize); here they are scaled to
+    [0, 1] and normalised per tower, prompts are tokenised with the Policy's prompt and right-padded.
+    """
+
+    def __init__(self, dataset: DemonstrationDataset, config: OasisConfig, tokenizer: Any,
+                 normalization: Normalization, cameras: list[str], device: torch.device,
+                 shift_pixels: int = 0) -> None:  # fmt: skip
+        self.dataset = dataset
+        self.device = device
+        self.shift_pixels = shift_pixels
+        self.normalization = normalization
+        self.images = torch.from_numpy(np.stack([dataset.images[c] for c in cameras], axis=1)).permute(0, 1, 4, 2, 3)
+        self.depth_views = [config.cameras.index(v) for v in config.depth_views]
+
+        def stats(values: list[float]) -> tuple[torch.Tensor, ...]:
+            return (torch.tensor(values, dtype=torch.float32, device=device).view(1, 1, 3, 1, 1),)
+
+        self.dino = stats(config.featurizer.mean) + stats(config.featurizer.std)
+        self.siglip = stats(config.fused_featurizer.mean) + stats(config.fused_featurizer.std)
+        self.da3 = stats(config.depth.mean) + stats(config.depth.std)
+        pad = tokenizer.token_to_id(END_OF_TEXT)
+        self.pad_id = 0 if pad is None else pad
+        self.prompts = {i: prompt_ids(tokenizer, text) for i, text in dataset.tasks.items()}
+        self.states = torch.from_numpy(normalization.normalize_state(dataset.states[:, :7].astype(np.float32)))
+        actions = dataset.actions.astype(np.float64)
+        low, high = normalization.action_q01, normalization.action_q99
+        scaled = 2.0 * (actions - low) / (high - low + _NORM_EPS) - 1.0
+        normed = np.where(normalization.action_mask, np.clip(scaled, -1.0, 1.0), actions)
+        self.actions = torch.from_numpy(normed.astype(np.float32))
+        self.trajectories = torch.from_numpy(dataset.trajectories)
+
+    def __call__(self, indices: list[int], generator: torch.Generator | None = None) -> dict[str, Any]:
+        idx = torch.as_tensor(indices)
+        pixels = self.images[idx].float().div_(255.0)  # (B, V, 3, S, S)
+        if self.shift_pixels:
+            pixels = _random_shift(pixels, self.shift_pixels, generator)
+        pixels = pixels.to(self.device)
+        dino = (pixels - self.dino[0]) / self.dino[1]
+        siglip = (pixels - self.siglip[0]) / self.siglip[1]
+        depth = (pixels[:, self.depth_views] - self.da3[0]) / self.da3[1]
+        prompts = [self.prompts[int(self.dataset.task_index[i])] for i in indices]
+        longest = max(len(p) for p in prompts)
+        ids = torch.full((len(prompts), longest), self.pad_id, dtype=torch.long)
+        mask = torch.zeros((len(prompts), longest), dtype=torch.long)
+        for row, p in enumerate(prompts):
+            ids[row, : len(p)] = torch.tensor(p)
+            mask[row, : len(p)] = 1
+        padded = any(len(p) != longest for p in prompts)
+        return {
+            "inputs": (
+                torch.cat([dino, siglip], dim=2),
+                depth,
+                ids.to(self.device),
+                mask.to(self.device) if padded else None,
+                self.states[idx].to(self.device),
+            ),
+            "trajectory": self.trajectories[idx].to(self.device),
+            "actions": self.actions[idx].to(self.device),
+        }
+
+
+def _random_shift(pixels: torch.Tensor, pad: int, generator: torch.Generator | None) -> torch.Tensor:
+    """Translate each sample's views together by up to ``pad`` pixels (edge-replicated), DrQ-style."""
+    b, v, c, h, w = pixels.shape
+    padded = torch.nn.functional.pad(pixels.flatten(1, 2), (pad, pad, pad, pad), mode="replicate")
+    offsets = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator)
+    out = torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(offsets.tolist())])
+    return out.view(b, v, c, h, w)
+
+
+def load_dataset(cfg: TrainConfig, config: OasisConfig) -> tuple[DemonstrationDataset, list[str]]:
+    """The dataset with the model's cameras (renamed through ``camera_map``), resized to the model's size."""
+    dataset_cameras = [cfg.camera_map.get(name, name) for name in config.cameras]
+    extrinsic = load_extrinsic(cfg.extrinsic) if cfg.extrinsic else None
+    dataset = DemonstrationDataset(
+        cfg.dataset,
+        cameras=dataset_cameras,
+        trajectory_camera=cfg.camera_map.get(config.trajectory_frame, config.trajectory_frame),
+        extrinsic=extrinsic,
+        action_frame=cfg.action_frame,
+        chunk_size=config.heads.chunk_size,
+        resize=lambda image: resize_image(image, config.image_size).permute(1, 2, 0).numpy(),
+        pose_source=cfg.pose_source,
+    )
+    return dataset, dataset_cameras
+
+
+# --- training state ----------------------------------------------------------------------------------------
+
+
+def _save_atomic(write: Any, path: Path) -> None:
+    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    try:
+        write(partial)
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
+
+
+def save_train_state(cfg: TrainConfig, step: int, model: nn.Module, optimizer: torch.optim.Optimizer,
+                     extra: dict[str, Any]) -> None:  # fmt: skip
+    """Weights, AdamW state and RNG as safetensors; step, config and scalars as JSON."""
+    tensors_path, json_path = train_state_paths(cfg.out)
+    tensors_path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {f"model/{k}": v.detach().cpu().contiguous() for k, v in _unique_state(model).items()}
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    for i, p in enumerate(params):
+        for key, value in optimizer.state.get(p, {}).items():
+            tensors[f"optim/{i}/{key}"] = torch.as_tensor(value).detach().cpu().contiguous()
+    tensors["rng/torch"] = torch.get_rng_state()
+    meta = {
+        "step": step,
+        "train_config": dataclasses.asdict(cfg),
+        "param_groups": [{k: v for k, v in g.items() if k != "params"} for g in optimizer.param_groups],
+        **extra,
+    }
+    _save_atomic(lambda p: safetensors.torch.save_file(tensors, p), tensors_path)
+    _save_atomic(lambda p: p.write_text(json.dumps(meta, indent=1)), json_path)
+
+
+def _unique_state(model: nn.Module) -> dict[str, torch.Tensor]:
+    """The state dict with tied tensors kept once (safetensors refuses shared storage)."""
+    seen: set[int] = set()
+    out = {}
+    for name, tensor in model.state_dict(keep_vars=True).items():
+        if id(tensor) in seen:
+            continue
+        seen.add(id(tensor))
+        out[name] = tensor
+    return out
+
+
+def load_train_state(cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+    """Restore what :func:`save_train_state` wrote; returns its JSON (with ``step``)."""
+    tensors_path, json_path = train_state_paths(cfg.out)
+    if not tensors_path.exists() or not json_path.exists():
+        raise FileNotFoundError(f"--resume: no training state at {tensors_path} (+ {json_path.name})")
+    meta = json.loads(json_path.read_text())
+    saved = TrainConfig.from_dict(meta["train_config"])
+    for key in ("dataset", "model_config", "batch_size", "variant", "init", "action_frame", "pose_source"):
+        if getattr(saved, key) != getattr(cfg, key):
+            was, now = getattr(saved, key), getattr(cfg, key)
+            raise ValueError(f"--resume: {key} was {was!r} when the state was saved, now {now!r}")
+    tensors = safetensors.torch.load_file(tensors_path)
+    weights = {k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")}
+    state = model.state_dict(keep_vars=True)
+    for name, tensor in state.items():
+        if name not in weights:
+            # A tied alias: filled through the tensor it shares.
+            continue
+        with torch.no_grad():
+            tensor.copy_(weights[name])
+    unknown = set(weights) - set(state)
+    if unknown:
+        raise ValueError(f"--resume: the saved state has tensors this model lacks: {sorted(unknown)[:5]}")
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    for i, p in enumerate(params):
+        entries = {k.split("/", 2)[2]: v for k, v in tensors.items() if k.startswith(f"optim/{i}/")}
+        if entries:
+            optimizer.state[p] = {k: (v if k != "step" else v.clone()) for k, v in entries.items()}
+    torch.set_rng_state(tensors["rng/torch"])
+    return meta
+
+
+# --- the loop ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    """The run's outcome, and everything a Policy needs to serve the trained model in memory."""
+
+    out: Path | None  # the exported checkpoint (None for the ablation, and on ranks other than 0)
+    steps: int
+    final_loss: float
+    wall_s: float
+    history: list[tuple[int, float, float, float]]  # (step, total, trajectory, actions)
+    model: OASIS  # LoRA merged, eval mode
+    config: OasisConfig
+    tokenizer_json: str
+    normalization: Normalization
+    action_space: dict[str, Any]
+    cameras: dict[str, Any]
+
+    def policy(self, device: str = "cpu") -> Policy:
+        """Serve the trained model in-process (in float32)."""
+        tokenizer = tokenizer_from_json(self.tokenizer_json)
+        return Policy(self.model, self.config, tokenizer, self.normalization, self.action_space, self.cameras,
+                      name=self.config.name, device=device, dtype="float32")  # fmt: skip
+
+
+def _distributed() -> tuple[int, int, int]:
+    """(rank, local rank, world size); initialises the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 0, 1
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), int(os.environ.get("LOCAL_RANK", "0")), world
+
+
+def _batches(sampler: DistributedSampler, batch_size: int, start_step: int):  # type: ignore[no-untyped-def]
+    """Index batches from ``start_step`` on: epoch e is the sampler's permutation for e, cut into batches."""
+    per_epoch = len(sampler) // batch_size
+    if per_epoch == 0:
+        raise ValueError(f"batch size {batch_size} exceeds the {len(sampler)} samples of this process")
+    epoch, skip = divmod(start_step, per_epoch)
+    while True:
+        sampler.set_epoch(epoch)
+        order = list(sampler)
+        for b in range(skip, per_epoch):
+            yield order[b * batch_size : (b + 1) * batch_size]
+        skip, epoch = 0, epoch + 1
+
+
+def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) -> TrainResult:
+    """Run (or resume) training and export the final checkpoint to ``cfg.out``."""
+    started = time.perf_counter()
+    rank, local_rank, world = _distributed()
+    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed + rank)
+
+    if cfg.init:
+        loaded = load_checkpoint(cfg.init)
+        config, tokenizer_json = loaded.config, loaded.tokenizer_json
+        model: OASIS = loaded.model
+        if cfg.variant == "no_traj":
+            raise ValueError("the w/o Traj. ablation trains from scratch; drop --init")
+        model.requires_grad_(True)
+        model.depth.requires_grad_(not config.depth.frozen)
+        wrapped = apply_lora(model.vlm, cfg.lora_rank, cfg.lora_alpha)  # freezes the VLM's own weights
+        lora = {"rank": cfg.lora_rank, "alpha": cfg.lora_alpha, "wrapped": wrapped}
+    else:
+        config = OasisConfig.from_yaml(cfg.model_config)
+        tokenizer_json = build_byte_tokenizer().to_str()
+        model = build_model(config, cfg.variant, cfg.seed)
+        lora = None
+    model.train().to(device)
+    tokenizer = tokenizer_from_json(tokenizer_json)
+    dataset, dataset_cameras = load_dataset(cfg, config)
+    stats = dataset.normalization_stats()
+    normalization = Normalization.from_stats(stats)
+    make_batch = BatchMaker(dataset, config, tokenizer, normalization, list(config.cameras), device, cfg.shift_pixels)
+    traj_weight = 0.0 if cfg.variant == "no_traj" else cfg.traj_weight
+
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    decay = [p for p in trainable if p.ndim >= 2]
+    no_decay = [p for p in trainable if p.ndim < 2]  # norms, biases, queries' scales: AdamW convention
+    optimizer = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=cfg.lr, betas=(0.9, 0.95),
+    )  # fmt: skip
+    start_step = 0
+    history: list[tuple[int, float, float, float]] = []
+    if cfg.resume:
+        meta = load_train_state(cfg, model, optimizer)
+        start_step = int(meta["step"])
+        history = [tuple(h) for h in meta.get("history", [])]  # type: ignore[misc]
+
+    net: nn.Module = model
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(
+            model, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True
+        )
+    sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)
+    batches = _batches(sampler, cfg.batch_size, start_step)
+    bar = tqdm(total=cfg.steps, initial=start_step, desc="train", unit="step", file=stream, mininterval=2.0,
+               disable=not progress or rank != 0, dynamic_ncols=True)  # fmt: skip
+    running: list[float] = []
+    loss_value = float("nan")
+    for step in range(start_step, cfg.steps):
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(step, cfg)
+        # Augmentation noise is a function of (seed, step, rank) alone, so a resumed run draws the same.
+        generator = torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 64 + rank)
+        batch = make_batch(next(batches), generator)
+        out = net(*batch["inputs"])
+        parts = oasis_loss(out, batch["trajectory"], batch["actions"], lam=traj_weight)
+        optimizer.zero_grad(set_to_none=True)
+        parts.total.backward()
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(trainable, cfg.grad_clip)
+        optimizer.step()
+        loss_value = float(parts.total.detach())
+        running.append(loss_value)
+        history.append((step + 1, loss_value, float(parts.trajectory.detach()), float(parts.actions.detach())))
+        bar.update(1)
+        if step % 10 == 0 or step + 1 == cfg.steps:
+            bar.set_postfix(loss=f"{np.mean(running[-50:]):.4f}", traj=f"{history[-1][2]:.3f}",
+                            act=f"{history[-1][3]:.3f}", lr=f"{lr_at(step, cfg):.2e}", refresh=False)  # fmt: skip
+        if rank == 0 and cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps:
+            save_train_state(cfg, step + 1, model, optimizer, {"history": history})
+    bar.close()
+
+    if rank == 0:
+        save_train_state(cfg, cfg.steps, model, optimizer, {"history": history})
+    merge_lora(model)
+    model.eval()
+    cameras = camera_record(config, dataset, dataset_cameras)
+    action_space = default_action_space(cfg.action_frame)
+    out: Path | None = None
+    if rank == 0 and cfg.variant == "oasis":
+        # The ablation's forward is not OASIS's, so a checkpoint of it would be served wrongly: it stays in memory.
+        provenance = {
+            "kind": "trained",
+            "variant": cfg.variant,
+            "dataset": Path(cfg.dataset).name,
+            "dataset_episodes": len(dataset.episodes),
+            "dataset_frames": len(dataset),
+            "dataset_seeds": dataset.episode_seeds(),
+            "tasks": sorted(dataset.tasks.values()),
+            "steps": cfg.steps,
+            "batch_size": cfg.batch_size * world,
+            "lr": cfg.lr,
+            "warmup_steps": cfg.warmup,
+            "traj_weight": traj_weight,
+            "pose_source": cfg.pose_source,
+            "seed": cfg.seed,
+            "init": Path(cfg.init).name if cfg.init else None,
+            "lora": lora,
+            "final_loss": float(np.mean(running[-50:])) if running else None,
+            "wall_s": round(time.perf_counter() - started, 1),
+        }
+        out = export_checkpoint(cfg.out, model, config, tokenizer_json=tokenizer_json, normalization=normalization,
+                                action_space=action_space, cameras=cameras, train=provenance)  # fmt: skip
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    wall = time.perf_counter() - started
+    return TrainResult(out, cfg.steps, loss_value, wall, history, model, config, tokenizer_json, normalization,
+                       action_space, cameras)  # fmt: skip

@@ -1,0 +1,317 @@
+"""Training: dataset targets, LoRA, schedule, the loop (save / resume / export), the ablation, closed-loop eval."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import safetensors.torch
+import torch
+import yaml
+from oasis_client import se3
+from oasis_client.recording import DatasetWriter
+from oasis_client.robots.base import CameraConfig, RobotConfig
+from oasis_client.robots.mock import MockRobot
+
+from oasis_server.checkpoint import load_checkpoint
+from oasis_server.policy import Observation, Policy
+from oasis_server.tokenizer import tokenizer_from_json
+from oasis_server.train.dataset import MIN_RANGE, DemonstrationDataset
+from oasis_server.train.evaluate import (
+    EXPERT,
+    ZERO,
+    ZeroActionPolicy,
+    evaluate,
+    format_table,
+    policy_runner,
+    run_expert_episode,
+)
+from oasis_server.train import trainer
+from oasis_server.train.lora import LoRALinear, apply_lora, merge_lora
+from oasis_server.train.trainer import OasisWithoutTrajectory, TrainConfig, build_model, lr_at, train, train_state_paths
+
+REPO = Path(__file__).resolve().parents[1]
+CAMERAS = ["cam_high", "cam_wrist"]
+
+
+def _extrinsic() -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = se3.so3_exp(np.array([2.2, -0.3, 0.4]))
+    pose[:3, 3] = [-0.15, 0.05, 0.7]
+    return pose
+
+
+def _states(length: int, phase: float) -> np.ndarray:
+    """A smooth path with real rotation, so both action frames differ and every component is exercised."""
+    t = np.arange(length)[:, None]
+    position = np.c_[0.4 + 0.01 * t, 0.1 * np.sin(0.3 * t + phase), 0.2 - 0.005 * t]
+    rotvec = np.c_[2.8 + 0.02 * t, 0.1 * np.cos(0.2 * t), 0.05 * t + phase]
+    gripper = (t > length // 2).astype(float)
+    return np.c_[position, rotvec, gripper]
+
+
+@pytest.fixture(scope="module")
+def synthetic_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synthetic") / "ds"
+    cams = [CameraConfig("cam_high", 28, 28, [[30, 0, 14], [0, 30, 14], [0, 0, 1]], _extrinsic().tolist()),
+            CameraConfig("cam_wrist", 28, 28, [[20, 0, 14], [0, 20, 14], [0, 0, 1]])]  # fmt: skip
+    rng = np.random.default_rng(0)
+    with DatasetWriter(root, 20, cams, "test") as writer:
+        episodes = [(11, "put the red block in the bowl"), (9, "stack the blue block on the red block")]
+        for e, (length, task) in enumerate(episodes):
+            states = _states(length, 0.5 * e)
+            for state in states:
+                action = state.copy()
+                action[:3] += 0.003  # the command leads the measured pose
+                images = {c: rng.integers(0, 256, (28, 28, 3), dtype=np.uint8) for c in CAMERAS}
+                writer.add_frame(images, state, action)
+            writer.save_episode(task, {"seed": 10 + e})
+    return root
+
+
+@pytest.fixture(scope="module")
+def tiny_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """oasis-tiny with the mock's camera names at 28 px (2 x 2 patches): fast enough to train in a test."""
+    data = yaml.safe_load((REPO / "configs/model/oasis-tiny.yaml").read_text())
+    data.update(name="oasis-tiny-test", image_size=28, cameras=CAMERAS, trajectory_frame="cam_high")
+    path = tmp_path_factory.mktemp("config") / "tiny.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _expected_targets(states: np.ndarray, commanded: np.ndarray, f: int, horizon: int, frame: str,
+                      source: str) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The sample at frame f built by hand, one pose at a time."""
+    last = len(states) - 1
+    poses = [se3.pose_to_matrix(states[min(f + h, last), :6]) for h in range(horizon + 1)]
+    if source == "action":
+        poses = [poses[0]] + [se3.pose_to_matrix(commanded[min(f + h, last), :6]) for h in range(horizon)]
+    rel = []
+    for h in range(1, horizon + 1):
+        prev, nxt = poses[h - 1], poses[h]
+        if frame == "ee":
+            rel.append(se3.matrix_to_pose(se3.inverse(prev) @ nxt))
+        else:
+            rotation = se3.so3_log(nxt[:3, :3] @ prev[:3, :3].T)
+            rel.append(np.r_[nxt[:3, 3] - prev[:3, 3], rotation])
+    gripper = [commanded[min(f + h - 1, last), 6] for h in range(1, horizon + 1)]
+    camera_from_base = np.linalg.inv(_extrinsic())
+    trajectory = [se3.matrix_to_pose(camera_from_base @ poses[h]) for h in range(1, horizon + 1)]
+    return np.c_[np.array(rel), gripper], np.array(trajectory)
+
+
+@pytest.mark.parametrize(("frame", "source"), [("ee", "state"), ("base", "state"), ("ee", "action")])
+def test_targets_equal_a_direct_se3_computation(synthetic_dataset: Path, frame: str, source: str) -> None:
+    ds = DemonstrationDataset(synthetic_dataset, action_frame=frame, chunk_size=8, pose_source=source)
+    for index in (0, 5, 9, 10, 11, 17, 19):  # inside, near and at the ends of both episodes
+        episode = int(ds.episode_index[index])
+        rows = np.flatnonzero(ds.episode_index == episode)
+        actions, trajectory = _expected_targets(ds.states[rows], ds.commanded[rows], index - rows[0], 8, frame, source)
+        sample = ds[index]
+        assert np.allclose(sample["actions"], actions, atol=1e-5), (index, frame, source)
+        assert np.allclose(sample["trajectory"], trajectory, atol=1e-5), (index, frame, source)
+    if source == "state":  # past the episode's end the arm holds: zero motion
+        assert np.allclose(ds[10]["actions"][:, :6], 0.0, atol=1e-6)
+    assert ds[0]["instruction"] == "put the red block in the bowl" and ds[12]["instruction"].startswith("stack")
+
+
+def test_normalization_bounds_are_quantiles_with_a_floor(synthetic_dataset: Path) -> None:
+    ds = DemonstrationDataset(synthetic_dataset)
+    stats = ds.normalization_stats()
+    flat = ds.actions.reshape(-1, 7).astype(np.float64)
+    assert stats["action"]["q01"][0] == pytest.approx(np.quantile(flat[:, 0], 0.01))
+    assert stats["action"]["mask"] == [True] * 6 + [False]
+    assert stats["state"]["q99"][1] == pytest.approx(np.quantile(ds.states[:, 1], 0.99))
+    spans = np.array(stats["action"]["q99"]) - np.array(stats["action"]["q01"])
+    assert np.all(spans >= MIN_RANGE - 1e-12)
+
+
+def test_lora_starts_as_the_base_layer_and_merges_exactly() -> None:
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(6, 5), torch.nn.ReLU(), torch.nn.Linear(5, 3))
+    x = torch.randn(4, 6)
+    before = net(x)
+    assert apply_lora(net, rank=2, alpha=4.0) == 2
+    assert isinstance(net[0], LoRALinear)
+    assert torch.equal(net(x), before)  # B = 0: no change until trained
+    trainable = {n for n, p in net.named_parameters() if p.requires_grad}
+    assert trainable == {"0.lora_a", "0.lora_b", "2.lora_a", "2.lora_b"}
+    with torch.no_grad():
+        net[0].lora_b.normal_()
+        net[2].lora_b.normal_()
+    adapted = net(x)
+    assert not torch.allclose(adapted, before)
+    assert merge_lora(net) == 2
+    assert type(net[0]) is torch.nn.Linear and set(net.state_dict()) == {"0.weight", "0.bias", "2.weight", "2.bias"}
+    assert torch.allclose(net(x), adapted, atol=1e-6)
+
+
+def test_learning_rate_warms_up_then_follows_a_cosine() -> None:
+    cfg = TrainConfig(dataset="d", model_config="c", out="o", steps=100, lr=1e-3, warmup_steps=10, min_lr_ratio=0.1)
+    assert lr_at(0, cfg) == pytest.approx(1e-4)
+    assert lr_at(9, cfg) == pytest.approx(1e-3)
+    assert lr_at(55, cfg) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))
+    assert lr_at(100, cfg) == pytest.approx(1e-4)
+    assert all(lr_at(s, cfg) >= lr_at(s + 1, cfg) for s in range(10, 100))
+
+
+def _config(dataset: Path, model_config: Path, out: Path, **kw: object) -> TrainConfig:
+    base = dict(dataset=str(dataset), model_config=str(model_config), out=str(out), batch_size=4, lr=1e-3,
+                warmup_steps=2, save_every=2, threads=1)  # fmt: skip
+    return TrainConfig(**{**base, **kw})  # type: ignore[arg-type]
+
+
+def test_training_exports_a_checkpoint_the_policy_serves(
+    synthetic_dataset: Path, tiny_config: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "model.safetensors"
+    result = train(_config(synthetic_dataset, tiny_config, out, steps=6, shift_pixels=2), progress=False)
+    assert result.out == out and len(result.history) == 6
+    assert all(np.isfinite(h[1]) for h in result.history)
+    ckpt = load_checkpoint(out)
+    assert ckpt.train["kind"] == "trained" and ckpt.train["steps"] == 6
+    assert ckpt.train["dataset_seeds"] == [10, 11] and ckpt.train["dataset_frames"] == 20
+    assert ckpt.cameras["names"] == CAMERAS and np.allclose(ckpt.cameras["extrinsics"]["cam_high"], _extrinsic())
+    assert "cam_wrist" not in ckpt.cameras["extrinsics"]  # it moves with the hand
+    assert np.allclose(ckpt.cameras["intrinsics"]["cam_high"], [[30, 0, 14], [0, 30, 14], [0, 0, 1]])  # already 28 px
+    stats = DemonstrationDataset(synthetic_dataset).normalization_stats()
+    assert np.allclose(ckpt.normalization.action_q99, stats["action"]["q99"])
+    policy = Policy(ckpt.model, ckpt.config, tokenizer_from_json(ckpt.tokenizer_json), ckpt.normalization,
+                    ckpt.action_space, ckpt.cameras, device="cpu", dtype="float32")  # fmt: skip
+    obs = Observation({c: np.zeros((64, 48, 3), np.uint8) for c in CAMERAS}, np.zeros(7, np.float32), "stack it")
+    out_chunk = policy.infer([obs])[0]
+    assert out_chunk.actions.shape == (8, 7) and np.all(np.isfinite(out_chunk.targets))
+    # Training batches are what the Policy feeds the model for the same frame (images, prompt, state).
+    ds = DemonstrationDataset(synthetic_dataset)
+    maker = trainer.BatchMaker(ds, ckpt.config, tokenizer_from_json(ckpt.tokenizer_json), ckpt.normalization,
+                               CAMERAS, torch.device("cpu"))  # fmt: skip
+    with torch.no_grad():
+        trained_view = ckpt.model(*maker([3])["inputs"]).actions[0].numpy()
+    sample = ds[3]
+    served = policy.infer([Observation(sample["images"], sample["state"], sample["instruction"])])[0]
+    assert np.allclose(ckpt.normalization.unnormalize_actions(trained_view)[:, :6], served.actions[:, :6], atol=1e-5)
+    tensors_path, json_path = train_state_paths(out)
+    assert json.loads(json_path.read_text())["step"] == 6
+    assert any(k.startswith("optim/") for k in safetensors.torch.load_file(tensors_path))
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(
+    synthetic_dataset: Path, tiny_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    full = tmp_path / "full" / "model.safetensors"
+    train(_config(synthetic_dataset, tiny_config, full, steps=4, shift_pixels=1), progress=False)
+
+    cut = tmp_path / "cut" / "model.safetensors"
+    save = trainer.save_train_state
+
+    def save_then_crash(cfg: TrainConfig, step: int, *args: object, **kwargs: object) -> None:
+        save(cfg, step, *args, **kwargs)  # type: ignore[arg-type]
+        if step == 2:
+            raise _Interrupted
+
+    monkeypatch.setattr(trainer, "save_train_state", save_then_crash)
+    with pytest.raises(_Interrupted):
+        train(_config(synthetic_dataset, tiny_config, cut, steps=4, shift_pixels=1), progress=False)
+    monkeypatch.undo()
+    assert json.loads(train_state_paths(cut)[1].read_text())["step"] == 2 and not cut.exists()
+    resumed = train(_config(synthetic_dataset, tiny_config, cut, steps=4, shift_pixels=1, resume=True), progress=False)
+    assert [h[0] for h in resumed.history] == [1, 2, 3, 4]
+    a, b = safetensors.torch.load_file(full), safetensors.torch.load_file(cut)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="batch_size was 4 when the state was saved, now 2"):
+        train(_config(synthetic_dataset, tiny_config, cut, steps=6, batch_size=2, resume=True), progress=False)
+
+
+def test_fine_tuning_from_a_checkpoint_adapts_the_vlm_through_low_rank_updates_only(
+    synthetic_dataset: Path, tiny_config: Path, tmp_path: Path
+) -> None:
+    from oasis_server.checkpoint import init_checkpoint
+
+    start = init_checkpoint(tiny_config, tmp_path / "start.safetensors", seed=5)
+    out = tmp_path / "tuned.safetensors"
+    train(_config(synthetic_dataset, tiny_config, out, steps=3, init=str(start), lora_rank=2, lr=5e-2), progress=False)
+    before, after = safetensors.torch.load_file(start), safetensors.torch.load_file(out)
+    assert before.keys() == after.keys()  # merged: no LoRA tensors left
+    delta = after["vlm.llm.layers.0.mlp.up_proj.weight"] - before["vlm.llm.layers.0.mlp.up_proj.weight"]
+    assert 0 < torch.linalg.matrix_rank(delta) <= 2
+    assert torch.equal(after["vlm.llm.norm.weight"], before["vlm.llm.norm.weight"])  # not a Linear: frozen
+    frozen_depth = "depth.backbone.blocks.0.attn.qkv.weight"
+    assert torch.equal(after[frozen_depth], before[frozen_depth])
+    assert not torch.equal(after["decoder.head.weight"], before["decoder.head.weight"])  # the heads train fully
+    provenance = load_checkpoint(out).train
+    assert provenance["init"] == "start.safetensors" and provenance["lora"]["rank"] == 2
+
+
+def test_without_trajectory_the_decoder_reads_h3d_and_the_predictor_is_unused(tiny_config: Path) -> None:
+    from oasis_server.model.config import OasisConfig
+
+    config = OasisConfig.from_yaml(tiny_config)
+    plain, ablated = build_model(config, "oasis", 3), build_model(config, "no_traj", 3)
+    assert isinstance(ablated, OasisWithoutTrajectory)
+    assert all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(), ablated.state_dict().values()))
+    b, s = 2, config.image_size
+    inputs = (torch.randn(b, 2, 6, s, s), torch.randn(b, 2, 3, s, s), torch.randint(0, 250, (b, 12)), None,
+              torch.randn(b, 7))  # fmt: skip
+    out = ablated.train()(*inputs)
+    assert out.actions.shape == (b, 8, 7) and torch.equal(out.trajectory, torch.zeros(b, 8, 6))
+    out.actions.sum().backward()
+    assert all(p.grad is None for p in ablated.predictor.parameters())
+    assert ablated.decoder.state_proj.weight.grad is not None and ablated.vlm.projector.fc1.weight.grad is not None
+    assert not torch.allclose(plain.eval()(*inputs).actions, ablated.eval()(*inputs).actions)
+
+
+def _mock_robot() -> MockRobot:
+    return MockRobot(RobotConfig.from_yaml(REPO / "configs/robot/mock.yaml"), seed=0)
+
+
+def test_evaluator_tells_the_expert_from_a_policy_that_never_moves() -> None:
+    robot = _mock_robot()
+    results = evaluate(robot, {EXPERT: run_expert_episode, ZERO: policy_runner(ZeroActionPolicy(CAMERAS))}, 3, 900,
+                       progress=False)  # fmt: skip
+    assert [r.family for r in results[EXPERT]] == ["put_in_bowl", "push", "stack"]
+    assert [r.seed for r in results[ZERO]] == [900, 901, 902]
+    assert all(r.success for r in results[EXPERT]) and not any(r.success for r in results[ZERO])
+    assert all(r.steps == robot.settings.episode_steps for r in results[ZERO])
+    table = format_table(results)
+    assert "overall" in table and "3/3 100%" in table and "0/3 0%" in table
+
+
+def test_oasis_train_cli_records_trains_and_resumes(tmp_path: Path, tiny_config: Path) -> None:
+    recipe = {"dataset": str(tmp_path / "demos"), "model_config": str(tiny_config), "batch_size": 4,
+              "warmup_steps": 1, "save_every": 2, "threads": 1,
+              "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 77,
+                         "image_size": 28}}  # fmt: skip
+    (tmp_path / "recipe.yaml").write_text(yaml.safe_dump(recipe))
+    out = tmp_path / "m.safetensors"
+    exe = Path(sys.executable).with_name("oasis-train")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    first = subprocess.run([str(exe), "--recipe", str(tmp_path / "recipe.yaml"), "--out", str(out), "--steps", "2"],
+                           capture_output=True, text=True, timeout=180, env=env)  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    assert f"wrote {out} (2 steps" in first.stdout
+    info = json.loads((tmp_path / "demos/meta/info.json").read_text())
+    assert info["total_episodes"] == 2 and info["features"]["observation.images.cam_high"]["shape"] == [28, 28, 3]
+    # The resume runs in-process (one torch import per test is enough).
+    from oasis_server.cli import train_main
+
+    argv = ["--recipe", str(tmp_path / "recipe.yaml"), "--out", str(out), "--steps", "3", "--resume", "--quiet"]
+    assert train_main(argv) == 0
+    assert json.loads(train_state_paths(out)[1].read_text())["step"] == 3
+    assert load_checkpoint(out).train["dataset_seeds"] == [77, 78]
+
+
+def test_oasis_train_cli_names_missing_options(capsys: pytest.CaptureFixture[str]) -> None:
+    from oasis_server.cli import train_main
+
+    with pytest.raises(SystemExit) as exit_info:
+        train_main(["--dataset", "somewhere"])
+    assert exit_info.value.code == 2 and "missing --config, --out" in capsys.readouterr().err
