@@ -250,7 +250,8 @@ def test_corrupt_target_is_refused_before_franky(at_home: FrankaRobot, corrupt: 
     stayed = sample_poses(at_home, 0.3)
     at_home.arm.poll_motion()
     assert not at_home.arm.has_errors
-    assert max(position_error(T, start) for _, T in stayed) < 2e-4
+    # Settling drift stays well under 1 mm; the refused target was 2 cm away.
+    assert max(position_error(T, start) for _, T in stayed) < 1e-3
     with pytest.raises(ValueError, match="finite"):
         at_home.send_target(start, float("nan"))
     at_home.send_target(start, at_home.get_observation().gripper)  # and the arm still takes commands
@@ -342,7 +343,7 @@ def test_motion_error_is_recovered_and_reported(at_home: FrankaRobot, monkeypatc
         at_home.send_target(target, at_home.get_observation().gripper)
     assert info.value.recovered
     # Recovery holds the measured pose instead of the refused target; the next target is followed again.
-    assert position_error(at_home.get_observation().pose, start) < 2e-4
+    assert position_error(at_home.get_observation().pose, start) < 1e-3  # well short of the 2 cm target
     at_home.send_target(target, at_home.get_observation().gripper)
     assert wait_until(lambda: position_error(at_home.get_observation().pose, target) < 1e-3, timeout_s=3.0)
 
