@@ -262,3 +262,29 @@ class Watchdog:
         if self._horizon_end is not None and now > self._horizon_end:
             return f"chunk past horizon: the plan ended {(now - self._horizon_end) * 1000:.0f} ms ago"
         return None
+
+
+# A rotation block further than this from orthonormal is a corrupted command, not rounding.
+_ORTHONORMAL_TOL = 1e-3
+
+
+def checked_target(pose: np.ndarray, gripper: float, safety: SafetyConfig) -> tuple[np.ndarray, float, bool]:
+    """Validate a command and clamp its position into the workspace: (pose 4x4 float64, gripper 0..1, clamped).
+
+    Raises ValueError for a non-finite or malformed command: such a command must never reach the arm.
+    """
+    T = np.array(pose, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"target pose must be a 4x4 matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)) or not np.isfinite(gripper):
+        raise ValueError("target refused: pose or gripper command is not finite (NaN/inf)")
+    rot = T[:3, :3]
+    if np.max(np.abs(rot.T @ rot - np.eye(3))) > _ORTHONORMAL_TOL or np.linalg.det(rot) < 0.0:
+        raise ValueError("target refused: the pose's rotation block is not a rotation matrix")
+    if np.any(T[3] != (0.0, 0.0, 0.0, 1.0)):
+        raise ValueError("target refused: the pose's last row must be [0, 0, 0, 1]")
+    position = T[:3, 3]
+    clamped_position = np.clip(position, safety.workspace_min, safety.workspace_max)
+    clamped = bool(np.any(clamped_position != position))
+    T[:3, 3] = clamped_position
+    return T, float(np.clip(gripper, 0.0, 1.0)), clamped

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any, Protocol
 
 import numpy as np
+
+from oasis_client.cameras import Frame
 
 
 @dataclass
@@ -104,3 +107,29 @@ class Robot(Protocol):
         ...
 
     def disconnect(self) -> None: ...
+
+
+class FrameSource(Protocol):
+    """What the adapters need of a camera (``oasis_client.cameras`` sources, or a synthetic one in tests)."""
+
+    def latest(self) -> Frame | None: ...
+
+
+def read_frames(cameras: Mapping[str, FrameSource]) -> dict[str, np.ndarray]:
+    """The newest RGB frame of each camera; a camera without a frame yet is an error (never a stale policy input)."""
+    images = {}
+    for name, source in cameras.items():
+        frame = source.latest()
+        if frame is None:
+            raise RuntimeError(f"camera {name!r} has not delivered a frame yet")
+        images[name] = frame[0]
+    return images
+
+
+def check_camera_names(config: RobotConfig, cameras: Mapping[str, FrameSource]) -> None:
+    """The injected sources must be exactly the configured cameras (names are the policy's inputs)."""
+    configured = {c.name for c in config.cameras}
+    if configured != set(cameras):
+        raise ValueError(
+            f"{config.robot}: configured cameras {sorted(configured)} but got sources for {sorted(cameras)}"
+        )

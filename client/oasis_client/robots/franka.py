@@ -12,12 +12,12 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from types import SimpleNamespace
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from oasis_client.cameras import Frame
-from oasis_client.robots.base import RobotConfig, RobotObservation, SafetyConfig
+from oasis_client.robots.base import FrameSource, RobotConfig, RobotObservation, check_camera_names, read_frames
+from oasis_client.safety import checked_target
 
 log = logging.getLogger(__name__)
 
@@ -26,16 +26,8 @@ FRANKY_INSTALL_HINT = (
     "server version 10; older FR3 firmware and the Panda need a matching franky-control wheel)"
 )
 
-# A rotation block further than this from orthonormal is a corrupted command, not rounding.
-_ORTHONORMAL_TOL = 1e-3
 # Between connection attempts while the robot (or franky-sim) is still starting.
 _CONNECT_RETRY_S = 0.2
-
-
-class FrameSource(Protocol):
-    """What the adapters need of a camera (``oasis_client.cameras`` sources, or a synthetic one in tests)."""
-
-    def latest(self) -> Frame | None: ...
 
 
 class FrankaError(RuntimeError):
@@ -44,48 +36,6 @@ class FrankaError(RuntimeError):
     def __init__(self, message: str, recovered: bool = False) -> None:
         super().__init__(message)
         self.recovered = recovered  # True: errors were cleared and the arm holds its measured pose
-
-
-def checked_target(pose: np.ndarray, gripper: float, safety: SafetyConfig) -> tuple[np.ndarray, float, bool]:
-    """Validate a command and clamp its position into the workspace: (pose 4x4 float64, gripper 0..1, clamped).
-
-    Raises ValueError for a non-finite or malformed command: such a command must never reach the arm.
-    """
-    T = np.array(pose, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"target pose must be a 4x4 matrix, got shape {T.shape}")
-    if not np.all(np.isfinite(T)) or not np.isfinite(gripper):
-        raise ValueError("target refused: pose or gripper command is not finite (NaN/inf)")
-    rot = T[:3, :3]
-    if np.max(np.abs(rot.T @ rot - np.eye(3))) > _ORTHONORMAL_TOL or np.linalg.det(rot) < 0.0:
-        raise ValueError("target refused: the pose's rotation block is not a rotation matrix")
-    if np.any(T[3] != (0.0, 0.0, 0.0, 1.0)):
-        raise ValueError("target refused: the pose's last row must be [0, 0, 0, 1]")
-    position = T[:3, 3]
-    clamped_position = np.clip(position, safety.workspace_min, safety.workspace_max)
-    clamped = bool(np.any(clamped_position != position))
-    T[:3, 3] = clamped_position
-    return T, float(np.clip(gripper, 0.0, 1.0)), clamped
-
-
-def read_frames(cameras: Mapping[str, FrameSource]) -> dict[str, np.ndarray]:
-    """The newest RGB frame of each camera; a camera without a frame yet is an error (never a stale policy input)."""
-    images = {}
-    for name, source in cameras.items():
-        frame = source.latest()
-        if frame is None:
-            raise RuntimeError(f"camera {name!r} has not delivered a frame yet")
-        images[name] = frame[0]
-    return images
-
-
-def check_camera_names(config: RobotConfig, cameras: Mapping[str, FrameSource]) -> None:
-    """The injected sources must be exactly the configured cameras (names are the policy's inputs)."""
-    configured = {c.name for c in config.cameras}
-    if configured != set(cameras):
-        raise ValueError(
-            f"{config.robot}: configured cameras {sorted(configured)} but got sources for {sorted(cameras)}"
-        )
 
 
 @dataclass(frozen=True)

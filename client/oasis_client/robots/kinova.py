@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from oasis_client.robots.base import RobotConfig, RobotObservation
-from oasis_client.robots.franka import FrameSource, check_camera_names, checked_target, read_frames
+from oasis_client.robots.base import FrameSource, RobotConfig, RobotObservation, check_camera_names, read_frames
+from oasis_client.safety import checked_target
 from oasis_client.se3 import so3_log
 
 log = logging.getLogger(__name__)
