@@ -2,14 +2,26 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from collections.abc import Mapping
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
 from oasis_client.cameras import Frame
+
+
+_Settings = TypeVar("_Settings")
+
+
+def adapter_settings(cls: type[_Settings], adapter: Mapping[str, Any], robot: str) -> _Settings:
+    """Build an adapter's settings dataclass from the config's ``adapter:`` map, refusing keys it does not know."""
+    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = set(adapter) - known
+    if unknown:
+        raise ValueError(f"{robot} adapter: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+    return cls(**adapter)
 
 
 @dataclass

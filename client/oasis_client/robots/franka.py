@@ -10,13 +10,20 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
-from oasis_client.robots.base import FrameSource, RobotConfig, RobotObservation, check_camera_names, read_frames
+from oasis_client.robots.base import (
+    FrameSource,
+    RobotConfig,
+    RobotObservation,
+    adapter_settings,
+    check_camera_names,
+    read_frames,
+)
 from oasis_client.safety import checked_target
 
 log = logging.getLogger(__name__)
@@ -53,13 +60,9 @@ class FrankaSettings:
 
     @classmethod
     def from_adapter(cls, adapter: Mapping[str, Any]) -> FrankaSettings:
-        known = {f.name for f in fields(cls)}
-        unknown = set(adapter) - known
-        if unknown:
-            raise ValueError(f"franka adapter: unknown keys {sorted(unknown)} (known: {sorted(known)})")
         if "host" not in adapter:
             raise ValueError("franka adapter: missing key 'host' (the FCI address of the robot)")
-        settings = cls(**adapter)
+        settings = adapter_settings(cls, adapter, "franka")
         if not 0.0 < settings.dynamics_factor <= 1.0:
             raise ValueError(f"franka adapter: dynamics_factor must be in (0, 1], got {settings.dynamics_factor}")
         return settings

@@ -14,13 +14,20 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
-from oasis_client.robots.base import FrameSource, RobotConfig, RobotObservation, check_camera_names, read_frames
+from oasis_client.robots.base import (
+    FrameSource,
+    RobotConfig,
+    RobotObservation,
+    adapter_settings,
+    check_camera_names,
+    read_frames,
+)
 from oasis_client.safety import checked_target
 from oasis_client.se3 import so3_log
 
@@ -61,11 +68,7 @@ class KinovaSettings:
 
     @classmethod
     def from_adapter(cls, adapter: Mapping[str, Any]) -> KinovaSettings:
-        known = {f.name for f in fields(cls)}
-        unknown = set(adapter) - known
-        if unknown:
-            raise ValueError(f"kinova adapter: unknown keys {sorted(unknown)} (known: {sorted(known)})")
-        settings = cls(**adapter)
+        settings = adapter_settings(cls, adapter, "kinova")
         if not 0.0 < settings.gain <= 1.0:
             raise ValueError(f"kinova adapter: gain must be in (0, 1], got {settings.gain}")
         if settings.watchdog_s <= 0.0 or settings.max_speed_m_s <= 0.0 or settings.max_rotation_speed_deg_s <= 0.0:
