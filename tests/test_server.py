@@ -288,8 +288,12 @@ def test_upgrade_without_the_right_token_is_refused_with_401(secured) -> None:
 
 def test_frame_over_the_limit_closes_with_1009_and_others_keep_serving(secured, peer) -> None:
     with peer(secured.stream_url, TOKEN) as other, peer(secured.stream_url, TOKEN) as p:
-        p.send(b"\x00" * (1536 << 10))
-        assert closed_code(p.ws) == 1009
+        try:
+            p.send(b"\x00" * (1536 << 10))
+        except ConnectionClosed as closed:  # the server may refuse the frame before the client has finished sending it
+            assert closed.rcvd is not None and closed.rcvd.code == 1009
+        else:
+            assert closed_code(p.ws) == 1009
         assert isinstance(other.request(wire.Ping(2.0)), wire.Pong)
     poll_until(lambda: metric(secured.get("/metrics")[1], 'oasis_errors_total{code="too_large"}') == 1)
 
