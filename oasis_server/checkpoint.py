@@ -28,6 +28,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from oasis_client import se3
 from oasis_server.model.config import IMAGENET_MEAN, IMAGENET_STD, OasisConfig
 from oasis_server.tokenizer import build_byte_tokenizer, tokenizer_from_json
 
@@ -58,6 +59,16 @@ class CheckpointError(Exception):
 # --- normalisation ---------------------------------------------------------------------------------------
 
 _NORM_EPS = 1e-8  # the epsilon of VLA-Adapter's formulas (REFERENCE §2); keeps constant dims finite
+
+
+def model_state(state: np.ndarray) -> np.ndarray:
+    """State (..., 7) [position, axis-angle, gripper] as the model sees it: the axis-angle folded at pi
+    (:func:`oasis_client.se3.fold_rotvec`), so a downward gripper's small turns are small input changes.
+    Other state widths pass through unchanged."""
+    state = np.asarray(state)
+    if state.shape[-1] != 7:
+        return state
+    return np.concatenate([state[..., :3], se3.fold_rotvec(state[..., 3:6]), state[..., 6:]], axis=-1)
 
 
 @dataclass
@@ -150,8 +161,8 @@ class Normalization:
         return cls.from_stats(json.loads(text))
 
     def normalize_state(self, state: np.ndarray) -> np.ndarray:
-        """Raw state (..., state_dim) -> [-1, 1]."""
-        scaled = 2.0 * (state - self.state_q01) / (self.state_q99 - self.state_q01 + _NORM_EPS) - 1.0
+        """Raw state (..., state_dim) -> [-1, 1], its rotation first made continuous (:func:`model_state`)."""
+        scaled = 2.0 * (model_state(state) - self.state_q01) / (self.state_q99 - self.state_q01 + _NORM_EPS) - 1.0
         return np.clip(scaled, -1.0, 1.0).astype(np.float32)
 
     def unnormalize_actions(self, actions: np.ndarray) -> np.ndarray:

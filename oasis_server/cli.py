@@ -8,6 +8,7 @@ import sys
 from typing import TYPE_CHECKING, Any
 
 from oasis_client.viz import RerunSink, add_rerun_argument, parse_rerun_spec
+from oasis_server import BUNDLED_CHECKPOINT
 
 if TYPE_CHECKING:
     from oasis_server.viz import InferenceViz
@@ -106,7 +107,10 @@ def _serve_parser() -> argparse.ArgumentParser:
         description="Serve an OASIS checkpoint over WebSocket: /v1/stream (native protocol v1), / (openpi), "
         "GET /healthz /readyz /metadata /metrics.",
     )
-    parser.add_argument("--ckpt", help="checkpoint file (model.safetensors)")
+    parser.add_argument(
+        "--ckpt",
+        help="checkpoint file (model.safetensors; default: the bundled oasis-tiny-mock, trained on the mock robot)",
+    )
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8000, help="port to bind; 0 picks a free one (default 8000)")
     parser.add_argument("--token", help="bearer token clients must send (default: env OASIS_TOKEN)")
@@ -168,7 +172,9 @@ def serve_main(argv: list[str] | None = None) -> int:
     parser = _serve_parser()
     args = parser.parse_args(argv)
     if args.ckpt is None:
-        parser.error("--ckpt is required (serving a bundled checkpoint comes later)")
+        if not BUNDLED_CHECKPOINT.is_file():
+            parser.error(f"no --ckpt given and the bundled checkpoint {BUNDLED_CHECKPOINT} is missing from this install")
+        args.ckpt = str(BUNDLED_CHECKPOINT)
     if not os.path.isfile(args.ckpt):
         parser.error(f"--ckpt {args.ckpt}: no such file")
     try:

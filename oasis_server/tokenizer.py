@@ -1,11 +1,14 @@
 """Tokenizers and the Prismatic/Qwen prompt.
 
-Real checkpoints carry Qwen2.5's `tokenizer.json` (loaded with `tokenizer_from_json`); tests and the tiny
-model use `build_byte_tokenizer`, a deterministic byte-level BPE with no merges (one token per UTF-8 byte)
-plus Qwen's three special tokens, so prompts are tokenised by the same code path either way.
+Real checkpoints carry Qwen2.5's `tokenizer.json` (loaded with `tokenizer_from_json`); random-weight test models
+use `build_byte_tokenizer`, a deterministic byte-level BPE with no merges (one token per UTF-8 byte), and models
+trained from scratch `build_word_tokenizer` (a token per word of their tasks). All carry Qwen's three special
+tokens, so prompts are tokenised by the same code path either way.
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers
 
@@ -37,6 +40,30 @@ def build_byte_tokenizer() -> Tokenizer:
     tok = Tokenizer(models.BPE(vocab=vocab, merges=[]))
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
     tok.decoder = decoders.ByteLevel()
+    tok.add_special_tokens([AddedToken(t, special=True, normalized=False) for t in SPECIAL_TOKENS])
+    return tok
+
+
+UNKNOWN_WORD = "[UNK]"
+
+
+def build_word_tokenizer(instructions: Iterable[str]) -> Tokenizer:
+    """One token per word or punctuation run of the prompt (template + the given instructions, lower-cased),
+    id 0 = [UNK] for any other word, then Qwen's three special tokens.
+
+    For models trained from scratch: without pretraining a byte-level prompt is ~190 tokens of which the
+    instruction is a few bytes, while this one is ~45 tokens and each colour or verb is one of them.
+    """
+    splitter = pre_tokenizers.Whitespace()  # runs of \w, runs of other non-space characters
+    words: set[str] = set()
+    for instruction in instructions:
+        text = prompt_text(instruction)
+        for special in SPECIAL_TOKENS:
+            text = text.replace(special, " ")
+        words.update(piece for piece, _ in splitter.pre_tokenize_str(text))
+    vocab = {UNKNOWN_WORD: 0, **{word: i for i, word in enumerate(sorted(words), start=1)}}
+    tok = Tokenizer(models.WordLevel(vocab=vocab, unk_token=UNKNOWN_WORD))
+    tok.pre_tokenizer = splitter
     tok.add_special_tokens([AddedToken(t, special=True, normalized=False) for t in SPECIAL_TOKENS])
     return tok
 

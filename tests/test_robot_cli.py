@@ -120,6 +120,11 @@ def test_sync_mode_with_jpeg_and_a_rerun_recording(server: Any, tmp_path: Path) 
         summary = fields(line)
         assert int(summary["steps"]) == 30 and int(summary["chunks"]) >= 1
     assert re.search(r"^total: episodes=2 success=\d/2", result.stdout, re.M), result.stdout
+    # The families in turn, each beside the expert and the zero-action policy on the same scene and task.
+    assert re.search(r"^task +\S.* +scripted expert +zero-action$", result.stdout, re.M), result.stdout
+    for family in ("put_in_bowl", "push"):
+        assert re.search(rf"^{family} +\d/1 \d+% +1/1 100% +0/1 0%$", result.stdout, re.M), result.stdout
+    assert re.search(r"^overall +\d/2 \d+% +2/2 100% +0/2 0%$", result.stdout, re.M), result.stdout
 
     from rerun.chunk import RrdReader
 

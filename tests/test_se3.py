@@ -107,6 +107,25 @@ def test_log_of_half_turns_about_coordinate_axes() -> None:
     np.testing.assert_array_equal(se3.so3_log(np.eye(3)), np.zeros(3))
 
 
+@given(rotvecs(0.0, math.pi))
+def test_fold_rotvec_keeps_the_rotation(rotvec: np.ndarray) -> None:
+    folded = se3.fold_rotvec(rotvec)
+    np.testing.assert_allclose(se3.so3_exp(folded), se3.so3_exp(rotvec), atol=1e-12)
+    assert np.linalg.norm(folded) <= math.pi + 0.5 + 1e-12
+    if np.linalg.norm(rotvec) < math.pi - 0.5 or rotvec[0] >= 0.0:
+        np.testing.assert_array_equal(folded, rotvec)
+
+
+def test_fold_rotvec_is_continuous_for_a_gripper_pointing_down() -> None:
+    # A half turn about x, and 1 mrad either side of it: so3_log's vector jumps from ~+pi x to ~-pi x.
+    down = np.diag([1.0, -1.0, -1.0])
+    tilts = [se3.so3_exp(np.array([tilt, 0.0, 0.0])) @ down for tilt in (-1e-3, 0.0, 1e-3)]
+    raw = se3.so3_log(np.stack(tilts))
+    assert np.ptp(raw[:, 0]) > 6.0  # the jump the fold removes
+    folded = se3.fold_rotvec(raw)
+    assert np.abs(np.diff(folded, axis=0)).max() < 2e-3
+
+
 @given(st.lists(rotvecs(0.0, math.pi), min_size=1, max_size=6))
 def test_so3_is_batched(rotvec_list: list[np.ndarray]) -> None:
     batch = np.stack(rotvec_list).reshape(len(rotvec_list), 1, 3)

@@ -17,20 +17,13 @@ from oasis_client import se3
 from oasis_client.recording import DatasetWriter
 from oasis_client.robots.base import CameraConfig, RobotConfig
 from oasis_client.robots.mock import MockRobot
+from oasis_client.robots.mock_eval import EXPERT, ZERO, format_table, run_expert_episode, run_zero_action_episode
 
 from oasis_server.checkpoint import load_checkpoint
 from oasis_server.policy import Observation, Policy
 from oasis_server.tokenizer import tokenizer_from_json
 from oasis_server.train.dataset import MIN_RANGE, DemonstrationDataset
-from oasis_server.train.evaluate import (
-    EXPERT,
-    ZERO,
-    ZeroActionPolicy,
-    evaluate,
-    format_table,
-    policy_runner,
-    run_expert_episode,
-)
+from oasis_server.train.evaluate import evaluate
 from oasis_server.train import trainer
 from oasis_server.train.lora import LoRALinear, apply_lora, merge_lora
 from oasis_server.train.trainer import OasisWithoutTrajectory, TrainConfig, build_model, lr_at, train, train_state_paths
@@ -275,8 +268,7 @@ def _mock_robot() -> MockRobot:
 
 def test_evaluator_tells_the_expert_from_a_policy_that_never_moves() -> None:
     robot = _mock_robot()
-    results = evaluate(robot, {EXPERT: run_expert_episode, ZERO: policy_runner(ZeroActionPolicy(CAMERAS))}, 3, 900,
-                       progress=False)  # fmt: skip
+    results = evaluate(robot, {EXPERT: run_expert_episode, ZERO: run_zero_action_episode}, 3, 900, progress=False)
     assert [r.family for r in results[EXPERT]] == ["put_in_bowl", "push", "stack"]
     assert [r.seed for r in results[ZERO]] == [900, 901, 902]
     assert all(r.success for r in results[EXPERT]) and not any(r.success for r in results[ZERO])
@@ -315,3 +307,17 @@ def test_oasis_train_cli_names_missing_options(capsys: pytest.CaptureFixture[str
     with pytest.raises(SystemExit) as exit_info:
         train_main(["--dataset", "somewhere"])
     assert exit_info.value.code == 2 and "missing --config, --out" in capsys.readouterr().err
+
+
+def test_a_model_trained_from_scratch_reads_its_tasks_word_by_word() -> None:
+    from oasis_server.tokenizer import UNKNOWN_WORD, prompt_ids, prompt_text
+
+    tasks = ["put the red block in the bowl", "push the blue block to the left"]
+    tokenizer = trainer.scratch_tokenizer(tasks, vocab_size=320)
+    ids = prompt_ids(tokenizer, "Put the red block in the bowl")
+    assert len(ids) < 45  # the byte tokenizer needs ~190 for the same prompt
+    tokens = tokenizer.encode(prompt_text("put the red block in the bowl")).tokens
+    assert {"red", "block", "bowl"} <= set(tokens) and UNKNOWN_WORD not in tokens
+    assert tokenizer.encode(prompt_text("put the orange block in the bowl")).tokens.count(UNKNOWN_WORD) == 1
+    with pytest.raises(ValueError, match="more than the model's vocab_size 10"):
+        trainer.scratch_tokenizer(tasks, vocab_size=10)

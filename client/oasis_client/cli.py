@@ -26,6 +26,7 @@ from oasis_client import __version__, wire
 from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, StreamClient, stream_url
 from oasis_client.executor import MODES, ChunkExecutor
 from oasis_client.robots.base import Robot, RobotConfig
+from oasis_client.robots.mock_scene import FAMILIES
 from oasis_client.runner import EpisodeRunner, EpisodeSummary, StatusLine
 from oasis_client.safety import Safety
 from oasis_client.viz import ExecutionViz, add_rerun_argument, new_recording_id, parse_rerun_spec
@@ -65,7 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--server", required=True, metavar="ws://HOST:PORT", help="oasis-serve address")
     run.add_argument("--robot", required=True, choices=ROBOTS)
     run.add_argument("--config", help="robot config YAML (default: configs/robot/<robot's file>)")
-    run.add_argument("--instruction", help="the task; the mock samples one per episode without it")
+    run.add_argument("--instruction", help="the task (the mock: an instruction or a family; default: the "
+                     "families in turn, each on a fresh scene)")
     run.add_argument("--mode", choices=MODES, default="stream", help="chunk execution (default stream)")
     run.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
     run.add_argument("--seed", type=int, default=0, help="mock scene seed; episode i uses seed + i (default 0)")
@@ -263,7 +265,7 @@ def check_mock_instruction(instruction: str | None) -> None:
     """The mock can only judge its own tasks: an instruction must be one of them (or a family name)."""
     if instruction is None:
         return
-    from oasis_client.robots.mock_scene import FAMILIES, MockTask
+    from oasis_client.robots.mock_scene import MockTask
 
     if instruction in FAMILIES:
         return
@@ -365,6 +367,8 @@ def run_command(args: argparse.Namespace) -> int:
             return EXIT_FAILED
     if len(summaries) > 1:
         print(totals_line(summaries), flush=True)
+    if simulated and summaries:
+        print(mock_success_table(args, summaries, hello.model.get("name") or "policy"), flush=True)
     if summaries and summaries[-1].stopped == "interrupted":
         print("oasis-robot: interrupted: the robot holds; disconnected", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -387,8 +391,8 @@ def run_episodes(
         if simulated:
             from oasis_client.robots.mock import MockRobot
 
-            # The mock samples (or poses) the task and reports whether it was done.
-            instruction = cast(MockRobot, robot).reset(task=args.instruction, seed=args.seed + index)
+            # The mock poses the task and reports whether it was done.
+            instruction = cast(MockRobot, robot).reset(task=mock_task(args, index), seed=args.seed + index)
         else:
             instruction = args.instruction
             if index > 0 and sys.stdin.isatty():
@@ -409,6 +413,30 @@ def run_episodes(
         if summary.stopped == "interrupted":
             break
     return summaries
+
+
+def mock_success_table(args: argparse.Namespace, summaries: Sequence[EpisodeSummary], policy: str) -> str:
+    """Success per task: the served policy's episodes beside the scripted expert and a zero-action policy, both
+    run here (in simulated time) on the same scenes and tasks."""
+    from oasis_client.robots.mock import MockRobot
+    from oasis_client.robots.mock_eval import EXPERT, EpisodeResult, format_table, run_baselines
+
+    config = load_config("mock", args.config)
+    config.adapter["advance_on_command"] = True
+    robot = MockRobot(config)
+    episodes = [(args.seed + i, mock_task(args, i)) for i in range(len(summaries))]
+    baselines = run_baselines(robot, episodes)
+    expert = baselines[EXPERT]
+    if [r.instruction for r in expert] != [s.instruction for s in summaries]:
+        raise CliError("the baselines drew other tasks than the run did (the mock is not deterministic per seed)")
+    served = [EpisodeResult(r.seed, r.family, r.instruction, bool(s.success), s.steps) for r, s in zip(expert, summaries)]
+    return format_table({policy: served, **baselines})
+
+
+def mock_task(args: argparse.Namespace, index: int) -> str:
+    """What episode ``index`` asks of the mock: ``--instruction``, else the task families in turn (as the recorder
+    and the evaluator do, so that a run of 3k episodes is balanced)."""
+    return args.instruction or FAMILIES[index % len(FAMILIES)]
 
 
 def totals_line(summaries: Sequence[EpisodeSummary]) -> str:

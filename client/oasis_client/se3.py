@@ -121,6 +121,21 @@ def _log_near_pi(rot: np.ndarray, cos: np.ndarray, w: np.ndarray) -> np.ndarray:
     return theta[:, None] * axis
 
 
+def fold_rotvec(rotvec: np.ndarray, margin: float = 0.5) -> np.ndarray:
+    """(..., 3) axis-angle -> the same rotations, continuous across the pi boundary (for learned models).
+
+    :func:`so3_log` flips the sign of the vector as a rotation passes through pi, and a gripper pointing down
+    sits exactly there. Within ``margin`` of pi, vectors whose x component is negative are replaced by the
+    equivalent vector (angle - 2 pi) * axis, so nearby rotations get nearby vectors (angles up to pi + margin).
+    The seam moves to rotations about axes perpendicular to x, far from the usual tool orientations.
+    """
+    rotvec = _as_array(rotvec, (3,), "fold_rotvec")
+    theta = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    fold = (theta > np.pi - margin) & (theta <= np.pi) & (rotvec[..., :1] < 0.0)
+    folded = rotvec * (1.0 - 2.0 * np.pi / np.where(fold, theta, 1.0))
+    return np.where(fold, folded, rotvec).astype(np.result_type(rotvec, np.float32), copy=False)
+
+
 def rotation_angle(rot: np.ndarray) -> np.ndarray:
     """(..., 3, 3) -> (...) rotation angle in [0, pi]."""
     return np.linalg.norm(so3_log(rot), axis=-1)

@@ -25,6 +25,22 @@ def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.T
     return x * cos + torch.cat([-second, first], dim=-1) * sin
 
 
+def sincos_2d(grid_h: int, grid_w: int, dim: int) -> torch.Tensor:
+    """(grid_h * grid_w, dim) 2-D sine-cosine position codes, row-major: a quarter of the channels each for
+    sin/cos of the row and of the column, at geometric frequencies (wavelengths 2 pi .. 200 pi patches).
+
+    Random-initialised ViTs start from these instead of 0.02-scale noise (which is ~30x smaller than the patch
+    embeddings), so where a thing is in the image is readable from the first step; pretrained weights replace them.
+    """
+    quarter = dim // 4
+    freqs = 1.0 / 100.0 ** (torch.arange(quarter, dtype=torch.float32) / max(1, quarter))
+    rows, cols = torch.meshgrid(torch.arange(grid_h, dtype=torch.float32), torch.arange(grid_w, dtype=torch.float32),
+                                indexing="ij")  # fmt: skip
+    rows, cols = rows.reshape(-1, 1) * freqs, cols.reshape(-1, 1) * freqs
+    codes = torch.cat([rows.sin(), rows.cos(), cols.sin(), cols.cos()], dim=1)
+    return F.pad(codes, (0, dim - codes.shape[1]))
+
+
 class Attention(nn.Module):
     """Multi-head attention; self-attention when `context` is None (then RoPE applies)."""
 

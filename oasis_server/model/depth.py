@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .blocks import Mlp
+from .blocks import Mlp, sincos_2d
 from .config import DepthConfig
 
 BLOCK_EPS = 1e-6  # blocks' LayerNorms
@@ -106,6 +106,8 @@ class DinoV2Backbone(nn.Module):
         )
         self.norm = nn.LayerNorm(dim, eps=FINAL_NORM_EPS)
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        with torch.no_grad():
+            self.pos_embed[0, 1:] = sincos_2d(cfg.pos_grid, cfg.pos_grid, dim)
         nn.init.normal_(self.cls_token, std=1e-6)
         # Resampled pos_embed per grid, valid while the parameter is unchanged (same storage and version).
         self._pos_cache: dict[tuple[int, int], tuple[_PosKey, torch.Tensor]] = {}

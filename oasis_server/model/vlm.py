@@ -11,17 +11,24 @@ from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 from transformers import Qwen2Config, Qwen2Model
 
+from .blocks import sincos_2d
 from .config import LLMConfig, OasisConfig, VisionTowerConfig
 
 
 def build_tower(cfg: VisionTowerConfig, image_size: int) -> VisionTransformer:
-    """The timm ViT with the constructor args of `cfg.timm_id` (`num_classes=0`, random init)."""
-    return VisionTransformer(
+    """The timm ViT with the constructor args of `cfg.timm_id` (`num_classes=0`), random init but for 2-D
+    sin-cos position embeddings (:func:`sincos_2d`) on the patches."""
+    tower = VisionTransformer(
         img_size=image_size, patch_size=cfg.patch_size, embed_dim=cfg.embed_dim, depth=cfg.depth,
         num_heads=cfg.num_heads, mlp_ratio=cfg.mlp_ratio, init_values=cfg.init_values,
         class_token=cfg.class_token, reg_tokens=cfg.reg_tokens, no_embed_class=cfg.no_embed_class,
         global_pool=cfg.global_pool, num_classes=0,
     )
+    grid_h, grid_w = tower.patch_embed.grid_size
+    with torch.no_grad():
+        # pos_embed rows: the class token's first when it is embedded with the patches, then the patch grid.
+        tower.pos_embed[0, -grid_h * grid_w :] = sincos_2d(grid_h, grid_w, cfg.embed_dim)
+    return tower
 
 
 def tower_tokens(tower: VisionTransformer, tap: int, pixels: torch.Tensor) -> torch.Tensor:

@@ -24,6 +24,7 @@ from typing import Any, Literal
 import numpy as np
 
 from oasis_client import se3
+from oasis_server.checkpoint import model_state
 
 IMAGE_PREFIX = "observation.images."
 PoseSource = Literal["state", "action"]
@@ -358,7 +359,7 @@ class DemonstrationDataset:
         """
         flat_actions = self.actions.reshape(-1, self.actions.shape[-1]).astype(np.float64)
         action_low, action_high = _quantile_bounds(flat_actions)
-        state_low, state_high = _quantile_bounds(self.states[:, :7])
+        state_low, state_high = _quantile_bounds(model_state(self.states[:, :7]))
         return {
             "action": {
                 "q01": action_low.tolist(),

@@ -17,6 +17,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TextIO
@@ -25,6 +26,7 @@ import numpy as np
 import safetensors.torch
 import torch
 import torch.distributed as dist
+from tokenizers import Tokenizer
 from torch import nn
 from torch.utils.data import DistributedSampler
 from tqdm import tqdm
@@ -34,7 +36,7 @@ from oasis_server.model.config import OasisConfig
 from oasis_server.model.losses import oasis_loss
 from oasis_server.model.oasis import OASIS, OasisOutput
 from oasis_server.policy import Policy, resize_image
-from oasis_server.tokenizer import END_OF_TEXT, build_byte_tokenizer, prompt_ids, tokenizer_from_json
+from oasis_server.tokenizer import END_OF_TEXT, build_word_tokenizer, prompt_ids, tokenizer_from_json
 from oasis_server.train.dataset import DemonstrationDataset, load_extrinsic
 from oasis_server.train.export import camera_record, export_checkpoint
 from oasis_server.train.lora import apply_lora, merge_lora
@@ -113,6 +115,17 @@ class OasisWithoutTrajectory(OASIS):
         actions, hidden = self.decoder(torch.cat([h3d, state_token], dim=1), keep)
         trajectory = actions.new_zeros(actions.shape[0], actions.shape[1], 6)
         return OasisOutput(trajectory, actions, hidden)
+
+
+def scratch_tokenizer(tasks: Iterable[str], vocab_size: int) -> Tokenizer:
+    """The word tokenizer of a model trained from scratch (:func:`build_word_tokenizer`), checked to fit it."""
+    tokenizer = build_word_tokenizer(tasks)
+    if tokenizer.get_vocab_size() > vocab_size:
+        raise ValueError(
+            f"the dataset's tasks have {tokenizer.get_vocab_size()} distinct words and tokens, more than the "
+            f"model's vocab_size {vocab_size}: raise llm.vocab_size in the model config"
+        )
+    return tokenizer
 
 
 def build_model(config: OasisConfig, variant: Variant, seed: int) -> OASIS:
@@ -365,12 +378,14 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
         lora = {"rank": cfg.lora_rank, "alpha": cfg.lora_alpha, "wrapped": wrapped}
     else:
         config = OasisConfig.from_yaml(cfg.model_config)
-        tokenizer_json = build_byte_tokenizer().to_str()
+        tokenizer_json = None
         model = build_model(config, cfg.variant, cfg.seed)
         lora = None
     model.train().to(device)
-    tokenizer = tokenizer_from_json(tokenizer_json)
     dataset, dataset_cameras = load_dataset(cfg, config)
+    if tokenizer_json is None:
+        tokenizer_json = scratch_tokenizer(dataset.tasks.values(), config.llm.vocab_size).to_str()
+    tokenizer = tokenizer_from_json(tokenizer_json)
     stats = dataset.normalization_stats()
     normalization = Normalization.from_stats(stats)
     make_batch = BatchMaker(dataset, config, tokenizer, normalization, list(config.cameras), device, cfg.shift_pixels)
