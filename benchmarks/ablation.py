@@ -5,6 +5,7 @@ on the same unseen episodes, beside the scripted expert and the zero-action poli
 Prints success per task family side by side (and the training loss / time of each variant).
 
     python benchmarks/ablation.py [--recipe configs/train/oasis-tiny-mock.yaml] [--steps N] [--episodes 30]
+                                  [--mode stream|sync]
 
 The recipe's ``record:`` block records the demonstrations first if its dataset does not exist yet. Training
 state goes to --work (default: a temporary directory).
@@ -37,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=30, help="closed-loop episodes per policy")
     parser.add_argument("--seed", type=int, default=900_000, help="first evaluation scene seed (unseen in training)")
     parser.add_argument("--robot", default=str(REPO / "configs/robot/mock.yaml"), help="robot config to evaluate on")
+    parser.add_argument("--mode", choices=["stream", "sync"], default="stream",
+                        help="chunk execution: stream (a chunk every tick, like oasis-robot run) or sync (default stream)")
     parser.add_argument("--work", help="directory for the training state (default: a temporary one)")
     args = parser.parse_args(argv)
 
@@ -58,8 +61,9 @@ def main(argv: list[str] | None = None) -> int:
         notes.append(f"{label}: final loss {result.final_loss:.4f}, {result.wall_s:.0f} s")
 
     robot = MockRobot(RobotConfig.from_yaml(args.robot), seed=args.seed)
-    results = evaluate_with_baselines(robot, policies, args.episodes, args.seed)
-    print(f"closed-loop success, {args.episodes} unseen episodes from seed {args.seed} (sync execution)")
+    results = evaluate_with_baselines(robot, policies, args.episodes, args.seed, mode=args.mode)
+    print(f"closed-loop success, {args.episodes} unseen episodes from seed {args.seed} ({args.mode} execution), "
+          f"both variants trained {base.steps} steps on {base.dataset}")
     print(format_table(results))
     print("\n".join(notes))
     return 0

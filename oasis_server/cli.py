@@ -109,7 +109,7 @@ def _serve_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--ckpt",
-        help="checkpoint file (model.safetensors; default: the bundled oasis-tiny-mock, trained on the mock robot)",
+        help="checkpoint file (model.safetensors; default: the bundled oasis-tiny-mock, where the install has one)",
     )
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8000, help="port to bind; 0 picks a free one (default 8000)")
@@ -173,7 +173,8 @@ def serve_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.ckpt is None:
         if not BUNDLED_CHECKPOINT.is_file():
-            parser.error(f"no --ckpt given and the bundled checkpoint {BUNDLED_CHECKPOINT} is missing from this install")
+            parser.error(f"no --ckpt given, and this install has no bundled checkpoint ({BUNDLED_CHECKPOINT.name}): "
+                         "pass --ckpt FILE")
         args.ckpt = str(BUNDLED_CHECKPOINT)
     if not os.path.isfile(args.ckpt):
         parser.error(f"--ckpt {args.ckpt}: no such file")

@@ -6,8 +6,8 @@
 #   OASIS_DEMO_EPISODES  mock episodes to run (default 3)
 #   OASIS_DEMO_MAX_STEPS control ticks per episode at most (default: the mock's episode length, 15 s)
 #   OASIS_DEMO_RERUN     serve (default: the web viewer) or off
-#   OASIS_DEMO_CKPT      checkpoint to serve (default: oasis-serve's bundled one, trained on the mock)
-#   OASIS_DEMO_DIR       scratch directory for the server log (default .demo)
+#   OASIS_DEMO_CKPT      checkpoint to serve (default: the bundled one, else a random tiny one made once)
+#   OASIS_DEMO_DIR       scratch directory for the server log and the random checkpoint (default .demo)
 #   OASIS_DEMO_READY_S   seconds to wait for the server to be ready (default 180: torch loads slowly on small CPUs)
 #   VENV                 the virtual environment (default .venv; `make demo` builds it)
 # Rerun's own ports are oasis-serve's: 9876 (gRPC) and 9090 (web viewer).
@@ -22,6 +22,7 @@ MAX_STEPS=${OASIS_DEMO_MAX_STEPS:-}
 RERUN=${OASIS_DEMO_RERUN:-serve}
 DEMO_DIR=${OASIS_DEMO_DIR:-.demo}
 READY_S=${OASIS_DEMO_READY_S:-180}
+BUNDLED=oasis_server/assets/oasis-tiny-mock.safetensors
 STOP_S=20  # oasis-serve finishes its sessions and flushes Rerun on SIGTERM; past this it is killed
 
 if [[ $RERUN != serve && $RERUN != off ]]; then
@@ -68,10 +69,30 @@ trap cleanup EXIT
 trap 'exit 130' INT
 trap 'exit 143' TERM
 
-# Without OASIS_DEMO_CKPT the server serves its bundled checkpoint: a tiny OASIS trained on this mock robot.
+untrained=
+if [[ -n ${OASIS_DEMO_CKPT:-} ]]; then
+  ckpt=$OASIS_DEMO_CKPT
+elif [[ -f $BUNDLED ]]; then
+  ckpt=$BUNDLED
+else
+  ckpt=$DEMO_DIR/tiny.safetensors
+  untrained=1
+  if [[ ! -f $ckpt ]]; then
+    echo "demo: $BUNDLED is not here; writing a random-weight tiny checkpoint to $ckpt (once)" >&2
+    "$VENV/bin/oasis-ckpt" init --config configs/model/oasis-tiny.yaml --out "$ckpt"
+  fi
+fi
+if [[ -n $untrained ]]; then
+  cat >&2 <<EOF
+
+  NOTE: the policy is UNTRAINED (random weights, $ckpt): the arm wanders and no episode succeeds.
+  The demo still shows the whole pipeline: streaming, chunk execution, safety holds and the Rerun view.
+
+EOF
+fi
+
 # One torch thread: the tiny model gains nothing from more, and the robot loop needs the other core.
-serve_args=(--host 127.0.0.1 --port "$PORT" --rerun "$RERUN" --threads 1)
-[[ -z ${OASIS_DEMO_CKPT:-} ]] || serve_args=(--ckpt "$OASIS_DEMO_CKPT" "${serve_args[@]}")
+serve_args=(--ckpt "$ckpt" --host 127.0.0.1 --port "$PORT" --rerun "$RERUN" --threads 1)
 echo "demo: starting oasis-serve ${serve_args[*]} (log: $SERVER_LOG)" >&2
 "$VENV/bin/oasis-serve" "${serve_args[@]}" >"$SERVER_LOG" 2>&1 </dev/null &
 server_pid=$!
@@ -131,6 +152,7 @@ if ((robot_status != 0)); then
   echo "demo: oasis-robot exited with status $robot_status (server log: $SERVER_LOG)" >&2
   exit "$robot_status"
 fi
+[[ -z $untrained ]] || echo "demo: (that was an untrained policy: see the note at the top)" >&2
 
 # The viewer lives in oasis-serve: keep it up for a person at a terminal to look around the recording.
 if [[ $RERUN == serve && -t 0 ]]; then

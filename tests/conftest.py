@@ -140,9 +140,8 @@ def start_oasis_serve(*args: str, env: dict[str, str] | None = None) -> ServedPr
 
 
 @contextlib.contextmanager
-def serve_checkpoint(ckpt: Path | str | None, *args: str, env: dict[str, str] | None = None) -> Iterator[ServedProcess]:
-    """``oasis-serve --ckpt ckpt`` (None: no --ckpt, the bundled checkpoint), ready to serve."""
-    served = start_oasis_serve(*(["--ckpt", str(ckpt)] if ckpt is not None else []), *args, env=env)
+def serve_checkpoint(ckpt: Path | str, *args: str, env: dict[str, str] | None = None) -> Iterator[ServedProcess]:
+    served = start_oasis_serve("--ckpt", str(ckpt), *args, env=env)
     try:
         listening = served.wait_for_log(r"listening on http://([\d.]+):(\d+)", STARTUP_TIMEOUT_S)
         served.host, served.port = listening.group(1), int(listening.group(2))

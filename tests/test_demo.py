@@ -118,7 +118,7 @@ def test_demo_runs_the_episodes_then_stops_the_server(start_demo: StartDemo, dem
     assert "episode 1/2: success=" in out and "episode 2/2: success=" in out
     assert "total: episodes=2" in out
     assert "demo: stopping oasis-serve" in out
-    assert f"starting oasis-serve --ckpt {demo_env['OASIS_DEMO_CKPT']} " in out  # instead of the bundled one
+    assert "UNTRAINED" not in out  # an explicit checkpoint is served as it is
     assert not run.group_alive(), "the demo left processes running"
     server_log = (Path(demo_env["OASIS_DEMO_DIR"]) / "server.log").read_text()
     assert "session 2 (native) closed" in server_log  # the probe, then the episodes' stream session

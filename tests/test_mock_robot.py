@@ -70,7 +70,8 @@ def test_observation_matches_the_protocol(config):
     assert set(obs.images) == {"cam_high", "cam_wrist"}
     for image in obs.images.values():
         assert image.shape == (224, 224, 3) and image.dtype == np.uint8
-    np.testing.assert_allclose(obs.pose[:3, 3], [0.45, 0.0, 0.30])
+    assert np.all(np.abs(obs.pose[:3, 3] - [0.45, 0.0, 0.30]) <= config.adapter["start_jitter_m"])
+    np.testing.assert_allclose(obs.pose[:3, :3], ee_rotation(0.0), atol=1e-6)
     assert obs.state.dtype == np.float32 and obs.state.shape == (7,) and obs.gripper == 0.0
     robot.disconnect()
     assert not robot.connected
@@ -101,6 +102,28 @@ def test_same_seed_same_episode_different_seed_different_scene(config):
     np.testing.assert_array_equal(obs_a.pose, obs_b.pose)
     positions = lambda robot: np.array([blk.position for blk in robot.scene.blocks[:3]])  # noqa: E731
     assert not np.allclose(positions(a), positions(c))
+
+
+def test_each_episode_starts_near_home_and_the_seed_fixes_scene_and_start(config):
+    still = dataclasses.replace(config, adapter={**config.adapter, "start_jitter_m": [0.0, 0.0, 0.0]})
+    jittered, fixed = MockRobot(config), MockRobot(still)
+    home = np.asarray(config.adapter["home"][:3])
+    jitter = np.asarray(config.adapter["start_jitter_m"])
+    starts = []
+    for seed in range(12):
+        for robot in (jittered, fixed):
+            robot.reset(task="stack", seed=seed)
+        assert jittered.instruction == fixed.instruction  # the start is drawn after the scene and the task
+        for a, b in zip(jittered.scene.blocks, fixed.scene.blocks):
+            np.testing.assert_array_equal(a.position, b.position)
+        start = jittered.get_observation(render=False).pose[:3, 3]
+        assert np.all(np.abs(start - home) <= jitter)
+        np.testing.assert_array_equal(fixed.get_observation(render=False).pose[:3, 3], home)
+        starts.append(start)
+    assert np.ptp(np.array(starts), axis=0).min() > 0.5 * jitter.min()  # spread over the box, on every axis
+    jittered.reset(task="stack", seed=3)
+    again = jittered.get_observation(render=False).pose[:3, 3]
+    np.testing.assert_array_equal(again, starts[3])
 
 
 def test_tracking_is_first_order_under_a_speed_cap(config):

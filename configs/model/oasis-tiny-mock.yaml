@@ -1,6 +1,8 @@
 # OASIS tiny for the mock robot: oasis-tiny's sizes (same classes, so the same key names) with the mock's camera
 # names, so a checkpoint trained on mock demonstrations serves `oasis-robot run --robot mock` directly. The bundled
 # checkpoint oasis_server/assets/oasis-tiny-mock.safetensors is this model (configs/train/oasis-tiny-mock.yaml).
+# Unlike oasis-tiny its depth model trains: trained from scratch, there are no DA3 weights worth freezing, and the
+# predictor reads the depth tokens most (a frozen random network only carries what chance put in it).
 name: oasis-tiny-mock
 image_size: 56
 cameras: [cam_high, cam_wrist]
@@ -42,7 +44,7 @@ projector:
   hidden_dim: 320                # 80 -> 320 -> 64 -> 64
 
 llm:
-  vocab_size: 320                # byte tokenizer: 259 tokens padded to a multiple of 64
+  vocab_size: 320                # room for the word tokenizer of the mock's tasks (~50 tokens) or the byte one (259)
   hidden_size: 64
   intermediate_size: 128
   num_hidden_layers: 2
@@ -68,7 +70,7 @@ depth:
   taps: T1
   views: null
   proj_hidden: null
-  frozen: true
+  frozen: false
   mean: [0.485, 0.456, 0.406]
   std: [0.229, 0.224, 0.225]
 

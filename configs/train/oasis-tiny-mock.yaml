@@ -1,6 +1,8 @@
-# The bundled checkpoint (oasis_server/assets/oasis-tiny-mock.safetensors): a tiny OASIS trained from scratch on
-# scripted-expert demonstrations of the mock suite. From the repository root, one command records the
-# demonstrations (into out/mock-demos, unless they are already there) and trains:
+# The mock recipe, meant to make the bundled checkpoint (oasis_server/assets/oasis-tiny-mock.safetensors): a tiny
+# OASIS trained from scratch on scripted-expert demonstrations of the mock suite. From the repository root, one
+# command records the demonstrations (into out/mock-demos, unless they are already there) and trains (28m53s on
+# 2 cores). Its policy does not solve the tasks yet (0% closed-loop; see the README's Training section), so no
+# checkpoint ships.
 #
 #   oasis-train --recipe configs/train/oasis-tiny-mock.yaml
 #
@@ -13,13 +15,15 @@ record:
 dataset: out/mock-demos
 model_config: configs/model/oasis-tiny-mock.yaml
 out: oasis_server/assets/oasis-tiny-mock.safetensors
-steps: 3500
+steps: 8000
 batch_size: 32
 lr: 2.0e-3            # the paper's 2e-4 suits a pretrained 1.7B model; this tiny one learns from scratch
-warmup_steps: 100
-traj_weight: 0.1      # lambda
+warmup_steps: 200
+traj_weight: 1.0      # lambda; the paper's 0.1 is for a pretrained VLM. From scratch, the camera-frame trajectory
+                      # is what teaches the tiny model to find the named block: at 0.1 it learned to read either the
+                      # instruction or the image in the approach, not both (see the README's Training section)
 seed: 0
-save_every: 500
+save_every: 1000
 action_frame: base    # motion in the base frame: the same for every gripper yaw, so far easier for a tiny model
 pose_source: state
-threads: 2
+threads: 1            # a second thread buys nothing at these sizes (0.155 vs 0.148 s a step)

@@ -41,6 +41,9 @@ class MockSettings:
     tracking_time_constant_s: float = 0.03
     gripper_close_time_s: float = 0.2
     home: list[float] = field(default_factory=lambda: [0.45, 0.0, 0.30, math.pi, 0.0, 0.0])  # pose6, base frame
+    # Each episode starts at home moved by up to this much per axis (metres, drawn from the episode's seed): from
+    # one fixed start, a policy can tell where to go from where the arm already is and never look at the blocks.
+    start_jitter_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     wrist_camera: str | None = "cam_wrist"
     ee_from_wrist_camera: list[list[float]] | None = None
     advance_on_command: bool = True
@@ -109,8 +112,11 @@ class MockRobot:
         self.scene, self.task = scene, chosen
         self._initial = scene.copy()
         self._pose = self._home.copy()
+        jitter = np.asarray(self.settings.start_jitter_m, dtype=np.float64)
+        if np.any(jitter > 0):  # drawn after the scene, so a seed's scene is the same with or without it
+            self._pose[:3, 3] += rng.uniform(-jitter, jitter)
         self._gripper = 0.0
-        self._target_pose = self._home.copy()
+        self._target_pose = self._pose.copy()
         self._target_gripper = 0.0
         self.time = 0.0
         self.steps = 0
