@@ -22,8 +22,9 @@ from pathlib import Path
 import torch
 from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
+from oasis_client.robots.mock_eval import format_table
 
-from oasis_server.train.evaluate import evaluate_with_baselines, format_table
+from oasis_server.train.evaluate import evaluate_with_baselines
 from oasis_server.train.recipe import load_recipe, prepare_dataset
 from oasis_server.train.trainer import train
 

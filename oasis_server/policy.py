@@ -23,7 +23,7 @@ from tokenizers import Tokenizer
 from oasis_server.checkpoint import load_checkpoint
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
-from oasis_server.tokenizer import END_OF_TEXT, prompt_ids, tokenizer_from_json
+from oasis_server.tokenizer import END_OF_TEXT, pad_prompts, prompt_ids, tokenizer_from_json
 
 
 @dataclass
@@ -300,15 +300,8 @@ class Policy:
         depth = pixels[:, self._depth_views]
         depth_pixels = ((depth - self._da3[0]) / self._da3[1]).to(self.dtype)  # (B, V_d, 3, S, S)
 
-        prompts = [self.prompt(obs.instruction) for obs in batch]
-        longest = max(len(p) for p in prompts)
-        ids = torch.full((len(batch), longest), self._pad_id, dtype=torch.long)
-        mask = torch.zeros((len(batch), longest), dtype=torch.long)
-        for i, p in enumerate(prompts):
-            ids[i, : len(p)] = torch.tensor(p)
-            mask[i, : len(p)] = 1
-        padded = any(len(p) != longest for p in prompts)
-        attention_mask = mask.to(self.device) if padded else None  # None keeps SDPA's unmasked causal path
+        ids, mask = pad_prompts([self.prompt(obs.instruction) for obs in batch], self._pad_id)
+        attention_mask = None if mask is None else mask.to(self.device)
 
         normed = np.stack([self.normalization.normalize_state(s) for s in states]).astype(np.float32)
         state = torch.from_numpy(normed).to(self.device, dtype=self.dtype)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+import torch
 from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers
 
 IM_START, IM_END, END_OF_TEXT = "<|im_start|>", "<|im_end|>", "<|endoftext|>"
@@ -89,3 +90,15 @@ def prompt_ids(tok: Tokenizer, instruction: str) -> list[int]:
         raise ValueError(f"tokenizer does not start the prompt with {IM_START}: it lacks the Qwen special tokens "
                          "or adds a BOS token")
     return ids
+
+
+def pad_prompts(prompts: list[list[int]], pad_id: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Right-pad token id lists -> ids (B, T) and the attention mask (B, T), or None when all have one length
+    (None keeps SDPA on its unmasked causal path)."""
+    longest = max(len(p) for p in prompts)
+    ids = torch.full((len(prompts), longest), pad_id, dtype=torch.long)
+    mask = torch.zeros((len(prompts), longest), dtype=torch.long)
+    for row, p in enumerate(prompts):
+        ids[row, : len(p)] = torch.tensor(p)
+        mask[row, : len(p)] = 1
+    return ids, (mask if any(len(p) != longest for p in prompts) else None)

@@ -33,9 +33,6 @@ from oasis_client.safety import Safety
 from oasis_server import BUNDLED_CHECKPOINT
 from oasis_server.policy import Observation, PolicyLike
 
-__all__ = ["EXPERT", "ZERO", "evaluate", "evaluate_with_baselines", "format_table", "policy_runner", "run_policy_episode"]
-
-
 def run_policy_episode(robot: MockRobot, policy: PolicyLike, seed: int, family: str,
                        mode: Mode = "sync") -> EpisodeResult:  # fmt: skip
     """One episode of ``policy`` driving ``robot`` through a ChunkExecutor in ``mode`` (stream: a new chunk every

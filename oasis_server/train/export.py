@@ -1,18 +1,14 @@
-"""Export a trained model as the single-file checkpoint (``save_checkpoint``): LoRA merged, cameras recorded."""
+"""What a trained model's checkpoint records about its cameras: names, trajectory frame, extrinsic, intrinsics."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from torch import nn
 
-from oasis_server.checkpoint import Normalization, save_checkpoint
 from oasis_server.model.config import OasisConfig
 from oasis_server.train.dataset import DemonstrationDataset
-from oasis_server.train.lora import merge_lora
 
 
 def scale_intrinsics(intrinsics: np.ndarray, height: int, width: int, size: int) -> np.ndarray:
@@ -50,20 +46,3 @@ def camera_record(
         "extrinsics": extrinsics,
         "intrinsics": intrinsics,
     }
-
-
-def export_checkpoint(
-    out: str | Path,
-    model: nn.Module,
-    config: OasisConfig,
-    *,
-    tokenizer_json: str,
-    normalization: Normalization,
-    action_space: Mapping[str, Any],
-    cameras: Mapping[str, Any],
-    train: Mapping[str, Any],
-) -> Path:
-    """Merge any LoRA adapters left in ``model`` (in place) and write ``out`` through ``save_checkpoint``."""
-    merge_lora(model)
-    return save_checkpoint(out, model, config, tokenizer_json=tokenizer_json, normalization=normalization,
-                           action_space=action_space, cameras=cameras, train=dict(train))  # fmt: skip

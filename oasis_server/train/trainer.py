@@ -31,14 +31,26 @@ from torch import nn
 from torch.utils.data import DistributedSampler
 from tqdm import tqdm
 
-from oasis_server.checkpoint import Normalization, build_random_model, default_action_space, load_checkpoint
+from oasis_server.checkpoint import (
+    Normalization,
+    build_random_model,
+    default_action_space,
+    load_checkpoint,
+    save_checkpoint,
+)
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.losses import oasis_loss
 from oasis_server.model.oasis import OASIS, OasisOutput
 from oasis_server.policy import Policy, resize_image
-from oasis_server.tokenizer import END_OF_TEXT, build_word_tokenizer, prompt_ids, tokenizer_from_json
+from oasis_server.tokenizer import (
+    END_OF_TEXT,
+    build_word_tokenizer,
+    pad_prompts,
+    prompt_ids,
+    tokenizer_from_json,
+)
 from oasis_server.train.dataset import DemonstrationDataset, load_extrinsic
-from oasis_server.train.export import camera_record, export_checkpoint
+from oasis_server.train.export import camera_record
 from oasis_server.train.lora import apply_lora, merge_lora
 
 Variant = Literal["oasis", "no_traj"]
@@ -183,20 +195,13 @@ class BatchMaker:
         dino = (pixels - self.dino[0]) / self.dino[1]
         siglip = (pixels - self.siglip[0]) / self.siglip[1]
         depth = (pixels[:, self.depth_views] - self.da3[0]) / self.da3[1]
-        prompts = [self.prompts[int(self.dataset.task_index[i])] for i in indices]
-        longest = max(len(p) for p in prompts)
-        ids = torch.full((len(prompts), longest), self.pad_id, dtype=torch.long)
-        mask = torch.zeros((len(prompts), longest), dtype=torch.long)
-        for row, p in enumerate(prompts):
-            ids[row, : len(p)] = torch.tensor(p)
-            mask[row, : len(p)] = 1
-        padded = any(len(p) != longest for p in prompts)
+        ids, mask = pad_prompts([self.prompts[int(self.dataset.task_index[i])] for i in indices], self.pad_id)
         return {
             "inputs": (
                 torch.cat([dino, siglip], dim=2),
                 depth,
                 ids.to(self.device),
-                mask.to(self.device) if padded else None,
+                None if mask is None else mask.to(self.device),
                 self.states[idx].to(self.device),
             ),
             "trajectory": self.trajectories[idx].to(self.device),
@@ -469,8 +474,8 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
             "final_loss": float(np.mean(running[-50:])) if running else None,
             "wall_s": round(time.perf_counter() - started, 1),
         }
-        out = export_checkpoint(cfg.out, model, config, tokenizer_json=tokenizer_json, normalization=normalization,
-                                action_space=action_space, cameras=cameras, train=provenance)  # fmt: skip
+        out = save_checkpoint(cfg.out, model, config, tokenizer_json=tokenizer_json, normalization=normalization,
+                              action_space=action_space, cameras=cameras, train=provenance)  # fmt: skip
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
