@@ -126,6 +126,14 @@ def test_fold_rotvec_is_continuous_for_a_gripper_pointing_down() -> None:
     assert np.abs(np.diff(folded, axis=0)).max() < 2e-3
 
 
+def test_fold_rotvec_folds_a_half_turn_that_went_through_float32() -> None:
+    # Datasets store states as float32: -pi reads back as -3.1415927, a hair past pi, and must still fold.
+    stored = np.array([-math.pi, 0.0, 0.0], dtype=np.float32).astype(np.float64)
+    assert np.linalg.norm(stored) > math.pi
+    np.testing.assert_allclose(se3.fold_rotvec(stored), [math.pi, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(se3.fold_rotvec(stored.astype(np.float32)), [math.pi, 0.0, 0.0], atol=1e-6)
+
+
 @given(st.lists(rotvecs(0.0, math.pi), min_size=1, max_size=6))
 def test_so3_is_batched(rotvec_list: list[np.ndarray]) -> None:
     batch = np.stack(rotvec_list).reshape(len(rotvec_list), 1, 3)

@@ -121,6 +121,9 @@ def _log_near_pi(rot: np.ndarray, cos: np.ndarray, w: np.ndarray) -> np.ndarray:
     return theta[:, None] * axis
 
 
+FOLD_ROUNDING = 1e-5  # radians past pi still taken for pi (float32 rounding of a half-turn)
+
+
 def fold_rotvec(rotvec: np.ndarray, margin: float = 0.5) -> np.ndarray:
     """(..., 3) axis-angle -> the same rotations, continuous across the pi boundary (for learned models).
 
@@ -131,7 +134,8 @@ def fold_rotvec(rotvec: np.ndarray, margin: float = 0.5) -> np.ndarray:
     """
     rotvec = _as_array(rotvec, (3,), "fold_rotvec")
     theta = np.linalg.norm(rotvec, axis=-1, keepdims=True)
-    fold = (theta > np.pi - margin) & (theta <= np.pi) & (rotvec[..., :1] < 0.0)
+    # pi stored as float32 reads back as 3.1415927 > np.pi: such vectors are still the half-turn itself.
+    fold = (theta > np.pi - margin) & (theta <= np.pi + FOLD_ROUNDING) & (rotvec[..., :1] < 0.0)
     folded = rotvec * (1.0 - 2.0 * np.pi / np.where(fold, theta, 1.0))
     return np.where(fold, folded, rotvec).astype(np.result_type(rotvec, np.float32), copy=False)
 
