@@ -192,3 +192,27 @@ def test_record_episodes_writes_balanced_successful_expert_demonstrations(tmp_pa
     assert ds.commanded[ends[0], 6] == 0.0
     # The recorded motion is the expert's: steps never exceed its 1.5 cm per tick.
     assert np.abs(ds.actions[:, :, :3]).max() <= 0.0151
+
+
+def test_perturbed_recording_keeps_the_experts_commands_and_shows_the_way_back(tmp_path: Path) -> None:
+    clean = record_episodes(MockRobot(_small_mock_config(), seed=3), 3, tmp_path / "clean", seed=500, progress=False)
+    noisy = record_episodes(MockRobot(_small_mock_config(), seed=3), 3, tmp_path / "noisy", seed=500, progress=False,
+                            noise_m=0.04)  # fmt: skip
+    assert noisy.episodes == 3 and noisy.failed == 0 and noisy.frames > clean.frames  # the way back takes ticks
+    ds = DemonstrationDataset(tmp_path / "noisy", pose_source="action", action_frame="base")
+    # The arm left the expert's path (measured vs the previous tick's command), by up to about noise_m ...
+    off_path = np.linalg.norm(ds.states[1:, :3] - ds.commanded[:-1, :3], axis=1)[np.diff(ds.episode_index) == 0]
+    assert 0.015 < off_path.max() < 0.05
+    clean_ds = DemonstrationDataset(tmp_path / "clean", pose_source="action", action_frame="base")
+    clean_off = np.linalg.norm(clean_ds.states[1:, :3] - clean_ds.commanded[:-1, :3], axis=1)
+    assert clean_off[np.diff(clean_ds.episode_index) == 0].max() < 0.006
+    # ... while the commands stay the expert's own: never more than its 1.5 cm from one tick to the next.
+    steps = np.linalg.norm(np.diff(ds.commanded[:, :3], axis=0), axis=1)[np.diff(ds.episode_index) == 0]
+    assert steps.max() <= 0.015 + 1e-6
+    # With pose_source action the first action of a chunk leads from where the arm is back to the expert's target.
+    assert np.abs(ds.actions[:, 0, :3]).max() > 0.02
+
+
+def test_record_rejects_negative_noise(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="noise_m"):
+        record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "d", seed=0, noise_m=-0.01)

@@ -97,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--seed", type=int, default=0, help="first scene seed (default 0)")
     record.add_argument("--config", help="mock robot config YAML (default: configs/robot/mock.yaml)")
     record.add_argument("--fps", type=int, help="dataset frame rate (default: the robot's control_hz)")
+    record.add_argument("--noise", type=float, default=0.0, metavar="METRES",
+                        help="push the arm off the expert's path by up to this much now and then, recording the "
+                        "expert's corrections (DART-style; train with --pose-source action; default 0)")  # fmt: skip
     record.set_defaults(func=record_command)
     return parser
 
@@ -478,7 +481,9 @@ def record_command(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CliError(f"bad mock robot config: {e}") from None
     try:
-        summary = record_episodes(robot, args.episodes, args.out, args.seed, fps=args.fps, progress=not args.quiet)
+        summary = record_episodes(
+            robot, args.episodes, args.out, args.seed, fps=args.fps, progress=not args.quiet, noise_m=args.noise
+        )
     except (FileExistsError, ValueError, ImportError) as e:
         raise CliError(str(e)) from None
     families = ", ".join(f"{name} {n}" for name, n in summary.per_family.items())

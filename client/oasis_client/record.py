@@ -5,6 +5,12 @@ Episode ``i`` is task family ``FAMILIES[i % 3]`` (so the families stay balanced)
 as a policy's do in ``oasis-robot run``, so the recorded timing is the timing the policy will live with. Each
 tick stores the cameras, the measured state and the expert's command *before* the safety layer (what the expert
 meant). Episodes the expert does not finish successfully are left out and counted.
+
+``noise_m`` > 0 records DART-style corrections: now and then the arm is pushed off the expert's path for a few
+ticks (the executed target is the expert's plus a smooth offset of up to ``noise_m``) while the recorded action
+stays the expert's own command, so the dataset shows states off the demonstrated path and the way back. Train on
+such data with ``pose_source: action`` (motion from the measured pose to the expert's targets): measured motion
+would teach the perturbation itself.
 """
 
 from __future__ import annotations
@@ -20,11 +26,12 @@ import numpy as np
 from oasis_client import se3
 from oasis_client.recording import DatasetWriter
 from oasis_client.robots.mock import MockRobot
-from oasis_client.robots.mock_scene import FAMILIES
+from oasis_client.robots.mock_scene import BLOCK_SIZE, FAMILIES
 from oasis_client.safety import Safety
 
 # Ticks the scene keeps running after success, so the final frames show the task done and the arm at rest.
 SETTLE_TICKS = 4
+PUSH_HEIGHT_MAX = 2 * BLOCK_SIZE  # a closed gripper below this is pushing
 
 
 @dataclass
@@ -40,15 +47,60 @@ class RecordSummary:
     wall_s: float = 0.0
 
 
-def run_expert_episode(robot: MockRobot, safety: Safety) -> list[tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]]:
-    """Drive the expert until success (plus a short settle) or the step limit; returns (images, state, action) ticks."""
+class Perturbation:
+    """Bursts of position offset: each quiet tick starts one with probability ``rate``; a burst eases towards a
+    random offset (horizontal up to ``max_m``, vertical a third of that) for 3-8 ticks, then eases back to zero.
+    Bursts start only while the expert travels (the caller says when): it waits at each waypoint until the arm is back on it, so grasps
+    and releases happen where it meant them."""
+
+    def __init__(self, max_m: float, rng: np.random.Generator, rate: float = 0.05, ease: float = 0.5) -> None:
+        self.max_m = max_m
+        self.rng = rng
+        self.rate = rate
+        self.ease = ease
+        self.offset = np.zeros(3)
+        self._goal = np.zeros(3)
+        self._ticks_left = 0
+
+    def step(self, travelling: bool) -> np.ndarray:
+        """The offset (3,) to add to this tick's target position."""
+        if self._ticks_left == 0 and travelling and self.rng.random() < self.rate:
+            angle = self.rng.uniform(0.0, 2.0 * np.pi)
+            radius = self.rng.uniform(0.25, 1.0) * self.max_m
+            vertical = self.rng.uniform(-1.0, 1.0) * self.max_m / 3.0
+            self._goal = np.array([radius * np.cos(angle), radius * np.sin(angle), vertical])
+            self._ticks_left = int(self.rng.integers(3, 9))
+        if self._ticks_left > 0:
+            self._ticks_left -= 1
+            self.offset = self.offset + self.ease * (self._goal - self.offset)
+        else:
+            self.offset = (1.0 - self.ease) * self.offset
+        return self.offset
+
+
+def run_expert_episode(
+    robot: MockRobot, safety: Safety, perturbation: Perturbation | None = None
+) -> list[tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]]:
+    """Drive the expert until success (plus a short settle) or the step limit; returns (images, state, action) ticks.
+
+    With a ``perturbation`` the arm is sent to the expert's target plus its offset; the action stays the expert's.
+    """
     ticks = []
     settle = 0
+    previous: np.ndarray | None = None
     while not robot.episode_over and settle < SETTLE_TICKS:
         obs = robot.get_observation()
         target, gripper = robot.expert_target(obs)
         action = np.concatenate([se3.matrix_to_pose(target), [gripper]]).astype(np.float32)
         ticks.append((obs.images, obs.state, action))
+        if perturbation is not None:
+            travelling = previous is not None and float(np.linalg.norm(target[:3, 3] - previous)) > 1e-3
+            # Not while pushing (closed fingers at block height): the expert never re-aims a push, so an
+            # offset there only spoils the episode.
+            travelling = travelling and not (gripper >= 0.5 and target[2, 3] < PUSH_HEIGHT_MAX)
+            previous = target[:3, 3].copy()
+            target = target.copy()
+            target[:3, 3] += perturbation.step(travelling)
         pose, safe_gripper, _ = safety.clamp(target, gripper, obs.pose, obs.gripper)
         robot.send_target(pose, safe_gripper)
         if robot.success():
@@ -65,15 +117,19 @@ def record_episodes(
     progress: bool = True,
     *,
     max_attempts_factor: int = 3,
+    noise_m: float = 0.0,
     stream: TextIO = sys.stderr,
 ) -> RecordSummary:
     """Record ``episodes`` successful expert episodes from ``robot`` into a new dataset at ``out_dir``.
 
-    ``fps`` defaults to the robot's control rate. Gives up (RuntimeError) after ``max_attempts_factor * episodes``
+    ``fps`` defaults to the robot's control rate; ``noise_m`` > 0 perturbs the arm (:class:`Perturbation`, drawn
+    from the episode's seed). Gives up (RuntimeError) after ``max_attempts_factor * episodes``
     tries, which only happens if the expert itself is broken.
     """
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
+    if noise_m < 0:
+        raise ValueError(f"noise_m must be zero or positive, got {noise_m}")
     fps = int(round(fps if fps is not None else robot.config.control_hz))
     started = time.perf_counter()
     safety = Safety(robot.config.safety)
@@ -92,7 +148,8 @@ def record_episodes(
             attempt += 1
             instruction = robot.reset(task=family, seed=episode_seed)
             safety.reset()
-            ticks = run_expert_episode(robot, safety)
+            perturbation = Perturbation(noise_m, np.random.default_rng([episode_seed, 1])) if noise_m > 0 else None
+            ticks = run_expert_episode(robot, safety, perturbation)
             if not robot.success():
                 summary.failed += 1
                 continue

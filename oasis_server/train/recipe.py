@@ -1,9 +1,11 @@
 """Training recipes: a YAML of TrainConfig fields, plus an optional ``record:`` block for mock demonstrations.
 
-``record: {robot: configs/robot/mock.yaml, episodes: N, seed: S, image_size: P}`` makes ``oasis-train --recipe``
-record N scripted-expert episodes (scene seeds from S) into ``dataset`` first, unless a dataset is already there.
-So one command goes from nothing to a trained checkpoint. ``image_size`` (optional) renders the cameras at P x P
-(intrinsics scaled): cheaper to record, and still above the model's input size, which training resizes to.
+``record: {robot: configs/robot/mock.yaml, episodes: N, seed: S, image_size: P, noise_m: M}`` makes
+``oasis-train --recipe`` record N scripted-expert episodes (scene seeds from S) into ``dataset`` first, unless a
+dataset is already there. So one command goes from nothing to a trained checkpoint. ``image_size`` (optional)
+renders the cameras at P x P (intrinsics scaled): cheaper to record, and still above the model's input size, which
+training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres while recording (DART-style, see
+:mod:`oasis_client.record`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ class RecordSpec:
     episodes: int
     seed: int
     image_size: int | None = None  # render the cameras at this square size instead of the config's
+    noise_m: float = 0.0  # perturbation bursts of up to this size while recording
 
 
 def load_recipe(path: str | None, overrides: dict[str, Any]) -> tuple[TrainConfig, RecordSpec | None]:
@@ -41,13 +44,13 @@ def load_recipe(path: str | None, overrides: dict[str, Any]) -> tuple[TrainConfi
         data = dict(loaded)
         block = data.pop("record", None)
         if block is not None:
-            known = {"robot", "episodes", "seed", "image_size"}
+            known = {"robot", "episodes", "seed", "image_size", "noise_m"}
             unknown = set(block) - known
             if unknown:
                 raise ValueError(f"{path}: record: unknown keys {sorted(unknown)} (known: {sorted(known)})")
             size = block.get("image_size")
             record = RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
-                                None if size is None else int(size))  # fmt: skip
+                                None if size is None else int(size), float(block.get("noise_m", 0.0)))  # fmt: skip
     data.update(overrides)
     missing = [key for key in ("dataset", "model_config", "out") if not data.get(key)]
     if missing:
@@ -85,5 +88,5 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
     if config.robot != "mock":
         raise ValueError(f"{record.robot}: a recipe can only record the mock robot's expert, not {config.robot!r}")
     robot = MockRobot(config, seed=record.seed)
-    record_episodes(robot, record.episodes, root, seed=record.seed, progress=progress)
+    record_episodes(robot, record.episodes, root, seed=record.seed, progress=progress, noise_m=record.noise_m)
     return root
