@@ -69,7 +69,7 @@ def test_observation_matches_the_protocol(config):
     obs = robot.get_observation()
     assert set(obs.images) == {"cam_high", "cam_wrist"}
     for image in obs.images.values():
-        assert image.shape == (224, 224, 3) and image.dtype == np.uint8
+        assert image.shape == (112, 112, 3) and image.dtype == np.uint8
     assert np.all(np.abs(obs.pose[:3, 3] - [0.45, 0.0, 0.30]) <= config.adapter["start_jitter_m"])
     np.testing.assert_allclose(obs.pose[:3, :3], ee_rotation(0.0), atol=1e-6)
     assert obs.state.dtype == np.float32 and obs.state.shape == (7,) and obs.gripper == 0.0
@@ -210,7 +210,8 @@ def test_two_frames_render_in_a_few_milliseconds(config):
         robot.get_observation()
         timings.append(time.perf_counter() - start)
     best_ms = min(timings) * 1000
-    print(f"\nmock render, two 224x224 frames: best {best_ms:.2f} ms, median {np.median(timings) * 1000:.2f} ms")
+    size = f"{config.cameras[0].width}x{config.cameras[0].height}"
+    print(f"\nmock render, two {size} frames: best {best_ms:.2f} ms, median {np.median(timings) * 1000:.2f} ms")
     assert best_ms < 15.0  # loose: a shared CI core; typically 3-5 ms
 
 

@@ -4,10 +4,12 @@ robot: mock
 control_hz: 20.0
 cameras:
   # Third-person, over the robot's shoulder: 15 cm behind the base, 0.7 m up, looking at (0.5, 0, 0.02).
+  # 112 px: twice the tiny model's input, and what its demonstrations are recorded at (a policy sees at run time
+  # exactly the pixels it was trained on, after the same resize).
   - name: cam_high
-    width: 224
-    height: 224
-    intrinsics: [[240.0, 0.0, 112.0], [0.0, 240.0, 112.0], [0.0, 0.0, 1.0]]
+    width: 112
+    height: 112
+    intrinsics: [[120.0, 0.0, 55.75], [0.0, 120.0, 55.75], [0.0, 0.0, 1.0]]
     extrinsic:  # base_from_camera, OpenCV camera axes (x right, y down, z forward)
       - [0.0, -0.722873, 0.690981, -0.15]
       - [-1.0, 0.0, 0.0, 0.0]
@@ -15,9 +17,9 @@ cameras:
       - [0.0, 0.0, 0.0, 1.0]
   # On the hand: pose follows the end-effector (adapter.ee_from_wrist_camera), so no fixed extrinsic here.
   - name: cam_wrist
-    width: 224
-    height: 224
-    intrinsics: [[160.0, 0.0, 112.0], [0.0, 160.0, 112.0], [0.0, 0.0, 1.0]]
+    width: 112
+    height: 112
+    intrinsics: [[80.0, 0.0, 55.75], [0.0, 80.0, 55.75], [0.0, 0.0, 1.0]]
 safety:
   max_step_translation_m: 0.02  # 0.4 m/s at 20 Hz
   max_step_rotation_rad: 0.15

@@ -11,7 +11,6 @@ record:
   robot: configs/robot/mock.yaml
   episodes: 400       # scene variety is what makes the policy generalise to new layouts
   seed: 1000000
-  image_size: 112     # rendered at 112 px (half of mock.yaml's 224: 2x cheaper); training resizes to 56 anyway
 dataset: out/mock-demos
 model_config: configs/model/oasis-tiny-mock.yaml
 out: oasis_server/assets/oasis-tiny-mock.safetensors
