@@ -298,6 +298,11 @@ def train_main(argv: list[str] | None = None) -> int:
         parser.error(str(exc))
     if record is not None:
         prepare_dataset(cfg.dataset, record, progress=not args.quiet)
-    result = train(cfg, progress=not args.quiet)
+    try:
+        result = train(cfg, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print("oasis-train: interrupted (the last saved training state is beside --out: continue with --resume)",
+              file=sys.stderr)  # fmt: skip
+        return 130
     print(f"wrote {result.out} ({result.steps} steps, loss {result.final_loss:.4f}, {result.wall_s:.0f} s)")
     return 0

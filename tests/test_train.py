@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -299,6 +300,28 @@ def test_oasis_train_cli_records_trains_and_resumes(tmp_path: Path, tiny_config:
     assert train_main(argv) == 0
     assert json.loads(train_state_paths(out)[1].read_text())["step"] == 3
     assert load_checkpoint(out).train["dataset_seeds"] == [77, 78]
+
+
+def test_ctrl_c_stops_oasis_train_with_a_resume_hint(synthetic_dataset: Path, tiny_config: Path, tmp_path: Path) -> None:
+    exe = Path(sys.executable).with_name("oasis-train")
+    cmd = [str(exe), "--dataset", str(synthetic_dataset), "--config", str(tiny_config), "--out",
+           str(tmp_path / "m.safetensors"), "--steps", "100000", "--batch-size", "2", "--threads", "1"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    try:
+        assert proc.stderr is not None
+        seen = ""
+        while "step/s" not in seen:  # the progress line: training has started
+            chunk = proc.stderr.read(64)
+            assert chunk, f"oasis-train ended before training: {seen}"
+            seen += chunk
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 130
+        rest = proc.stderr.read()
+        assert "interrupted" in rest and "--resume" in rest and "Traceback" not in rest
+    finally:
+        proc.kill()
+        proc.wait()
 
 
 def test_oasis_train_cli_names_missing_options(capsys: pytest.CaptureFixture[str]) -> None:
