@@ -240,7 +240,7 @@ def test_runner_feeds_chunks_commands_every_tick_and_sends_mapped_frames() -> No
     assert stream.instructions == [robot.instruction]
     seq, t, images, state = stream.frames[-1]
     assert set(images) == {"third_person", "wrist"}
-    assert images["third_person"].shape == (224, 224, 3) and images["third_person"].dtype == np.uint8
+    assert images["third_person"].shape == (112, 112, 3) and images["third_person"].dtype == np.uint8  # the mock renders 112 px
     assert state.dtype == np.float32 and state.shape == (7,)
     # The arm really moved along +x (the sim ran in real time under the commands), and ended holding.
     assert robot.get_observation(render=False).pose[0, 3] > start_x + 0.05
