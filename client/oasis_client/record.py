@@ -25,13 +25,13 @@ import numpy as np
 
 from oasis_client import se3
 from oasis_client.recording import DatasetWriter
-from oasis_client.robots.mock import MockRobot
+from oasis_client.robots.mock import GRIPPER_HALF_CLOSED, MockRobot
 from oasis_client.robots.mock_scene import BLOCK_SIZE, FAMILIES
 from oasis_client.safety import Safety
 
 # Ticks the scene keeps running after success, so the final frames show the task done and the arm at rest.
 SETTLE_TICKS = 4
-PUSH_HEIGHT_MAX = 2 * BLOCK_SIZE  # a closed gripper below this is pushing
+PUSH_HEIGHT_MAX = 2 * BLOCK_SIZE  # a closing or closed gripper below this is pushing
 
 
 @dataclass
@@ -50,8 +50,8 @@ class RecordSummary:
 class Perturbation:
     """Bursts of position offset: each quiet tick starts one with probability ``rate``; a burst eases towards a
     random offset (horizontal up to ``max_m``, vertical a third of that) for 3-8 ticks, then eases back to zero.
-    Bursts start only while the expert travels (the caller says when): it waits at each waypoint until the arm is back on it, so grasps
-    and releases happen where it meant them."""
+    Bursts start only while the expert travels (the caller says when): it waits at each waypoint until the arm is
+    back on it, so grasps and releases happen where it meant them."""
 
     def __init__(self, max_m: float, rng: np.random.Generator, rate: float = 0.05, ease: float = 0.5) -> None:
         self.max_m = max_m
@@ -97,7 +97,7 @@ def run_expert_episode(
             travelling = previous is not None and float(np.linalg.norm(target[:3, 3] - previous)) > 1e-3
             # Not while pushing (closed fingers at block height): the expert never re-aims a push, so an
             # offset there only spoils the episode.
-            travelling = travelling and not (gripper >= 0.5 and target[2, 3] < PUSH_HEIGHT_MAX)
+            travelling = travelling and not (gripper >= GRIPPER_HALF_CLOSED and target[2, 3] < PUSH_HEIGHT_MAX)
             previous = target[:3, 3].copy()
             target = target.copy()
             target[:3, 3] += perturbation.step(travelling)

@@ -33,6 +33,7 @@ from oasis_client.safety import Safety
 from oasis_server import BUNDLED_CHECKPOINT
 from oasis_server.policy import Observation, PolicyLike
 
+
 def run_policy_episode(robot: MockRobot, policy: PolicyLike, seed: int, family: str,
                        mode: Mode = "sync") -> EpisodeResult:  # fmt: skip
     """One episode of ``policy`` driving ``robot`` through a ChunkExecutor in ``mode`` (stream: a new chunk every
