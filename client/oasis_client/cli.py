@@ -475,6 +475,8 @@ def record_command(args: argparse.Namespace) -> int:
         raise CliError("record needs --expert: the scripted expert is the only demonstrator (no teleoperation yet)")
     if args.episodes < 1:
         raise CliError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.noise < 0:
+        raise CliError(f"--noise must be zero or positive (metres), got {args.noise}")
     config = load_config("mock", args.config)
     try:
         robot = MockRobot(config, seed=args.seed)
