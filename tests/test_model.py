@@ -276,6 +276,18 @@ def test_loss_is_weighted_l1_per_step(tiny_cfg: OasisConfig) -> None:
         oasis_loss(out, traj_target[:, :1], action_target)
 
 
+def test_squared_error_loss_sums_squares_per_step(tiny_cfg: OasisConfig) -> None:
+    out = OasisOutput(torch.zeros(1, 2, 6), torch.zeros(1, 2, 7), torch.zeros(1, 2, 4))
+    traj_target = torch.tensor([[[1.0, -1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 2]]])  # squares per step: 2 and 4
+    action_target = torch.tensor([[[0.5] * 7, [0.0] * 6 + [1.0]]])  # 1.75 and 1
+    parts = oasis_loss(out, traj_target, action_target, lam=0.5, kind="mse")
+    torch.testing.assert_close(parts.trajectory, torch.tensor(3.0))
+    torch.testing.assert_close(parts.actions, torch.tensor(1.375))
+    torch.testing.assert_close(parts.total, torch.tensor(0.5 * 3.0 + 1.375))
+    with pytest.raises(ValueError, match="'l1' or 'mse'"):
+        oasis_loss(out, traj_target, action_target, kind="huber")  # type: ignore[arg-type]
+
+
 def test_gradients_reach_every_trained_part_but_not_frozen_depth(tiny_cfg: OasisConfig) -> None:
     torch.manual_seed(4)
     model = OASIS(tiny_cfg).train()

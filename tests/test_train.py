@@ -154,6 +154,11 @@ def test_learning_rate_warms_up_then_follows_a_cosine() -> None:
     assert all(lr_at(s, cfg) >= lr_at(s + 1, cfg) for s in range(10, 100))
 
 
+def test_train_config_names_an_unknown_loss() -> None:
+    with pytest.raises(ValueError, match="loss must be 'l1' or 'mse', got 'huber'"):
+        TrainConfig(dataset="d", model_config="c", out="o", loss="huber")  # type: ignore[arg-type]
+
+
 def _config(dataset: Path, model_config: Path, out: Path, **kw: object) -> TrainConfig:
     base = dict(dataset=str(dataset), model_config=str(model_config), out=str(out), batch_size=4, lr=1e-3,
                 warmup_steps=2, save_every=2, threads=1)  # fmt: skip

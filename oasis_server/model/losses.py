@@ -1,12 +1,20 @@
-"""Training objective (paper Eq. 6-8): L = lambda * L_traj + L_act, both L1."""
+"""Training objective (paper Eq. 6-8): L = lambda * L_traj + L_act, both L1 (or both squared errors).
+
+L1 is the paper's, for a pretrained VLM. From scratch its gradient carries only the sign of each error, and a
+tiny model sits at the conditional median for thousands of steps before its cross-attention finds the block
+an instruction names; the squared error's gradient grows with the error and gets it out in hundreds.
+"""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
 
 from .oasis import OasisOutput
+
+
+LossKind = Literal["l1", "mse"]
 
 
 class LossParts(NamedTuple):
@@ -15,16 +23,22 @@ class LossParts(NamedTuple):
     actions: torch.Tensor
 
 
-def chunk_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """(1/H) sum_h ||target_h - pred_h||_1: the L1 norm over a step's dims, averaged over steps and batch."""
+def chunk_loss(pred: torch.Tensor, target: torch.Tensor, kind: LossKind = "l1") -> torch.Tensor:
+    """(1/H) sum_h ||target_h - pred_h||_1 (or its squared L2 norm): summed over a step's dims, averaged over
+    steps and batch."""
     if pred.shape != target.shape:
         raise ValueError(f"prediction {tuple(pred.shape)} and target {tuple(target.shape)} differ in shape")
-    return (pred - target.to(pred.dtype)).abs().sum(dim=-1).mean()
+    error = pred - target.to(pred.dtype)
+    if kind == "l1":
+        return error.abs().sum(dim=-1).mean()
+    if kind == "mse":
+        return error.square().sum(dim=-1).mean()
+    raise ValueError(f"loss must be 'l1' or 'mse', got {kind!r}")
 
 
 def oasis_loss(out: OasisOutput, traj_target: torch.Tensor, action_target: torch.Tensor,
-               lam: float = 0.1) -> LossParts:
+               lam: float = 0.1, kind: LossKind = "l1") -> LossParts:
     """traj_target (B, H, 6) camera-frame poses; action_target (B, H, 7) normalised actions + gripper."""
-    traj = chunk_l1(out.trajectory, traj_target)
-    act = chunk_l1(out.actions, action_target)
+    traj = chunk_loss(out.trajectory, traj_target, kind)
+    act = chunk_loss(out.actions, action_target, kind)
     return LossParts(lam * traj + act, traj, act)

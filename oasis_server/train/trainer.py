@@ -39,7 +39,7 @@ from oasis_server.checkpoint import (
     save_checkpoint,
 )
 from oasis_server.model.config import OasisConfig
-from oasis_server.model.losses import oasis_loss
+from oasis_server.model.losses import LossKind, oasis_loss
 from oasis_server.model.oasis import OASIS, OasisOutput
 from oasis_server.policy import Policy, resize_image
 from oasis_server.tokenizer import (
@@ -71,6 +71,7 @@ class TrainConfig:
     warmup_steps: int | None = None  # None = 5% of steps
     min_lr_ratio: float = 0.0  # the cosine ends at lr * min_lr_ratio
     traj_weight: float = 0.1  # lambda
+    loss: LossKind = "l1"  # the paper's; "mse" for a model trained from scratch (see model.losses)
     grad_clip: float = 1.0
     seed: int = 0
     save_every: int = 500
@@ -93,6 +94,10 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"train config: unknown keys {unknown}")
         return cls(**data)
+
+    def __post_init__(self) -> None:
+        if self.loss not in ("l1", "mse"):
+            raise ValueError(f"train config: loss must be 'l1' or 'mse', got {self.loss!r}")
 
     @property
     def warmup(self) -> int:
@@ -287,7 +292,7 @@ def load_train_state(cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.
         raise FileNotFoundError(f"--resume: no training state at {tensors_path} (+ {json_path.name})")
     meta = json.loads(json_path.read_text())
     saved = TrainConfig.from_dict(meta["train_config"])
-    for key in ("dataset", "model_config", "batch_size", "variant", "init", "action_frame", "pose_source"):
+    for key in ("dataset", "model_config", "batch_size", "variant", "init", "action_frame", "pose_source", "loss"):
         if getattr(saved, key) != getattr(cfg, key):
             was, now = getattr(saved, key), getattr(cfg, key)
             raise ValueError(f"--resume: {key} was {was!r} when the state was saved, now {now!r}")
@@ -428,7 +433,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
         generator = torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 64 + rank)
         batch = make_batch(next(batches), generator)
         out = net(*batch["inputs"])
-        parts = oasis_loss(out, batch["trajectory"], batch["actions"], lam=traj_weight)
+        parts = oasis_loss(out, batch["trajectory"], batch["actions"], lam=traj_weight, kind=cfg.loss)
         optimizer.zero_grad(set_to_none=True)
         parts.total.backward()
         if cfg.grad_clip:
@@ -467,6 +472,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
             "lr": cfg.lr,
             "warmup_steps": cfg.warmup,
             "traj_weight": traj_weight,
+            "loss": cfg.loss,
             "pose_source": cfg.pose_source,
             "seed": cfg.seed,
             "init": Path(cfg.init).name if cfg.init else None,
