@@ -284,6 +284,9 @@ def test_squared_error_loss_sums_squares_per_step(tiny_cfg: OasisConfig) -> None
     torch.testing.assert_close(parts.trajectory, torch.tensor(3.0))
     torch.testing.assert_close(parts.actions, torch.tensor(1.375))
     torch.testing.assert_close(parts.total, torch.tensor(0.5 * 3.0 + 1.375))
+    halved = oasis_loss(out, traj_target, action_target, kind="mse", traj_scale=torch.tensor([2.0] * 6))
+    torch.testing.assert_close(halved.trajectory, torch.tensor(3.0 / 4))  # errors halved, squares quartered
+    torch.testing.assert_close(halved.actions, parts.actions)  # the actions are already in normalised units
     with pytest.raises(ValueError, match="'l1' or 'mse'"):
         oasis_loss(out, traj_target, action_target, kind="huber")  # type: ignore[arg-type]
 

@@ -27,7 +27,15 @@ from oasis_server.train.dataset import MIN_RANGE, DemonstrationDataset
 from oasis_server.train.evaluate import evaluate
 from oasis_server.train import trainer
 from oasis_server.train.lora import LoRALinear, apply_lora, merge_lora
-from oasis_server.train.trainer import OasisWithoutTrajectory, TrainConfig, build_model, lr_at, train, train_state_paths
+from oasis_server.train.trainer import (
+    OasisWithoutTrajectory,
+    TrainConfig,
+    build_model,
+    lr_at,
+    train,
+    train_state_paths,
+    trajectory_scale,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 CAMERAS = ["cam_high", "cam_wrist"]
@@ -157,6 +165,16 @@ def test_learning_rate_warms_up_then_follows_a_cosine() -> None:
 def test_train_config_names_an_unknown_loss() -> None:
     with pytest.raises(ValueError, match="loss must be 'l1' or 'mse', got 'huber'"):
         TrainConfig(dataset="d", model_config="c", out="o", loss="huber")  # type: ignore[arg-type]
+
+
+def test_trajectory_scale_is_the_targets_spread_per_dim_with_a_floor() -> None:
+    rng = np.random.default_rng(0)
+    targets = np.zeros((500, 8, 6), np.float32)
+    targets[..., 0] = rng.normal(0.5, 0.1, (500, 8))  # metres
+    targets[..., 4] = rng.normal(0.0, 0.3, (500, 8))  # radians
+    scale = trajectory_scale(targets).numpy()
+    assert scale[0] == pytest.approx(0.1, rel=0.05) and scale[4] == pytest.approx(0.3, rel=0.05)
+    assert (scale[[1, 2, 3, 5]] == np.float32(1e-3)).all()  # constant dims do not divide by zero
 
 
 def _config(dataset: Path, model_config: Path, out: Path, **kw: object) -> TrainConfig:

@@ -23,12 +23,15 @@ class LossParts(NamedTuple):
     actions: torch.Tensor
 
 
-def chunk_loss(pred: torch.Tensor, target: torch.Tensor, kind: LossKind = "l1") -> torch.Tensor:
+def chunk_loss(pred: torch.Tensor, target: torch.Tensor, kind: LossKind = "l1",
+               scale: torch.Tensor | None = None) -> torch.Tensor:
     """(1/H) sum_h ||target_h - pred_h||_1 (or its squared L2 norm): summed over a step's dims, averaged over
-    steps and batch."""
+    steps and batch. ``scale`` (per dim) divides the errors first."""
     if pred.shape != target.shape:
         raise ValueError(f"prediction {tuple(pred.shape)} and target {tuple(target.shape)} differ in shape")
     error = pred - target.to(pred.dtype)
+    if scale is not None:
+        error = error / scale.to(error)
     if kind == "l1":
         return error.abs().sum(dim=-1).mean()
     if kind == "mse":
@@ -37,8 +40,12 @@ def chunk_loss(pred: torch.Tensor, target: torch.Tensor, kind: LossKind = "l1") 
 
 
 def oasis_loss(out: OasisOutput, traj_target: torch.Tensor, action_target: torch.Tensor,
-               lam: float = 0.1, kind: LossKind = "l1") -> LossParts:
-    """traj_target (B, H, 6) camera-frame poses; action_target (B, H, 7) normalised actions + gripper."""
-    traj = chunk_loss(out.trajectory, traj_target, kind)
+               lam: float = 0.1, kind: LossKind = "l1", traj_scale: torch.Tensor | None = None) -> LossParts:
+    """traj_target (B, H, 6) camera-frame poses; action_target (B, H, 7) normalised actions + gripper.
+
+    ``traj_scale`` (6,) puts the trajectory's metres and radians in units like the normalised actions' (the
+    trainer passes the targets' spread under "mse": squared centimetres would otherwise weigh nothing).
+    """
+    traj = chunk_loss(out.trajectory, traj_target, kind, traj_scale)
     act = chunk_loss(out.actions, action_target, kind)
     return LossParts(lam * traj + act, traj, act)

@@ -240,6 +240,12 @@ def load_dataset(cfg: TrainConfig, config: OasisConfig) -> tuple[DemonstrationDa
     return dataset, dataset_cameras
 
 
+def trajectory_scale(trajectories: np.ndarray) -> torch.Tensor:
+    """(N, H, 6) camera-frame targets -> (6,) their spread per dim (std, at least 1 mm / 1 mrad)."""
+    spread = trajectories.reshape(-1, trajectories.shape[-1]).astype(np.float64).std(axis=0)
+    return torch.from_numpy(np.maximum(spread, 1e-3).astype(np.float32))
+
+
 # --- training state ----------------------------------------------------------------------------------------
 
 
@@ -400,6 +406,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
     normalization = Normalization.from_stats(stats)
     make_batch = BatchMaker(dataset, config, tokenizer, normalization, list(config.cameras), device, cfg.shift_pixels)
     traj_weight = 0.0 if cfg.variant == "no_traj" else cfg.traj_weight
+    traj_scale = trajectory_scale(dataset.trajectories).to(device) if cfg.loss == "mse" else None
 
     trainable = [p for p in model.parameters() if p.requires_grad]
     decay = [p for p in trainable if p.ndim >= 2]
@@ -433,7 +440,8 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
         generator = torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 64 + rank)
         batch = make_batch(next(batches), generator)
         out = net(*batch["inputs"])
-        parts = oasis_loss(out, batch["trajectory"], batch["actions"], lam=traj_weight, kind=cfg.loss)
+        parts = oasis_loss(out, batch["trajectory"], batch["actions"], lam=traj_weight, kind=cfg.loss,
+                           traj_scale=traj_scale)
         optimizer.zero_grad(set_to_none=True)
         parts.total.backward()
         if cfg.grad_clip:
