@@ -1,8 +1,8 @@
 # The mock recipe, meant to make the bundled checkpoint (oasis_server/assets/oasis-tiny-mock.safetensors): a tiny
 # OASIS trained from scratch on scripted-expert demonstrations of the mock suite. From the repository root, one
-# command records the demonstrations (into out/mock-demos, unless they are already there) and trains (28m53s on
-# 2 cores). Its policy does not solve the tasks yet (0% closed-loop; see the README's Training section), so no
-# checkpoint ships.
+# command records the demonstrations (into out/mock-demos, unless they are already there) and trains (about 30
+# minutes on 2 cores: 280 s recording, 1532 s training beside a second one). Its policy does not solve the tasks
+# yet (0% closed-loop; see the README's Training section), so no checkpoint ships.
 #
 #   oasis-train --recipe configs/train/oasis-tiny-mock.yaml
 #
@@ -21,6 +21,8 @@ warmup_steps: 200
 traj_weight: 1.0      # lambda; the paper's 0.1 is for a pretrained VLM. From scratch, the camera-frame trajectory
                       # is what teaches the tiny model to find the named block: at 0.1 it learned to read either the
                       # instruction or the image in the approach, not both (see the README's Training section)
+loss: mse             # squared errors: under the paper's L1 a from-scratch model sits at the median motion for
+                      # thousands of steps (see oasis_server/model/losses.py and the README's Training section)
 seed: 0
 save_every: 1000
 action_frame: base    # motion in the base frame: the same for every gripper yaw, so far easier for a tiny model
