@@ -276,7 +276,7 @@ def test_loss_is_weighted_l1_per_step(tiny_cfg: OasisConfig) -> None:
         oasis_loss(out, traj_target[:, :1], action_target)
 
 
-def test_squared_error_loss_sums_squares_per_step(tiny_cfg: OasisConfig) -> None:
+def test_squared_error_loss_sums_squares_per_step() -> None:
     out = OasisOutput(torch.zeros(1, 2, 6), torch.zeros(1, 2, 7), torch.zeros(1, 2, 4))
     traj_target = torch.tensor([[[1.0, -1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 2]]])  # squares per step: 2 and 4
     action_target = torch.tensor([[[0.5] * 7, [0.0] * 6 + [1.0]]])  # 1.75 and 1
@@ -287,7 +287,7 @@ def test_squared_error_loss_sums_squares_per_step(tiny_cfg: OasisConfig) -> None
     halved = oasis_loss(out, traj_target, action_target, kind="mse", traj_scale=torch.tensor([2.0] * 6))
     torch.testing.assert_close(halved.trajectory, torch.tensor(3.0 / 4))  # errors halved, squares quartered
     torch.testing.assert_close(halved.actions, parts.actions)  # the actions are already in normalised units
-    with pytest.raises(ValueError, match="'l1' or 'mse'"):
+    with pytest.raises(ValueError, match=r"one of \('l1', 'mse'\), got 'huber'"):
         oasis_loss(out, traj_target, action_target, kind="huber")  # type: ignore[arg-type]
 
 

@@ -163,7 +163,7 @@ def test_learning_rate_warms_up_then_follows_a_cosine() -> None:
 
 
 def test_train_config_names_an_unknown_loss() -> None:
-    with pytest.raises(ValueError, match="loss must be 'l1' or 'mse', got 'huber'"):
+    with pytest.raises(ValueError, match=r"loss must be one of \('l1', 'mse'\), got 'huber'"):
         TrainConfig(dataset="d", model_config="c", out="o", loss="huber")  # type: ignore[arg-type]
 
 

@@ -7,7 +7,7 @@ an instruction names; the squared error's gradient grows with the error and gets
 
 from __future__ import annotations
 
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import torch
 
@@ -15,6 +15,7 @@ from .oasis import OasisOutput
 
 
 LossKind = Literal["l1", "mse"]
+LOSS_KINDS: tuple[str, ...] = get_args(LossKind)
 
 
 class LossParts(NamedTuple):
@@ -36,7 +37,7 @@ def chunk_loss(pred: torch.Tensor, target: torch.Tensor, kind: LossKind = "l1",
         return error.abs().sum(dim=-1).mean()
     if kind == "mse":
         return error.square().sum(dim=-1).mean()
-    raise ValueError(f"loss must be 'l1' or 'mse', got {kind!r}")
+    raise ValueError(f"loss must be one of {LOSS_KINDS}, got {kind!r}")
 
 
 def oasis_loss(out: OasisOutput, traj_target: torch.Tensor, action_target: torch.Tensor,

@@ -39,7 +39,7 @@ from oasis_server.checkpoint import (
     save_checkpoint,
 )
 from oasis_server.model.config import OasisConfig
-from oasis_server.model.losses import LossKind, oasis_loss
+from oasis_server.model.losses import LOSS_KINDS, LossKind, oasis_loss
 from oasis_server.model.oasis import OASIS, OasisOutput
 from oasis_server.policy import Policy, resize_image
 from oasis_server.tokenizer import (
@@ -96,8 +96,8 @@ class TrainConfig:
         return cls(**data)
 
     def __post_init__(self) -> None:
-        if self.loss not in ("l1", "mse"):
-            raise ValueError(f"train config: loss must be 'l1' or 'mse', got {self.loss!r}")
+        if self.loss not in LOSS_KINDS:
+            raise ValueError(f"train config: loss must be one of {LOSS_KINDS}, got {self.loss!r}")
 
     @property
     def warmup(self) -> int:
