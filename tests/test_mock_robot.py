@@ -21,6 +21,7 @@ from oasis_client.robots.mock_scene import (
     FAMILIES,
     TABLE,
     MockTask,
+    MockTaskSuite,
     sample_task,
 )
 from oasis_client.safety import Safety
@@ -316,6 +317,43 @@ def test_reset_poses_the_requested_task(config):
     rng = np.random.default_rng(0)
     families = {sample_task(rng)[1].family for _ in range(30)}
     assert families == set(FAMILIES)
+
+
+def test_retask_starts_the_same_scene_over_with_another_task(config):
+    robot = MockRobot(config, seed=0)
+    robot.reset("put_in_bowl", seed=11)
+    first = robot.get_observation()
+    colors = [blk.color for blk in robot.scene.blocks]
+    other = next(c for c in colors if c != robot.task.color)
+    run_expert(robot)  # the first task done: a block moved into the bowl
+    assert robot.success()
+    assert robot.retask(f"put the {other} block in the bowl") == f"put the {other} block in the bowl"
+    again = robot.get_observation()
+    np.testing.assert_array_equal(again.pose, first.pose)
+    for name in first.images:  # scene and start pose as the episode began: the very same first frame
+        np.testing.assert_array_equal(again.images[name], first.images[name])
+    assert robot.steps == 0 and not robot.success()
+    run_expert(robot)
+    assert robot.success() and robot.scene.in_bowl(robot.scene.index(other))
+    with pytest.raises(ValueError, match="no orange block"):
+        robot.retask("put the orange block in the bowl")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_family_tasks_lists_every_task_of_a_family_the_scene_admits(config, family):
+    robot = MockRobot(config, seed=0)
+    robot.reset(family, seed=4)
+    tasks = MockTaskSuite().family_tasks(robot.scene, family)
+    n = len(robot.scene.blocks)
+    assert robot.task in tasks and len(set(tasks)) == len(tasks)
+    assert all(t.family == family for t in tasks)
+    expected = {"put_in_bowl": n, "stack": n * (n - 1)}
+    if family in expected:
+        assert len(tasks) == expected[family]
+    else:  # pushes only where the corridor is clear, never more than two directions per block
+        assert 1 <= len(tasks) <= 2 * n
+    for task in tasks:
+        task.check(robot.scene)
 
 
 def run_expert(robot: MockRobot, safety: Safety | None = None) -> list[str]:

@@ -216,3 +216,30 @@ def test_perturbed_recording_keeps_the_experts_commands_and_shows_the_way_back(t
 def test_record_rejects_negative_noise(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="noise_m"):
         record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "d", seed=0, noise_m=-0.01)
+
+
+def test_tasks_per_scene_records_each_scene_with_different_instructions_from_one_start(tmp_path: Path) -> None:
+    robot = MockRobot(_small_mock_config(), seed=3)
+    summary = record_episodes(robot, 5, tmp_path / "demos", seed=500, progress=False, tasks_per_scene=3)
+    assert summary.episodes == 5 and summary.scenes == 2 and summary.seeds == (500, 501)
+    assert summary.per_family == {"put_in_bowl": 3, "push": 2, "stack": 0}
+    ds = DemonstrationDataset(tmp_path / "demos")
+    assert [(e["seed"], e["family"], e["scene_task"]) for e in ds.episodes] == [
+        (500, "put_in_bowl", 0), (500, "put_in_bowl", 1), (500, "put_in_bowl", 2), (501, "push", 0), (501, "push", 1)
+    ]  # fmt: skip
+    starts = np.r_[0, np.flatnonzero(np.diff(ds.episode_index)) + 1]
+    instructions = [ds.instruction(int(i)) for i in starts]
+    assert len(set(instructions[:3])) == 3 and len(set(instructions[3:])) == 2
+    # The first of them is what the scene's seed poses on its own (as with one task per scene) ...
+    single = record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "single", seed=500, progress=False)
+    assert single.episodes == 1 and list(DemonstrationDataset(tmp_path / "single").tasks.values()) == instructions[:1]
+    # ... and the episodes of one scene start from the same frame: only the instruction tells them apart.
+    for name, frames in ds.images.items():
+        np.testing.assert_array_equal(frames[starts[1]], frames[starts[0]])
+        np.testing.assert_array_equal(frames[starts[2]], frames[starts[0]])
+    np.testing.assert_array_equal(ds.states[starts[0]], ds.states[starts[1]])
+
+
+def test_record_rejects_fewer_than_one_task_per_scene(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="tasks_per_scene"):
+        record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "d", seed=0, tasks_per_scene=0)

@@ -234,7 +234,7 @@ def test_record_writes_a_dataset_and_refuses_to_overwrite_it(tmp_path: Path) -> 
     out = tmp_path / "demos"
     result = run_cli("record", "--robot", "mock", "--expert", "--out", str(out), "--episodes", "1", "--seed", "0", "--quiet")
     assert result.returncode == 0, result.stderr
-    assert re.search(r"^recorded 1 episodes \(\d+ frames", result.stdout, re.M), result.stdout
+    assert re.search(r"^recorded 1 episodes on 1 scenes \(\d+ frames", result.stdout, re.M), result.stdout
     info = json.loads((out / "meta" / "info.json").read_text())
     assert info["total_episodes"] == 1 and info["robot_type"] == "mock"
     again = run_cli("record", "--expert", "--out", str(out), "--episodes", "1", "--quiet")
@@ -242,3 +242,5 @@ def test_record_writes_a_dataset_and_refuses_to_overwrite_it(tmp_path: Path) -> 
     assert_clean_error(run_cli("record", "--out", str(tmp_path / "other"), "--quiet"), r"record needs --expert")
     negative = run_cli("record", "--expert", "--out", str(tmp_path / "noisy"), "--noise", "-0.01", "--quiet")
     assert_clean_error(negative, r"--noise must be zero or positive")
+    none = run_cli("record", "--expert", "--out", str(tmp_path / "none"), "--tasks-per-scene", "0", "--quiet")
+    assert_clean_error(none, r"--tasks-per-scene must be at least 1")

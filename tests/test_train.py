@@ -305,7 +305,7 @@ def test_oasis_train_cli_records_trains_and_resumes(tmp_path: Path, tiny_config:
     recipe = {"dataset": str(tmp_path / "demos"), "model_config": str(tiny_config), "batch_size": 4,
               "warmup_steps": 1, "save_every": 2, "threads": 1,
               "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 77,
-                         "image_size": 28}}  # fmt: skip
+                         "image_size": 28, "tasks_per_scene": 2}}  # fmt: skip
     (tmp_path / "recipe.yaml").write_text(yaml.safe_dump(recipe))
     out = tmp_path / "m.safetensors"
     exe = Path(sys.executable).with_name("oasis-train")
@@ -322,7 +322,7 @@ def test_oasis_train_cli_records_trains_and_resumes(tmp_path: Path, tiny_config:
     argv = ["--recipe", str(tmp_path / "recipe.yaml"), "--out", str(out), "--steps", "3", "--resume", "--quiet"]
     assert train_main(argv) == 0
     assert json.loads(train_state_paths(out)[1].read_text())["step"] == 3
-    assert load_checkpoint(out).train["dataset_seeds"] == [77, 78]
+    assert load_checkpoint(out).train["dataset_seeds"] == [77, 77]  # two tasks on one scene
 
 
 def test_ctrl_c_stops_oasis_train_with_a_resume_hint(synthetic_dataset: Path, tiny_config: Path, tmp_path: Path) -> None:

@@ -1,10 +1,15 @@
 """Record scripted-expert demonstrations on the mock robot as a LeRobot v3 dataset (``oasis-robot record``).
 
 Episode ``i`` is task family ``FAMILIES[i % 3]`` (so the families stay balanced) on the scene drawn from seed
-``seed + i``. The expert's commands pass through the same :class:`Safety` layer (step limits, gripper debounce)
-as a policy's do in ``oasis-robot run``, so the recorded timing is the timing the policy will live with. Each
-tick stores the cameras, the measured state and the expert's command *before* the safety layer (what the expert
-meant). Episodes the expert does not finish successfully are left out and counted.
+``seed + i``. With ``tasks_per_scene`` K > 1, each scene is recorded K times with K different tasks of its family
+(other blocks first), from the same start pose: scene ``j`` (seed ``seed + j``) is family ``FAMILIES[j % 3]`` and
+episodes ``jK .. jK + K - 1``. Then the first frames of those episodes are identical and only the instruction tells
+them apart, so a policy cannot learn its demonstrations from the image alone.
+
+The expert's commands pass through the same :class:`Safety` layer (step limits, gripper debounce) as a policy's do
+in ``oasis-robot run``, so the recorded timing is the timing the policy will live with. Each tick stores the
+cameras, the measured state and the expert's command *before* the safety layer (what the expert meant). Episodes
+the expert does not finish successfully are left out and counted.
 
 ``noise_m`` > 0 records DART-style corrections: now and then the arm is pushed off the expert's path for a few
 ticks (the executed target is the expert's plus a smooth offset of up to ``noise_m``) while the recorded action
@@ -26,7 +31,7 @@ import numpy as np
 from oasis_client import se3
 from oasis_client.recording import DatasetWriter
 from oasis_client.robots.mock import GRIPPER_HALF_CLOSED, MockRobot
-from oasis_client.robots.mock_scene import BLOCK_SIZE, FAMILIES
+from oasis_client.robots.mock_scene import BLOCK_SIZE, FAMILIES, MockTask, MockTaskSuite
 from oasis_client.safety import Safety
 
 # Ticks the scene keeps running after success, so the final frames show the task done and the arm at rest.
@@ -41,8 +46,10 @@ class RecordSummary:
     out_dir: Path
     episodes: int  # saved
     frames: int
+    scenes: int  # scenes with at least one saved episode
     failed: int  # expert episodes that did not succeed (not saved)
     per_family: dict[str, int] = field(default_factory=dict)  # saved episodes per task family
+    scenes_tried: int = 0
     seeds: tuple[int, int] = (0, 0)  # [first, last] scene seed tried
     wall_s: float = 0.0
 
@@ -108,6 +115,19 @@ def run_expert_episode(
     return ticks
 
 
+def other_tasks(scene_tasks: list[MockTask], first: MockTask, count: int, rng: np.random.Generator) -> list[MockTask]:
+    """Up to ``count`` of ``scene_tasks`` besides ``first``, in random order, tasks on blocks not yet used first."""
+    rest = [scene_tasks[i] for i in rng.permutation(len(scene_tasks)) if scene_tasks[i] != first]
+    chosen: list[MockTask] = []
+    used = {first.color}
+    for prefer_new_block in (True, False):
+        for task in rest:
+            if len(chosen) < count and task not in chosen and (task.color not in used or not prefer_new_block):
+                chosen.append(task)
+                used.add(task.color)
+    return chosen
+
+
 def record_episodes(
     robot: MockRobot,
     episodes: int,
@@ -118,22 +138,27 @@ def record_episodes(
     *,
     max_attempts_factor: int = 3,
     noise_m: float = 0.0,
+    tasks_per_scene: int = 1,
     stream: TextIO = sys.stderr,
 ) -> RecordSummary:
     """Record ``episodes`` successful expert episodes from ``robot`` into a new dataset at ``out_dir``.
 
     ``fps`` defaults to the robot's control rate; ``noise_m`` > 0 perturbs the arm (:class:`Perturbation`, drawn
-    from the episode's seed). Gives up (RuntimeError) after ``max_attempts_factor * episodes``
-    tries, which only happens if the expert itself is broken.
+    from the episode's seed); ``tasks_per_scene`` records each scene with that many different tasks (fewer where
+    the scene admits fewer). Gives up (RuntimeError) after ``max_attempts_factor * episodes`` tries, which only
+    happens if the expert itself is broken.
     """
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
     if noise_m < 0:
         raise ValueError(f"noise_m must be zero or positive, got {noise_m}")
+    if tasks_per_scene < 1:
+        raise ValueError(f"tasks_per_scene must be at least 1, got {tasks_per_scene}")
     fps = int(round(fps if fps is not None else robot.config.control_hz))
     started = time.perf_counter()
     safety = Safety(robot.config.safety)
-    summary = RecordSummary(Path(out_dir), 0, 0, 0, {family: 0 for family in FAMILIES})
+    suite = MockTaskSuite()
+    summary = RecordSummary(Path(out_dir), 0, 0, 0, 0, {family: 0 for family in FAMILIES})
     robot.connect()
     attempt = 0
     with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot) as writer:
@@ -143,32 +168,48 @@ def record_episodes(
                     f"the scripted expert failed {summary.failed} of {attempt} episodes: "
                     f"stopping before {episodes} successes"
                 )
-            family = FAMILIES[summary.episodes % len(FAMILIES)]
-            episode_seed = seed + attempt
-            attempt += 1
-            instruction = robot.reset(task=family, seed=episode_seed)
-            safety.reset()
-            perturbation = Perturbation(noise_m, np.random.default_rng([episode_seed, 1])) if noise_m > 0 else None
-            ticks = run_expert_episode(robot, safety, perturbation)
-            if not robot.success():
-                summary.failed += 1
-                continue
-            for images, state, action in ticks:
-                writer.add_frame(images, state, action)
-            writer.save_episode(instruction, {"success": True, "seed": episode_seed, "family": family})
-            summary.episodes += 1
-            summary.frames += len(ticks)
-            summary.per_family[family] += 1
-            if progress:
-                rate = summary.episodes / (time.perf_counter() - started)
-                eta = (episodes - summary.episodes) / rate
-                print(
-                    f"\rrecord {summary.episodes}/{episodes} episodes, {summary.frames} frames, "
-                    f"{summary.failed} failed, {rate:.2f} ep/s, ETA {eta:.0f}s",
-                    end="" if summary.episodes < episodes else "\n",
-                    file=stream,
-                    flush=True,
-                )
-    summary.seeds = (seed, seed + attempt - 1)
+            family = FAMILIES[summary.scenes % len(FAMILIES)]
+            scene_seed = seed + summary.scenes_tried
+            summary.scenes_tried += 1
+            robot.reset(task=family, seed=scene_seed)
+            tasks = [robot.task]
+            if tasks_per_scene > 1:
+                scene_tasks = suite.family_tasks(robot.scene, family)
+                order = np.random.default_rng([scene_seed, 2])
+                tasks += other_tasks(scene_tasks, robot.task, tasks_per_scene - 1, order)
+            saved = 0
+            for k, task in enumerate(tasks):
+                if summary.episodes == episodes:
+                    break
+                attempt += 1
+                if k:
+                    robot.retask(task)
+                safety.reset()
+                noise_seed = [scene_seed, 1] if k == 0 else [scene_seed, 1, k]
+                perturbation = Perturbation(noise_m, np.random.default_rng(noise_seed)) if noise_m > 0 else None
+                ticks = run_expert_episode(robot, safety, perturbation)
+                if not robot.success():
+                    summary.failed += 1
+                    continue
+                for images, state, action in ticks:
+                    writer.add_frame(images, state, action)
+                meta = {"success": True, "seed": scene_seed, "family": family, "scene_task": k}
+                writer.save_episode(task.instruction, meta)
+                saved += 1
+                summary.episodes += 1
+                summary.frames += len(ticks)
+                summary.per_family[family] += 1
+                if progress:
+                    rate = summary.episodes / (time.perf_counter() - started)
+                    eta = (episodes - summary.episodes) / rate
+                    print(
+                        f"\rrecord {summary.episodes}/{episodes} episodes, {summary.frames} frames, "
+                        f"{summary.failed} failed, {rate:.2f} ep/s, ETA {eta:.0f}s",
+                        end="" if summary.episodes < episodes else "\n",
+                        file=stream,
+                        flush=True,
+                    )
+            summary.scenes += saved > 0
+    summary.seeds = (seed, seed + summary.scenes_tried - 1)
     summary.wall_s = time.perf_counter() - started
     return summary

@@ -1,11 +1,11 @@
 """Training recipes: a YAML of TrainConfig fields, plus an optional ``record:`` block for mock demonstrations.
 
-``record: {robot: configs/robot/mock.yaml, episodes: N, seed: S, image_size: P, noise_m: M}`` makes
-``oasis-train --recipe`` record N scripted-expert episodes (scene seeds from S) into ``dataset`` first, unless a
-dataset is already there. So one command goes from nothing to a trained checkpoint. ``image_size`` (optional)
+``record: {robot: configs/robot/mock.yaml, episodes: N, seed: S, image_size: P, noise_m: M, tasks_per_scene: K}``
+makes ``oasis-train --recipe`` record N scripted-expert episodes (scene seeds from S) into ``dataset`` first, unless
+a dataset is already there. So one command goes from nothing to a trained checkpoint. ``image_size`` (optional)
 renders the cameras at P x P (intrinsics scaled): cheaper to record, and still above the model's input size, which
 training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres while recording (DART-style, see
-:mod:`oasis_client.record`).
+:mod:`oasis_client.record`). ``tasks_per_scene`` (optional, default 1) records each scene with K different tasks.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ class RecordSpec:
     seed: int
     image_size: int | None = None  # render the cameras at this square size instead of the config's
     noise_m: float = 0.0  # perturbation bursts of up to this size while recording
+    tasks_per_scene: int = 1  # each scene recorded with this many different tasks
 
 
 def load_recipe(path: str | None, overrides: dict[str, Any]) -> tuple[TrainConfig, RecordSpec | None]:
@@ -44,13 +45,14 @@ def load_recipe(path: str | None, overrides: dict[str, Any]) -> tuple[TrainConfi
         data = dict(loaded)
         block = data.pop("record", None)
         if block is not None:
-            known = {"robot", "episodes", "seed", "image_size", "noise_m"}
+            known = {"robot", "episodes", "seed", "image_size", "noise_m", "tasks_per_scene"}
             unknown = set(block) - known
             if unknown:
                 raise ValueError(f"{path}: record: unknown keys {sorted(unknown)} (known: {sorted(known)})")
             size = block.get("image_size")
             record = RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
-                                None if size is None else int(size), float(block.get("noise_m", 0.0)))  # fmt: skip
+                                None if size is None else int(size), float(block.get("noise_m", 0.0)),
+                                int(block.get("tasks_per_scene", 1)))  # fmt: skip
     data.update(overrides)
     missing = [key for key in ("dataset", "model_config", "out") if not data.get(key)]
     if missing:
@@ -88,5 +90,6 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
     if config.robot != "mock":
         raise ValueError(f"{record.robot}: a recipe can only record the mock robot's expert, not {config.robot!r}")
     robot = MockRobot(config, seed=record.seed)
-    record_episodes(robot, record.episodes, root, seed=record.seed, progress=progress, noise_m=record.noise_m)
+    record_episodes(robot, record.episodes, root, seed=record.seed, progress=progress, noise_m=record.noise_m,
+                    tasks_per_scene=record.tasks_per_scene)  # fmt: skip
     return root

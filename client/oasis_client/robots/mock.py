@@ -109,12 +109,25 @@ class MockRobot:
                 break
         else:
             raise RuntimeError(f"mock robot: no scene in {MAX_SCENE_DRAWS} draws admits {wanted!r}")
-        self.scene, self.task = scene, chosen
+        self.scene = scene
         self._initial = scene.copy()
-        self._pose = self._home.copy()
+        self._start = self._home.copy()
         jitter = np.asarray(self.settings.start_jitter_m, dtype=np.float64)
         if np.any(jitter > 0):  # drawn after the scene, so a seed's scene is the same with or without it
-            self._pose[:3, 3] += rng.uniform(-jitter, jitter)
+            self._start[:3, 3] += rng.uniform(-jitter, jitter)
+        return self._begin(chosen)
+
+    def retask(self, task: MockTask | str) -> str:
+        """Start the current episode over with another task: the same scene and start pose as it began, so the
+        first frames are identical and only the instruction differs. Returns the instruction."""
+        wanted = MockTask.from_instruction(task) if isinstance(task, str) else task
+        wanted.check(self._initial)
+        self.scene = self._initial.copy()
+        return self._begin(wanted)
+
+    def _begin(self, chosen: MockTask) -> str:
+        self.task = chosen
+        self._pose = self._start.copy()
         self._gripper = 0.0
         self._target_pose = self._pose.copy()
         self._target_gripper = 0.0

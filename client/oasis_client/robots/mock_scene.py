@@ -316,6 +316,18 @@ class MockTaskSuite:
             return MockTask(family, color, direction=direction)
         raise ValueError(f"unknown task family {family!r}; known: {list(FAMILIES)}")
 
+    def family_tasks(self, scene: Scene, family: str) -> list[MockTask]:
+        """Every task of ``family`` that ``scene`` admits (pushes only where the corridor is clear)."""
+        colors = [b.color for b in scene.blocks]
+        if family == "put_in_bowl":
+            return [MockTask(family, c) for c in colors]
+        if family == "stack":
+            return [MockTask(family, top, target_color=bottom) for top in colors for bottom in colors if top != bottom]
+        if family == "push":
+            return [MockTask(family, c, direction=d) for c in colors for d in DIRECTIONS
+                    if push_is_clear(scene, scene.index(c), d)]  # fmt: skip
+        raise ValueError(f"unknown task family {family!r}; known: {list(FAMILIES)}")
+
 
 def sample_task(rng: np.random.Generator, family: str | None = None, max_scenes: int = 100) -> tuple[Scene, MockTask]:
     """A fresh scene and a task it admits (scenes are redrawn until one does)."""
