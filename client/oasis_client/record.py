@@ -49,7 +49,6 @@ class RecordSummary:
     scenes: int  # scenes with at least one saved episode
     failed: int  # expert episodes that did not succeed (not saved)
     per_family: dict[str, int] = field(default_factory=dict)  # saved episodes per task family
-    scenes_tried: int = 0
     seeds: tuple[int, int] = (0, 0)  # [first, last] scene seed tried
     wall_s: float = 0.0
 
@@ -160,7 +159,7 @@ def record_episodes(
     suite = MockTaskSuite()
     summary = RecordSummary(Path(out_dir), 0, 0, 0, 0, {family: 0 for family in FAMILIES})
     robot.connect()
-    attempt = 0
+    attempt = scenes_tried = 0
     with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot) as writer:
         while summary.episodes < episodes:
             if attempt >= max_attempts_factor * episodes:
@@ -169,8 +168,8 @@ def record_episodes(
                     f"stopping before {episodes} successes"
                 )
             family = FAMILIES[summary.scenes % len(FAMILIES)]
-            scene_seed = seed + summary.scenes_tried
-            summary.scenes_tried += 1
+            scene_seed = seed + scenes_tried
+            scenes_tried += 1
             robot.reset(task=family, seed=scene_seed)
             tasks = [robot.task]
             if tasks_per_scene > 1:
@@ -210,6 +209,6 @@ def record_episodes(
                         flush=True,
                     )
             summary.scenes += saved > 0
-    summary.seeds = (seed, seed + summary.scenes_tried - 1)
+    summary.seeds = (seed, seed + scenes_tried - 1)
     summary.wall_s = time.perf_counter() - started
     return summary
