@@ -497,8 +497,7 @@ def record_command(args: argparse.Namespace) -> int:
     families = ", ".join(f"{name} {n}" for name, n in summary.per_family.items())
     print(
         f"recorded {summary.episodes} episodes on {summary.scenes} scenes ({summary.frames} frames; "
-        f"{summary.failed} failed expert episodes "
-        f"left out; {families}) to {summary.out_dir} in {summary.wall_s:.1f} s",
+        f"{summary.failed} failed expert episodes left out; {families}) to {summary.out_dir} in {summary.wall_s:.1f} s",
         flush=True,
     )
     return 0
