@@ -305,7 +305,7 @@ def test_oasis_train_cli_records_trains_and_resumes(tmp_path: Path, tiny_config:
     recipe = {"dataset": str(tmp_path / "demos"), "model_config": str(tiny_config), "batch_size": 4,
               "warmup_steps": 1, "save_every": 2, "threads": 1,
               "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 77,
-                         "image_size": 28, "tasks_per_scene": 2}}  # fmt: skip
+                         "image_size": 28}}  # fmt: skip
     (tmp_path / "recipe.yaml").write_text(yaml.safe_dump(recipe))
     out = tmp_path / "m.safetensors"
     exe = Path(sys.executable).with_name("oasis-train")
@@ -322,7 +322,28 @@ def test_oasis_train_cli_records_trains_and_resumes(tmp_path: Path, tiny_config:
     argv = ["--recipe", str(tmp_path / "recipe.yaml"), "--out", str(out), "--steps", "3", "--resume", "--quiet"]
     assert train_main(argv) == 0
     assert json.loads(train_state_paths(out)[1].read_text())["step"] == 3
-    assert load_checkpoint(out).train["dataset_seeds"] == [77, 77]  # two tasks on one scene
+    assert load_checkpoint(out).train["dataset_seeds"] == [77, 78]
+
+
+def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp_path: Path) -> None:
+    from oasis_server.train.recipe import load_recipe, prepare_dataset
+
+    recipe = {"dataset": str(tmp_path / "demos"), "model_config": "c.yaml", "out": "m.safetensors",
+              "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 77,
+                         "image_size": 28, "tasks_per_scene": 2}}  # fmt: skip
+    path = tmp_path / "recipe.yaml"
+    path.write_text(yaml.safe_dump(recipe))
+    cfg, record = load_recipe(str(path), {})
+    assert record is not None and record.tasks_per_scene == 2
+    prepare_dataset(cfg.dataset, record, progress=False)
+    ds = DemonstrationDataset(cfg.dataset, load_images=False)
+    assert ds.episode_seeds() == [77, 77] and len(set(ds.tasks.values())) == 2  # two tasks on one scene
+    for key, value, message in [("tasks_per_scene", 0, "tasks_per_scene must be at least 1, got 0"),
+                                ("noise_m", -0.01, "noise_m must be zero or positive"),
+                                ("episodes", 0, "episodes must be at least 1")]:  # fmt: skip
+        path.write_text(yaml.safe_dump({**recipe, "record": {**recipe["record"], key: value}}))
+        with pytest.raises(ValueError, match=f"recipe.yaml: record: {message}"):
+            load_recipe(str(path), {})
 
 
 def test_ctrl_c_stops_oasis_train_with_a_resume_hint(synthetic_dataset: Path, tiny_config: Path, tmp_path: Path) -> None:

@@ -30,6 +30,14 @@ class RecordSpec:
     noise_m: float = 0.0  # perturbation bursts of up to this size while recording
     tasks_per_scene: int = 1  # each scene recorded with this many different tasks
 
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"record: episodes must be at least 1, got {self.episodes}")
+        if self.noise_m < 0:
+            raise ValueError(f"record: noise_m must be zero or positive (metres), got {self.noise_m}")
+        if self.tasks_per_scene < 1:
+            raise ValueError(f"record: tasks_per_scene must be at least 1, got {self.tasks_per_scene}")
+
 
 def load_recipe(path: str | None, overrides: dict[str, Any]) -> tuple[TrainConfig, RecordSpec | None]:
     """TrainConfig from the recipe at ``path`` (if any) with ``overrides`` on top; dataset/config/out required."""
@@ -50,9 +58,12 @@ def load_recipe(path: str | None, overrides: dict[str, Any]) -> tuple[TrainConfi
             if unknown:
                 raise ValueError(f"{path}: record: unknown keys {sorted(unknown)} (known: {sorted(known)})")
             size = block.get("image_size")
-            record = RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
-                                None if size is None else int(size), float(block.get("noise_m", 0.0)),
-                                int(block.get("tasks_per_scene", 1)))  # fmt: skip
+            try:
+                record = RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
+                                    None if size is None else int(size), float(block.get("noise_m", 0.0)),
+                                    int(block.get("tasks_per_scene", 1)))  # fmt: skip
+            except ValueError as exc:
+                raise ValueError(f"{path}: {exc}") from None
     data.update(overrides)
     missing = [key for key in ("dataset", "model_config", "out") if not data.get(key)]
     if missing:
