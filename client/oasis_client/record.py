@@ -157,7 +157,8 @@ def record_episodes(
     started = time.perf_counter()
     safety = Safety(robot.config.safety)
     suite = MockTaskSuite()
-    summary = RecordSummary(Path(out_dir), 0, 0, 0, 0, {family: 0 for family in FAMILIES})
+    summary = RecordSummary(Path(out_dir), episodes=0, frames=0, scenes=0, failed=0,
+                            per_family={family: 0 for family in FAMILIES})  # fmt: skip
     robot.connect()
     attempt = scenes_tried = 0
     with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot) as writer:
