@@ -339,6 +339,30 @@ def test_retask_starts_the_same_scene_over_with_another_task(config):
         robot.retask("put the orange block in the bowl")
 
 
+def test_move_block_moves_it_in_the_scene_as_it_began_and_starts_over(config):
+    robot = MockRobot(config, seed=0)
+    robot.reset("put_in_bowl", seed=11)
+    color = robot.task.color
+    before = robot.scene.blocks[robot.scene.index(color)].position.copy()
+    first = robot.get_observation()
+    run_expert(robot)
+    robot.move_block(color, (0.0, 0.02))
+    assert robot.steps == 0 and not robot.success()
+    np.testing.assert_allclose(robot.scene.blocks[robot.scene.index(color)].position, before + [0.0, 0.02, 0.0])
+    moved = robot.get_observation()
+    np.testing.assert_array_equal(moved.pose, first.pose)
+    assert not np.array_equal(moved.images["cam_high"], first.images["cam_high"])  # the camera sees it moved
+    robot.move_block(color, (0.0, -0.02))
+    np.testing.assert_array_equal(robot.get_observation().images["cam_high"], first.images["cam_high"])
+    run_expert(robot)  # the expert plans from the scene as it now is
+    assert robot.success()
+    with pytest.raises(ValueError, match="leaves the placement area"):
+        robot.move_block(color, (1.0, 0.0))
+    other = next(b for b in robot.scene.blocks if b.color != color)
+    with pytest.raises(ValueError, match="touch another object"):
+        robot.move_block(color, other.position[:2] - before[:2])
+
+
 @pytest.mark.parametrize("family", FAMILIES)
 def test_family_tasks_lists_every_task_of_a_family_the_scene_admits(config, family):
     robot = MockRobot(config, seed=0)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -23,7 +23,17 @@ from oasis_client import se3
 from oasis_client.robots.base import CameraConfig, RobotConfig, RobotObservation
 from oasis_client.robots.mock_expert import ScriptedExpert
 from oasis_client.robots.mock_render import Camera, render_view
-from oasis_client.robots.mock_scene import BLOCK_SIZE, FAMILIES, MockTask, MockTaskSuite, Scene, sample_scene
+from oasis_client.robots.mock_scene import (
+    BLOCK_SIZE,
+    BOWL_RADIUS_TOP,
+    FAMILIES,
+    PLACEMENT_MAX,
+    PLACEMENT_MIN,
+    MockTask,
+    MockTaskSuite,
+    Scene,
+    sample_scene,
+)
 
 GRIPPER_HALF_CLOSED = 0.5
 FULL_FINGER_GAP = 0.08
@@ -124,6 +134,25 @@ class MockRobot:
         wanted.check(self._initial)
         self.scene = self._initial.copy()
         return self._begin(wanted)
+
+    def move_block(self, color: str, offset_xy: Sequence[float]) -> None:
+        """Move a block of the scene as the episode began by ``offset_xy`` (m, base frame) and start the episode
+        over (same task, same start pose): for probing what a policy looks at. ValueError where the block would
+        leave the placement area or touch another object."""
+        scene = self._initial.copy()
+        i = scene.index(color)
+        xy = scene.blocks[i].position[:2] + np.asarray(offset_xy, dtype=np.float64)
+        if np.any(xy < PLACEMENT_MIN) or np.any(xy > PLACEMENT_MAX):
+            raise ValueError(f"moving the {color} block to {np.round(xy, 3).tolist()} leaves the placement area")
+        others = [b.position[:2] for j, b in enumerate(scene.blocks) if j != i]
+        if any(np.linalg.norm(xy - o) < 1.5 * BLOCK_SIZE for o in others) or (
+            np.linalg.norm(xy - scene.bowl_center) < BOWL_RADIUS_TOP + BLOCK_SIZE
+        ):
+            raise ValueError(f"moving the {color} block to {np.round(xy, 3).tolist()} makes it touch another object")
+        scene.blocks[i].position[:2] = xy
+        self._initial = scene
+        self.scene = scene.copy()
+        self._begin(self.task)
 
     def _begin(self, chosen: MockTask) -> str:
         self.task = chosen

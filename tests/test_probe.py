@@ -1,0 +1,48 @@
+"""First-frame probes (oasis_server.train.probe) on the real mock robot, the scripted expert and a real Policy."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from oasis_client.robots.base import RobotConfig
+from oasis_client.robots.mock import MockRobot
+
+from oasis_server.checkpoint import init_checkpoint
+from oasis_server.policy import Policy
+from oasis_server.train.probe import EXPERT, expert_end_point, format_probe, main, policy_end_point, probe
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _robot() -> MockRobot:
+    return MockRobot(RobotConfig.from_yaml(REPO / "configs/robot/mock.yaml"), seed=0)
+
+
+def test_the_expert_follows_the_instruction_and_the_block() -> None:
+    result = probe(_robot(), expert_end_point, scenes=4, seed=0)
+    assert result.asked >= 4 * 3 and result.heads_for_asked == result.asked
+    assert result.spread_m > 0.03  # the expert's first 8 ticks already head apart, one way per colour
+    assert result.gain_scenes >= 1 and result.gain > 0.2
+
+
+def test_an_agent_that_holds_still_scores_nothing() -> None:
+    def hold(robot: MockRobot) -> np.ndarray:
+        return robot.get_observation(render=False).pose[:3, 3].copy()
+
+    result = probe(_robot(), hold, scenes=3, seed=0)
+    assert result.gain_scenes >= 1
+    assert result.spread_m == pytest.approx(0.0, abs=1e-9) and result.gain == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_policy_is_probed_through_inference(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ckpt = init_checkpoint(REPO / "configs/model/oasis-tiny-mock.yaml", tmp_path / "random.safetensors", seed=0)
+    policy = Policy.from_checkpoint(ckpt, device="cpu", dtype="float32")
+    result = probe(_robot(), policy_end_point(policy), scenes=2, seed=5)
+    assert result.scenes == 2 and 0 <= result.heads_for_asked <= result.asked
+    assert np.isfinite(result.spread_m)
+    table = format_probe({"random": result, EXPERT: probe(_robot(), expert_end_point, scenes=2, seed=5)})
+    assert "heads for the asked block" in table and EXPERT in table
+    assert main(["--ckpt", str(ckpt), "--scenes", "1", "--seed", "5"]) == 0
+    assert "grounding gain" in capsys.readouterr().out
