@@ -16,7 +16,6 @@ The expert's end point is where the arm is after it drove the simulation for 8 t
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -60,6 +59,8 @@ def expert_end_point(robot: MockRobot) -> np.ndarray:
 
 @dataclass
 class ProbeResult:
+    """One agent's figures over the probed scenes."""
+
     scenes: int
     asked: int  # instructions asked in all (every block of every scene)
     heads_for_asked: int  # of those, how many moved towards the asked block
@@ -153,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy.metadata.name: probe(MockRobot(config), policy_end_point(policy), args.scenes, args.seed, args.shift),
         EXPERT: probe(MockRobot(config), expert_end_point, args.scenes, args.seed, args.shift),
     }
-    print(format_probe(results), file=sys.stdout)
+    print(format_probe(results))
     return 0
 
 
