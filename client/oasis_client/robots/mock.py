@@ -137,8 +137,8 @@ class MockRobot:
 
     def move_block(self, color: str, offset_xy: Sequence[float]) -> None:
         """Move a block of the scene as the episode began by ``offset_xy`` (m, base frame) and start the episode
-        over (same task, same start pose): for probing what a policy looks at. ValueError where the block would
-        leave the placement area or touch another object."""
+        over (same task, same start pose; the task is not re-checked): for probing what a policy looks at.
+        ValueError where the block would leave the placement area or touch another object."""
         scene = self._initial.copy()
         i = scene.index(color)
         xy = scene.blocks[i].position[:2] + np.asarray(offset_xy, dtype=np.float64)
