@@ -46,3 +46,23 @@ def test_a_policy_is_probed_through_inference(tmp_path: Path, capsys: pytest.Cap
     assert "heads for the asked block" in table and EXPERT in table
     assert main(["--ckpt", str(ckpt), "--scenes", "1", "--seed", "5"]) == 0
     assert "grounding gain" in capsys.readouterr().out
+
+
+def test_the_mock_tools_name_a_bad_checkpoint_robot_or_count(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from oasis_server.train import evaluate
+
+    not_a_checkpoint = tmp_path / "notes.safetensors"
+    not_a_checkpoint.write_text("not weights")
+    ckpt = init_checkpoint(REPO / "configs/model/oasis-tiny-mock.yaml", tmp_path / "random.safetensors", seed=0)
+    cases = [
+        (main, ["--ckpt", str(tmp_path / "missing.safetensors")], "missing.safetensors: no such file"),
+        (main, ["--ckpt", str(not_a_checkpoint)], "notes.safetensors: "),
+        (main, ["--ckpt", str(not_a_checkpoint), "--scenes", "0"], "--scenes must be at least 1"),
+        (evaluate.main, ["--ckpt", str(ckpt), "--robot", str(tmp_path / "no.yaml")], "--robot " + str(tmp_path / "no.yaml")),
+        (evaluate.main, ["--episodes", "0"], "--episodes must be at least 1, got 0"),
+    ]
+    for tool, argv, message in cases:
+        with pytest.raises(SystemExit) as stop:
+            tool(argv)
+        assert stop.value.code == 2
+        assert message in capsys.readouterr().err

@@ -11,12 +11,15 @@ satisfies its instruction, and fails when the mock's ``episode_steps`` run out.
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import TextIO
 
 from oasis_client.executor import Chunk, ChunkExecutor, Command, Mode
+from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
 from oasis_client.robots.mock_eval import (
     EXPERT,
@@ -31,7 +34,10 @@ from oasis_client.robots.mock_eval import (
 from oasis_client.safety import Safety
 
 from oasis_server import BUNDLED_CHECKPOINT
-from oasis_server.policy import Observation, PolicyLike
+from oasis_server.checkpoint import CheckpointError
+from oasis_server.policy import Observation, Policy, PolicyLike
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def run_policy_episode(robot: MockRobot, policy: PolicyLike, seed: int, family: str,
@@ -105,25 +111,46 @@ def evaluate_with_baselines(
     return evaluate(robot, runners, episodes, seed, progress=progress)
 
 
+def mock_policy_parser(description: str) -> argparse.ArgumentParser:
+    """The arguments every in-process mock tool takes: a checkpoint and the mock robot's config."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--ckpt", help="checkpoint (default: the bundled one, where the install has one)")
+    parser.add_argument("--robot", default=str(REPO / "configs" / "robot" / "mock.yaml"), help="mock robot config")
+    return parser
+
+
+def load_policy_and_robot(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[Policy, RobotConfig]:
+    """The policy of ``--ckpt`` on the CPU and the ``--robot`` config; a bad path or file is a usage error."""
+    ckpt = args.ckpt
+    if ckpt is None:
+        if not BUNDLED_CHECKPOINT.is_file():
+            parser.error(f"no --ckpt given, and this install has no bundled checkpoint ({BUNDLED_CHECKPOINT.name}): "
+                         "pass --ckpt FILE")
+        ckpt = str(BUNDLED_CHECKPOINT)
+    if not Path(ckpt).is_file():
+        parser.error(f"--ckpt {ckpt}: no such file")
+    try:
+        policy = Policy.from_checkpoint(ckpt, device="cpu", dtype="float32")
+    except (CheckpointError, ValueError) as e:
+        parser.error(f"--ckpt {ckpt}: {e}")
+    try:
+        config = RobotConfig.from_yaml(args.robot)
+    except (OSError, ValueError) as e:
+        parser.error(f"--robot {args.robot}: {e}")
+    return policy, config
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m oasis_server.train.evaluate [--ckpt FILE] [--episodes 50] [--seed S]``: the table, in-process."""
-    import argparse
-    from pathlib import Path
-
-    from oasis_client.robots.base import RobotConfig
-
-    from oasis_server.policy import Policy
-
-    repo = Path(__file__).resolve().parents[2]
-    parser = argparse.ArgumentParser(description="Closed-loop success on the mock suite, beside the baselines.")
-    parser.add_argument("--ckpt", default=str(BUNDLED_CHECKPOINT), help="checkpoint (default: the bundled one)")
-    parser.add_argument("--robot", default=str(repo / "configs" / "robot" / "mock.yaml"))
+    parser = mock_policy_parser("Closed-loop success on the mock suite, beside the baselines.")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0, help="scene seed of the first episode")
     parser.add_argument("--mode", choices=["sync", "stream"], default="sync", help="chunk execution (default sync)")
     args = parser.parse_args(argv)
-    policy = Policy.from_checkpoint(args.ckpt, device="cpu", dtype="float32")
-    robot = MockRobot(RobotConfig.from_yaml(args.robot), seed=args.seed)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    policy, config = load_policy_and_robot(parser, args)
+    robot = MockRobot(config, seed=args.seed)
     results = evaluate_with_baselines(robot, {policy.metadata.name: policy}, args.episodes, args.seed, mode=args.mode)
     print(format_table(results))
     return 0

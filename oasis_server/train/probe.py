@@ -24,6 +24,7 @@ from oasis_client.robots.mock import MockRobot
 from oasis_client.safety import Safety
 
 from oasis_server.policy import Observation, PolicyLike
+from oasis_server.train.evaluate import load_policy_and_robot, mock_policy_parser
 
 EXPERT = "scripted expert"
 HORIZON = 8  # ticks: one action chunk
@@ -130,26 +131,14 @@ def format_probe(results: dict[str, ProbeResult]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import argparse
-    from pathlib import Path
-
-    from oasis_client.robots.base import RobotConfig
-
-    from oasis_server import BUNDLED_CHECKPOINT
-    from oasis_server.policy import Policy
-
-    repo = Path(__file__).resolve().parents[2]
-    parser = argparse.ArgumentParser(description="First-frame probes of a policy on the mock suite, beside the expert.")
-    parser.add_argument("--ckpt", default=str(BUNDLED_CHECKPOINT), help="checkpoint (default: the bundled one)")
-    parser.add_argument("--robot", default=str(repo / "configs" / "robot" / "mock.yaml"))
+    parser = mock_policy_parser("First-frame probes of a policy on the mock suite, beside the expert.")
     parser.add_argument("--scenes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0, help="scene seed of the first scene")
     parser.add_argument("--shift", type=float, default=0.04, help="how far the named block is moved, m (default 0.04)")
     args = parser.parse_args(argv)
     if args.scenes < 1 or args.shift <= 0:
         parser.error("--scenes must be at least 1 and --shift positive")
-    policy = Policy.from_checkpoint(args.ckpt, device="cpu", dtype="float32")
-    config = RobotConfig.from_yaml(args.robot)
+    policy, config = load_policy_and_robot(parser, args)
     results = {
         policy.metadata.name: probe(MockRobot(config), policy_end_point(policy), args.scenes, args.seed, args.shift),
         EXPERT: probe(MockRobot(config), expert_end_point, args.scenes, args.seed, args.shift),
