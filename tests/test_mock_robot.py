@@ -422,3 +422,29 @@ def test_expert_stays_within_the_safety_limits(config):
         rules = run_expert(robot, safety)
         assert robot.success()
         assert set(rules) <= {"gripper_debounce"}  # only the debounce delays it; no clamp ever fires
+
+
+def test_expert_hands_over_at_a_waypoint_without_a_still_frame(config):
+    """The close is commanded on the first tick the arm is measured at the grasp point, and no tick repeats the
+    previous command while the gripper is at rest (a repeat would give a learner two labels for one picture)."""
+    robot = MockRobot(config, seed=0)
+    for seed in range(5):
+        robot.reset("put_in_bowl", seed=seed)
+        block = robot.scene.blocks[robot.scene.index(robot.task.color)].position.copy()
+        previous, still, close_tick, arrived_tick = None, 0, None, None
+        while not robot.episode_over and not robot.expert_done:
+            obs = robot.get_observation(render=False)
+            pose, gripper = robot.expert_target(obs)
+            command = np.append(pose[:3, 3], gripper)
+            at_rest = obs.gripper in (0.0, 1.0)
+            if previous is not None and np.array_equal(command, previous) and at_rest:
+                still += 1
+            if arrived_tick is None and np.linalg.norm(obs.pose[:3, 3] - block) < 0.004:
+                arrived_tick = robot.steps
+            if close_tick is None and gripper == 1.0:
+                close_tick = robot.steps
+            previous = command
+            robot.send_target(pose, gripper)
+        assert robot.success()
+        assert arrived_tick is not None and close_tick == arrived_tick
+        assert still <= 2, f"seed {seed}: {still} still frames"

@@ -105,14 +105,22 @@ class ScriptedExpert:
         return self._plan is not None and self._index == len(self._plan)
 
     def act(self, obs: RobotObservation) -> tuple[np.ndarray, float]:
-        """The next absolute target (4x4) and gripper command."""
+        """The next absolute target (4x4) and gripper command.
+
+        A waypoint the arm has reached hands over to the next one within the same call, so no tick repeats the
+        previous command: the demonstrations hold no still frame at a corner, and a gripper change is commanded on
+        the tick the arm is there. A still frame between "arrived" and "close" would show a learner two labels for
+        one picture, and a policy that re-plans every tick would then keep hovering, half-decided, where it should
+        close.
+        """
         if self._plan is None:
             self._position = obs.pose[:3, 3].copy()
             self._yaw = math.atan2(obs.pose[1, 0], obs.pose[0, 0])
             self._plan = plan(self.task, self._scene, self._yaw)
+        while not self.done and self._reached(self._plan[self._index], obs):
+            self._index += 1
         if self.done:
-            final = self._plan[-1]
-            return self._pose(), final.gripper
+            return self._pose(), self._plan[-1].gripper
         goal = self._plan[self._index]
         offset = goal.position - self._position
         distance = float(np.linalg.norm(offset))
@@ -122,15 +130,16 @@ class ScriptedExpert:
             self._position = self._position + offset * (self.step_m / distance)
         turn = goal.yaw - self._yaw
         self._yaw = goal.yaw if abs(turn) <= self.step_rad else self._yaw + math.copysign(self.step_rad, turn)
-        reached = (
+        return self._pose(), goal.gripper
+
+    def _reached(self, goal: Waypoint, obs: RobotObservation) -> bool:
+        """The command is on ``goal`` and the measured pose and gripper have caught up with it."""
+        return (
             np.array_equal(self._position, goal.position)
             and self._yaw == goal.yaw
             and np.linalg.norm(obs.pose[:3, 3] - goal.position) < POSITION_TOLERANCE
             and abs(obs.gripper - goal.gripper) < GRIPPER_TOLERANCE
         )
-        if reached:
-            self._index += 1
-        return self._pose(), goal.gripper
 
     def _pose(self) -> np.ndarray:
         pose = np.eye(4)
