@@ -3,6 +3,9 @@
 # checkpoint oasis_server/assets/oasis-tiny-mock.safetensors is this model (configs/train/oasis-tiny-mock.yaml).
 # Unlike oasis-tiny its depth model trains: trained from scratch, there are no DA3 weights worth freezing, and the
 # predictor reads the depth tokens most (a frozen random network only carries what chance put in it).
+# 7 px patches (an 8x8 grid on the 56 px input) instead of oasis-tiny's 14: a 4 cm block is ~3 px here, and on a
+# 4x4 grid a from-scratch model did not learn where it is (see the README's Training section); depth on the
+# third-person view only and 2 predictor layers pay for part of the longer sequences.
 name: oasis-tiny-mock
 image_size: 56
 cameras: [cam_high, cam_wrist]
@@ -13,7 +16,7 @@ featurizer:                      # DINO-like: cls + 4 registers, LayerScale
   depth: 3
   num_heads: 2
   mlp_ratio: 4.0
-  patch_size: 14
+  patch_size: 7
   class_token: true
   reg_tokens: 4
   no_embed_class: true
@@ -29,7 +32,7 @@ fused_featurizer:                # SigLIP-like: no cls, attention-pool head (unu
   depth: 3
   num_heads: 2
   mlp_ratio: 3.7362
-  patch_size: 14
+  patch_size: 7
   class_token: false
   reg_tokens: 0
   no_embed_class: false
@@ -61,14 +64,14 @@ depth:
   depth: 4
   num_heads: 2
   mlp_ratio: 4.0
-  patch_size: 14
+  patch_size: 7
   pos_grid: 8                    # stored at 112 px, so 56 px inputs exercise the pos-embed resampling
   init_values: 1.0
   out_layers: [0, 1, 2, 3]
   features: 16
   out_channels: [8, 16, 32, 32]
   taps: T1
-  views: null
+  views: [cam_high]
   proj_hidden: null
   frozen: false
   mean: [0.485, 0.456, 0.406]
@@ -77,7 +80,7 @@ depth:
 heads:
   hidden_dim: 64
   num_heads: 2
-  predictor_layers: 4
+  predictor_layers: 2
   decoder_layers: 2
   mlp_ratio: 3.0
   chunk_size: 8

@@ -1,7 +1,7 @@
 # The mock recipe, meant to make the bundled checkpoint (oasis_server/assets/oasis-tiny-mock.safetensors): a tiny
 # OASIS trained from scratch on scripted-expert demonstrations of the mock suite. From the repository root, one
 # command records the demonstrations (into out/mock-demos, unless they are already there) and trains (about 30
-# minutes on 2 cores: 280 s recording, 1532 s training beside a second one). Its policy does not solve the tasks
+# minutes on 2 cores: 280 s recording, 1528 s training beside a second one). Its policy does not solve the tasks
 # yet (0% closed-loop; see the README's Training section), so no checkpoint ships.
 #
 #   oasis-train --recipe configs/train/oasis-tiny-mock.yaml
@@ -14,7 +14,7 @@ record:
 dataset: out/mock-demos
 model_config: configs/model/oasis-tiny-mock.yaml
 out: oasis_server/assets/oasis-tiny-mock.safetensors
-steps: 8000
+steps: 4000          # 7 px patches make a step ~2.2x as long as 14 px ones did (8000 steps then)
 batch_size: 32
 lr: 2.0e-3            # the paper's 2e-4 suits a pretrained 1.7B model; this tiny one learns from scratch
 warmup_steps: 200
