@@ -65,7 +65,7 @@ depth:
   num_heads: 2
   mlp_ratio: 4.0
   patch_size: 7
-  pos_grid: 8                    # stored at 112 px, so 56 px inputs exercise the pos-embed resampling
+  pos_grid: 8                    # the 56 px input's grid at 7 px patches
   init_values: 1.0
   out_layers: [0, 1, 2, 3]
   features: 16
