@@ -21,12 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from oasis_client.robots.mock import MockRobot
+from oasis_client.robots.mock_eval import EXPERT
 from oasis_client.safety import Safety
 
 from oasis_server.policy import Observation, PolicyLike
 from oasis_server.train.evaluate import load_policy_and_robot, mock_policy_parser
 
-EXPERT = "scripted expert"
 HORIZON = 8  # ticks: one action chunk
 
 # Where an agent's arm is HORIZON ticks on from the robot's current (first) frame, base frame, metres.
@@ -136,8 +136,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="scene seed of the first scene")
     parser.add_argument("--shift", type=float, default=0.04, help="how far the named block is moved, m (default 0.04)")
     args = parser.parse_args(argv)
-    if args.scenes < 1 or args.shift <= 0:
-        parser.error("--scenes must be at least 1 and --shift positive")
+    if args.scenes < 1:
+        parser.error(f"--scenes must be at least 1, got {args.scenes}")
+    if args.shift <= 0:
+        parser.error(f"--shift must be positive (metres), got {args.shift}")
     policy, config = load_policy_and_robot(parser, args)
     results = {
         policy.metadata.name: probe(MockRobot(config), policy_end_point(policy), args.scenes, args.seed, args.shift),
