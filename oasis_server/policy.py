@@ -222,7 +222,7 @@ class Policy:
         """Cached token ids of the prompt for `instruction` (it repeats every frame of an episode)."""
         ids = self._prompts.get(instruction)
         if ids is None:
-            ids = prompt_ids(self.tokenizer, instruction)
+            ids = prompt_ids(self.tokenizer, instruction, self.config.prompt)
             self._prompts[instruction] = ids
             if len(self._prompts) > self._prompt_cache_size:
                 self._prompts.popitem(last=False)

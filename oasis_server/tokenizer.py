@@ -21,6 +21,10 @@ PROMPT_TEMPLATE = (
     "<|im_start|>user\nWhat action should the robot take to {instruction}?<|im_end|>\n"
     "<|im_start|>assistant\n"
 )
+PROMPT_TEMPLATES = {  # by OasisConfig.prompt
+    "prismatic": PROMPT_TEMPLATE,
+    "instruction": "<|im_start|>{instruction}<|im_end|>",
+}
 
 
 def _byte_to_unicode() -> dict[int, str]:
@@ -48,7 +52,7 @@ def build_byte_tokenizer() -> Tokenizer:
 UNKNOWN_WORD = "[UNK]"
 
 
-def build_word_tokenizer(instructions: Iterable[str]) -> Tokenizer:
+def build_word_tokenizer(instructions: Iterable[str], style: str = "prismatic") -> Tokenizer:
     """One token per word or punctuation run of the prompt (template + the given instructions, lower-cased),
     id 0 = [UNK] for any other word, then Qwen's three special tokens.
 
@@ -58,7 +62,7 @@ def build_word_tokenizer(instructions: Iterable[str]) -> Tokenizer:
     splitter = pre_tokenizers.Whitespace()  # runs of \w, runs of other non-space characters
     words: set[str] = set()
     for instruction in instructions:
-        text = prompt_text(instruction)
+        text = prompt_text(instruction, style)
         for special in SPECIAL_TOKENS:
             text = text.replace(special, " ")
         words.update(piece for piece, _ in splitter.pre_tokenize_str(text))
@@ -77,14 +81,19 @@ def tokenizer_from_json(text: str) -> Tokenizer:
         raise ValueError(f"not a valid tokenizer.json: {e}") from None
 
 
-def prompt_text(instruction: str) -> str:
-    """The Qwen chat prompt Prismatic builds; the instruction is lower-cased."""
-    return PROMPT_TEMPLATE.format(instruction=instruction.lower())
+def prompt_text(instruction: str, style: str = "prismatic") -> str:
+    """The prompt of ``style`` (:data:`PROMPT_TEMPLATES`: Prismatic's Qwen chat prompt by default); the
+    instruction is lower-cased."""
+    try:
+        template = PROMPT_TEMPLATES[style]
+    except KeyError:
+        raise ValueError(f"unknown prompt style {style!r}; known: {sorted(PROMPT_TEMPLATES)}") from None
+    return template.format(instruction=instruction.lower())
 
 
-def prompt_ids(tok: Tokenizer, instruction: str) -> list[int]:
+def prompt_ids(tok: Tokenizer, instruction: str, style: str = "prismatic") -> list[int]:
     """Token ids of the prompt: no BOS, so the first id is `<|im_start|>`."""
-    ids = tok.encode(prompt_text(instruction), add_special_tokens=True).ids
+    ids = tok.encode(prompt_text(instruction, style), add_special_tokens=True).ids
     start = tok.token_to_id(IM_START)
     if start is None or not ids or ids[0] != start:
         raise ValueError(f"tokenizer does not start the prompt with {IM_START}: it lacks the Qwen special tokens "

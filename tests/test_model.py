@@ -79,6 +79,10 @@ def test_config_rejects_inconsistent_settings() -> None:
         OasisConfig.from_dict({"depth": {"views": ["nope"]}})
     with pytest.raises(ValueError, match="depth.taps"):
         OasisConfig.from_dict({"depth": {"taps": "T9"}})
+    with pytest.raises(ValueError, match="prompt must be one of \\['prismatic', 'instruction'\\], got 'chat'"):
+        OasisConfig.from_dict({"prompt": "chat"})
+    with pytest.raises(ValueError, match="llm.embedding_init_std must be positive, got 0"):
+        OasisConfig.from_dict({"llm": {"embedding_init_std": 0}})
 
 
 # --- parameter table ---------------------------------------------------------------------------------------
@@ -136,16 +140,45 @@ def test_feature_layer_zero_reads_the_input_embeddings(tiny_cfg: OasisConfig) ->
         torch.testing.assert_close(h_v, model.vlm.patch_embeddings(x["vlm_pixels"]))
 
 
-def test_right_padding_leaves_each_prompt_unchanged(tiny: OASIS, tiny_cfg: OasisConfig) -> None:
-    x = inputs(tiny_cfg)
+@pytest.mark.parametrize("instruction_queries", [False, True])
+def test_right_padding_leaves_each_prompt_unchanged(tiny_cfg: OasisConfig, instruction_queries: bool) -> None:
+    cfg = dataclasses.replace(tiny_cfg, heads=dataclasses.replace(tiny_cfg.heads,
+                                                                  instruction_queries=instruction_queries))
+    torch.manual_seed(0)
+    model = OASIS(cfg).eval()
+    x = inputs(cfg)
     short = 25
     mask = torch.ones(B, T, dtype=torch.long)
     mask[1, short:] = 0
     with torch.no_grad():
-        batched = tiny(x["vlm_pixels"], x["depth_pixels"], x["input_ids"], mask, x["state"])
-        alone = tiny(x["vlm_pixels"][1:], x["depth_pixels"][1:], x["input_ids"][1:, :short], None, x["state"][1:])
+        batched = model(x["vlm_pixels"], x["depth_pixels"], x["input_ids"], mask, x["state"])
+        alone = model(x["vlm_pixels"][1:], x["depth_pixels"][1:], x["input_ids"][1:, :short], None, x["state"][1:])
     torch.testing.assert_close(batched.actions[1:], alone.actions, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(batched.trajectory[1:], alone.trajectory, atol=1e-5, rtol=1e-4)
+
+
+def test_instruction_queries_start_the_predictor_from_the_mean_language_state(tiny_cfg: OasisConfig) -> None:
+    cfg = dataclasses.replace(tiny_cfg, heads=dataclasses.replace(tiny_cfg.heads, instruction_queries=True))
+    torch.manual_seed(2)
+    model = OASIS(cfg).eval()
+    x = inputs(cfg)
+    with torch.no_grad():
+        out = model(**x)
+        h3d, keep = model.encode(x["vlm_pixels"], x["depth_pixels"], x["input_ids"], None)
+        offset = model.lang_proj(model.vlm(x["vlm_pixels"], x["input_ids"])[0]).mean(dim=1)
+        trajectory, _ = model.predictor(h3d, keep, offset)
+        plain, _ = model.predictor(h3d, keep)
+    torch.testing.assert_close(out.trajectory, trajectory)
+    assert not torch.allclose(out.trajectory, plain, atol=1e-3)  # the offset changes what the queries read
+
+
+def test_embedding_init_std_sets_the_word_embeddings_scale(tiny_cfg: OasisConfig) -> None:
+    torch.manual_seed(0)
+    default = OASIS(tiny_cfg).vlm.llm.embed_tokens.weight.detach()
+    cfg = dataclasses.replace(tiny_cfg, llm=dataclasses.replace(tiny_cfg.llm, embedding_init_std=1.0))
+    torch.manual_seed(0)
+    unit = OASIS(cfg).vlm.llm.embed_tokens.weight.detach()
+    assert float(default.std()) == pytest.approx(0.02, rel=0.1) and float(unit.std()) == pytest.approx(1.0, rel=0.1)
 
 
 # --- DA3 ---------------------------------------------------------------------------------------------------

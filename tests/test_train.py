@@ -388,3 +388,11 @@ def test_a_model_trained_from_scratch_reads_its_tasks_word_by_word() -> None:
     assert tokenizer.encode(prompt_text("put the orange block in the bowl")).tokens.count(UNKNOWN_WORD) == 1
     with pytest.raises(ValueError, match="more than the model's vocab_size 10"):
         trainer.scratch_tokenizer(tasks, vocab_size=10)
+    # The bare-instruction prompt: <|im_start|>, the instruction's words, <|im_end|>; no template words in the vocab.
+    bare = trainer.scratch_tokenizer(tasks, vocab_size=320, prompt="instruction")
+    tokens = bare.encode(prompt_text("Push the blue block to the left", "instruction")).tokens
+    assert tokens == ["<|im_start|>", "push", "the", "blue", "block", "to", "the", "left", "<|im_end|>"]
+    assert bare.token_to_id("robot") is None and tokenizer.token_to_id("robot") is not None
+    assert prompt_ids(bare, "push the blue block to the left", "instruction")[0] == bare.token_to_id("<|im_start|>")
+    with pytest.raises(ValueError, match="unknown prompt style 'chat'"):
+        prompt_text("push the blue block to the left", "chat")

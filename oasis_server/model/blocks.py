@@ -108,10 +108,14 @@ class QueryTransformer(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.head = nn.Linear(dim, out_dim)
 
-    def forward(self, context: torch.Tensor,
-                context_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """context (B, L, D) -> (head output (B, H, out_dim), hidden states (B, H, D))."""
+    def forward(self, context: torch.Tensor, context_mask: torch.Tensor | None = None,
+                query_offset: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """context (B, L, D) -> (head output (B, H, out_dim), hidden states (B, H, D)).
+
+        ``query_offset`` (B, D), if given, is added to every query before the first block."""
         x = self.queries.expand(context.shape[0], -1, -1)
+        if query_offset is not None:
+            x = x + query_offset[:, None].to(x.dtype)
         rope = rope_tables(x.shape[1], self.head_dim, self.rope_theta, x.device, x.dtype)
         for block in self.blocks:
             x = block(x, context, context_mask, rope)

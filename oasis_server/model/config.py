@@ -20,6 +20,8 @@ IMAGENET_MEAN = [0.485, 0.456, 0.406]
 IMAGENET_STD = [0.229, 0.224, 0.225]
 
 DepthTaps = Literal["T1", "T2", "T3"]
+PromptStyle = Literal["prismatic", "instruction"]
+PROMPT_STYLES: tuple[str, ...] = typing.get_args(PromptStyle)
 
 
 @dataclass
@@ -85,6 +87,10 @@ class LLMConfig:
     # Which `hidden_states` entry feeds h_l / h_v: -1 = the last (after the final RMSNorm), 0 = the input
     # embeddings, i = the output of layer i. The paper does not say; a released state dict decides.
     feature_layer: int = -1
+    # Std of the random token embeddings; None = transformers' initializer_range (0.02). A model trained from
+    # scratch sets 1.0: at 0.02 a word is ~1% of its own hidden state (the patches it attends to drown it), and
+    # the heads never learn to read it. Pretrained weights replace the embeddings either way.
+    embedding_init_std: float | None = None
 
 
 @dataclass
@@ -127,6 +133,10 @@ class HeadsConfig:
     state_dim: int = 7
     action_dim: int = 7
     rope_theta: float = 10_000.0  # RoPE over the H query positions in self-attention
+    # Off in the paper. On: the predictor's queries (the decoder's, in the w/o Traj. ablation) start from the
+    # mean of the prompt's language states h_l, so the instruction reaches every query without competing with
+    # ~200 visual tokens for cross-attention (from scratch, 0.3% of it went to the word that names the task).
+    instruction_queries: bool = False
 
 
 @dataclass
@@ -137,6 +147,10 @@ class OasisConfig:
     image_size: int = 224
     cameras: list[str] = field(default_factory=lambda: ["third_person", "wrist"])  # VLM order
     trajectory_frame: str = "third_person"  # camera whose frame the predicted trajectory lives in
+    # "prismatic": the Qwen chat prompt around the instruction (pretrained VLMs); "instruction": the bare
+    # instruction between <|im_start|> and <|im_end|> (from scratch, the chat template's ~30 constant tokens
+    # only dilute the few that differ between tasks).
+    prompt: PromptStyle = "prismatic"
     featurizer: VisionTowerConfig = field(default_factory=_dino_l_reg4)
     fused_featurizer: VisionTowerConfig = field(default_factory=_siglip_so400m)
     projector: ProjectorConfig = field(default_factory=ProjectorConfig)
@@ -162,6 +176,10 @@ class OasisConfig:
             problems.append(f"cameras must be distinct and non-empty, got {self.cameras}")
         if self.trajectory_frame not in self.cameras:
             problems.append(f"trajectory_frame {self.trajectory_frame!r} is not one of cameras {self.cameras}")
+        if self.prompt not in PROMPT_STYLES:
+            problems.append(f"prompt must be one of {list(PROMPT_STYLES)}, got {self.prompt!r}")
+        if self.llm.embedding_init_std is not None and not self.llm.embedding_init_std > 0:
+            problems.append(f"llm.embedding_init_std must be positive, got {self.llm.embedding_init_std}")
         if self.depth.views is not None and (not self.depth.views or set(self.depth.views) - set(self.cameras)):
             problems.append(f"depth.views {self.depth.views} must be a non-empty subset of cameras {self.cameras}")
         for label, tower in (("featurizer", self.featurizer), ("fused_featurizer", self.fused_featurizer)):

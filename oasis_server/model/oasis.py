@@ -2,7 +2,8 @@
 
 h3D = [h_l, h_v, h_d] (language, visual, metric-depth hidden states, all projected to the heads' width D).
 The predictor's H queries cross-attend to h3D and a linear head reads a camera-frame trajectory (H x 6:
-position + axis-angle) off their hidden states h_traj; the decoder's H queries cross-attend to
+position + axis-angle) off their hidden states h_traj (with `heads.instruction_queries`, the queries start from
+the mean of h_l: a from-scratch model's path to the instruction); the decoder's H queries cross-attend to
 [h_traj, Linear(state)] and output H x 7 actions (6-DoF relative motion + gripper), in normalised units.
 """
 
@@ -92,11 +93,24 @@ class OASIS(nn.Module):
         keep[:, : attention_mask.shape[1]] = attention_mask.bool()
         return h3d, keep
 
+    def instruction_offset(self, h3d: torch.Tensor, keep: torch.Tensor | None,
+                           prompt_len: int) -> torch.Tensor | None:  # fmt: skip
+        """The queries' start offset under ``heads.instruction_queries``: the mean of h_l (the first ``prompt_len``
+        entries of h3D) over the prompt's unpadded tokens, (B, D); None when the option is off."""
+        if not self.config.heads.instruction_queries:
+            return None
+        h_l = h3d[:, :prompt_len]
+        if keep is None:
+            return h_l.mean(dim=1)
+        weights = keep[:, :prompt_len].to(h_l.dtype)[..., None]
+        return (h_l * weights).sum(dim=1) / weights.sum(dim=1)
+
     def forward(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
                 attention_mask: torch.Tensor | None, state: torch.Tensor) -> OasisOutput:
         """vlm_pixels (B, V, 6, S, S); depth_pixels (B, V_d, 3, S, S); input_ids / attention_mask (B, T)
         (mask None = no padding); state (B, 7) normalised."""
         h3d, keep = self.encode(vlm_pixels, depth_pixels, input_ids, attention_mask)
-        trajectory, traj_hidden = self.predictor(h3d, keep)
+        offset = self.instruction_offset(h3d, keep, input_ids.shape[1])
+        trajectory, traj_hidden = self.predictor(h3d, keep, offset)
         actions = self.decoder.decode(traj_hidden, state)
         return OasisOutput(trajectory, actions, traj_hidden)

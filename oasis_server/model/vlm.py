@@ -78,6 +78,8 @@ class PrismaticVLM(nn.Module):
         hidden = cfg.projector.hidden_dim or 4 * fused_dim
         self.projector = FusedMLPProjector(fused_dim, hidden, cfg.llm.hidden_size)
         self.llm = Qwen2Model(qwen2_config(cfg.llm))
+        if cfg.llm.embedding_init_std is not None:
+            nn.init.normal_(self.llm.embed_tokens.weight, std=cfg.llm.embedding_init_std)
 
     def patch_embeddings(self, pixels: torch.Tensor) -> torch.Tensor:
         """(B, V, 6, S, S): per view 3 DINO- then 3 SigLIP-normalised channels -> (B, V * N, D_llm)."""

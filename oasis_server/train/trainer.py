@@ -126,17 +126,19 @@ class OasisWithoutTrajectory(OASIS):
     def forward(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
                 attention_mask: torch.Tensor | None, state: torch.Tensor) -> OasisOutput:  # fmt: skip
         h3d, keep = self.encode(vlm_pixels, depth_pixels, input_ids, attention_mask)
+        offset = self.instruction_offset(h3d, keep, input_ids.shape[1])
         state_token = self.decoder.state_proj(state.to(h3d.dtype))[:, None]
         if keep is not None:
             keep = torch.cat([keep, keep.new_ones(keep.shape[0], 1)], dim=1)
-        actions, hidden = self.decoder(torch.cat([h3d, state_token], dim=1), keep)
+        actions, hidden = self.decoder(torch.cat([h3d, state_token], dim=1), keep, offset)
         trajectory = actions.new_zeros(actions.shape[0], actions.shape[1], 6)
         return OasisOutput(trajectory, actions, hidden)
 
 
-def scratch_tokenizer(tasks: Iterable[str], vocab_size: int) -> Tokenizer:
-    """The word tokenizer of a model trained from scratch (:func:`build_word_tokenizer`), checked to fit it."""
-    tokenizer = build_word_tokenizer(tasks)
+def scratch_tokenizer(tasks: Iterable[str], vocab_size: int, prompt: str = "prismatic") -> Tokenizer:
+    """The word tokenizer of a model trained from scratch (:func:`build_word_tokenizer`) for prompts of style
+    ``prompt``, checked to fit it."""
+    tokenizer = build_word_tokenizer(tasks, prompt)
     if tokenizer.get_vocab_size() > vocab_size:
         raise ValueError(
             f"the dataset's tasks have {tokenizer.get_vocab_size()} distinct words and tokens, more than the "
@@ -182,7 +184,7 @@ class BatchMaker:
         self.da3 = stats(config.depth.mean) + stats(config.depth.std)
         pad = tokenizer.token_to_id(END_OF_TEXT)
         self.pad_id = 0 if pad is None else pad
-        self.prompts = {i: prompt_ids(tokenizer, text) for i, text in dataset.tasks.items()}
+        self.prompts = {i: prompt_ids(tokenizer, text, config.prompt) for i, text in dataset.tasks.items()}
         self.states = torch.from_numpy(normalization.normalize_state(dataset.states[:, :7].astype(np.float32)))
         actions = dataset.actions.astype(np.float64)
         low, high = normalization.action_q01, normalization.action_q99
@@ -400,7 +402,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
     model.train().to(device)
     dataset, dataset_cameras = load_dataset(cfg, config)
     if tokenizer_json is None:
-        tokenizer_json = scratch_tokenizer(dataset.tasks.values(), config.llm.vocab_size).to_str()
+        tokenizer_json = scratch_tokenizer(dataset.tasks.values(), config.llm.vocab_size, config.prompt).to_str()
     tokenizer = tokenizer_from_json(tokenizer_json)
     stats = dataset.normalization_stats()
     normalization = Normalization.from_stats(stats)
