@@ -361,6 +361,7 @@ def test_stream_executor_drives_the_mock_robot_along_the_planned_path():
     robot = MockRobot(config, seed=0, clock=lambda: clock[0])
     ex = ChunkExecutor(config.control_hz, mode="stream", safety=Safety(config.safety))
     home = robot.get_observation(render=False).pose
+    dt = 1.0 / config.control_hz
 
     def planned(t: float) -> np.ndarray:  # 6 cm/s to the left, from home
         return home[:3, 3] + [0.0, 0.06 * t, 0.0]
@@ -368,7 +369,7 @@ def test_stream_executor_drives_the_mock_robot_along_the_planned_path():
     in_flight: list[tuple[int, Chunk]] = []  # (tick it arrives at, chunk): ~3 ticks of inference latency
     errors, holds = [], []
     for tick in range(60):
-        now = tick * DT
+        now = tick * dt
         clock[0] = now
         obs = robot.get_observation(render=False)
         for chunk in [c for at, c in in_flight if at == tick]:
@@ -383,11 +384,11 @@ def test_stream_executor_drives_the_mock_robot_along_the_planned_path():
             robot.hold(out.reason)
         if tick % 2 == 0:  # the server answers every other frame
             targets = np.zeros((8, 7), np.float32)
-            targets[:, :3] = [planned(obs.timestamp + (k + 1) * DT) for k in range(8)]
+            targets[:, :3] = [planned(obs.timestamp + (k + 1) * dt) for k in range(8)]
             targets[:, 3:6] = se3.so3_log(home[:3, :3])
             chunk = Chunk(tick, 0, obs.timestamp, targets, np.zeros((8, 7)), np.zeros((8, 6)), now)
             in_flight.append((tick + 3, chunk))
     assert holds == [0, 1, 2]  # only until the first chunk lands
     assert max(errors) < 1e-6  # every command is the plan at its own tick: no latency drift, no off-by-one
     final = robot.get_observation(render=False).pose[:3, 3]
-    assert np.linalg.norm(final - planned(59 * DT)) < 0.005
+    assert np.linalg.norm(final - planned(59 * dt)) < 0.005

@@ -57,11 +57,11 @@ def pixel(K: np.ndarray, base_from_camera: np.ndarray, point: np.ndarray) -> tup
 
 
 def test_config_loads_with_cameras_safety_and_adapter(config):
-    assert config.robot == "mock" and config.control_hz == 20.0
+    assert config.robot == "mock" and config.control_hz == 10.0
     assert [c.name for c in config.cameras] == ["cam_high", "cam_wrist"]
     extrinsic = np.array(config.cameras[0].extrinsic)
     np.testing.assert_allclose(extrinsic[:3, :3] @ extrinsic[:3, :3].T, np.eye(3), atol=1e-5)
-    assert config.safety.max_step_translation_m == 0.02 and config.adapter["episode_steps"] == 300
+    assert config.safety.max_step_translation_m == 0.04 and config.adapter["episode_steps"] == 150
 
 
 def test_observation_matches_the_protocol(config):

@@ -186,12 +186,13 @@ def test_record_episodes_writes_balanced_successful_expert_demonstrations(tmp_pa
     tasks = sorted(ds.tasks.values())
     assert [t.split()[0] for t in tasks] == ["push", "put", "stack"]
     info = json.loads((tmp_path / "demos/meta/info.json").read_text())
-    assert info["fps"] == 20 and info["robot_type"] == "mock"
+    assert info["fps"] == robot.config.control_hz and info["robot_type"] == "mock"
     # The expert ends every episode with the gripper open after placing or pushing: the last command says so.
     ends = np.flatnonzero(np.diff(np.r_[ds.episode_index, -1]))
     assert ds.commanded[ends[0], 6] == 0.0
-    # The recorded motion is the expert's: steps never exceed its 1.5 cm per tick.
-    assert np.abs(ds.actions[:, :, :3]).max() <= 0.0151
+    # The recorded motion is the expert's: steps never exceed its pace (3 cm a tick at 10 Hz).
+    pace = robot.settings.expert_speed_m_s / robot.config.control_hz
+    assert np.abs(ds.actions[:, :, :3]).max() <= pace + 1e-4
 
 
 def test_perturbed_recording_keeps_the_experts_commands_and_shows_the_way_back(tmp_path: Path) -> None:
@@ -206,9 +207,10 @@ def test_perturbed_recording_keeps_the_experts_commands_and_shows_the_way_back(t
     clean_ds = DemonstrationDataset(tmp_path / "clean", pose_source="action", action_frame="base")
     clean_off = np.linalg.norm(clean_ds.states[1:, :3] - clean_ds.commanded[:-1, :3], axis=1)
     assert clean_off[np.diff(clean_ds.episode_index) == 0].max() < 0.006
-    # ... while the commands stay the expert's own: never more than its 1.5 cm from one tick to the next.
+    # ... while the commands stay the expert's own: never more than its pace from one tick to the next.
     steps = np.linalg.norm(np.diff(ds.commanded[:, :3], axis=0), axis=1)[np.diff(ds.episode_index) == 0]
-    assert steps.max() <= 0.015 + 1e-6
+    config = _small_mock_config()
+    assert steps.max() <= config.adapter["expert_speed_m_s"] / config.control_hz + 1e-6
     # With pose_source action the first action of a chunk leads from where the arm is back to the expert's target.
     assert np.abs(ds.actions[:, 0, :3]).max() > 0.02
 

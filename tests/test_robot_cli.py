@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 ROBOT_CLI = Path(sys.executable).with_name("oasis-robot")
 MOCK_CONFIG = REPO / "configs" / "robot" / "mock.yaml"
 FRANKA_CONFIG = REPO / "configs" / "robot" / "franka-fr3.yaml"
-CONTROL_HZ = 20.0  # configs/robot/mock.yaml
+CONTROL_HZ = 10.0  # configs/robot/mock.yaml
 TIMEOUT_S = 90.0
 
 

@@ -236,7 +236,7 @@ def test_runner_feeds_chunks_commands_every_tick_and_sends_mapped_frames() -> No
     assert summary.stopped == "step limit" and summary.steps == 30
     assert summary.commands == 29 and summary.hold_ticks == 1  # the first tick has no chunk yet
     assert summary.holds == 0 and summary.chunks == 29
-    assert summary.rate_hz == pytest.approx(20.0, rel=0.05)
+    assert summary.rate_hz == pytest.approx(robot.config.control_hz, rel=0.05)
     assert stream.instructions == [robot.instruction]
     seq, t, images, state = stream.frames[-1]
     assert set(images) == {"third_person", "wrist"}

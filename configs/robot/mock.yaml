@@ -1,7 +1,10 @@
 # Mock robot: a kinematic end-effector over a rendered tabletop (no hardware). Base frame: table top at z = 0,
 # x forward, y to the robot's left. Load with RobotConfig.from_yaml; the adapter block is MockSettings.
 robot: mock
-control_hz: 20.0
+# 10 Hz: the scripted expert moves 3 cm a tick, so the policy's 8-step chunk spans most of a reach, and the
+# chunks of "push left", "push right" and "put" from one start differ by 5-9 cm instead of 2.5-5 cm at 20 Hz:
+# enough for a tiny model trained from scratch to learn to read the instruction (see the README's Training).
+control_hz: 10.0
 cameras:
   # Third-person, over the robot's shoulder: 15 cm behind the base, 0.7 m up, looking at (0.5, 0, 0.02).
   # 112 px: twice the tiny model's input, and what its demonstrations are recorded at (a policy sees at run time
@@ -21,18 +24,20 @@ cameras:
     height: 112
     intrinsics: [[80.0, 0.0, 55.75], [0.0, 80.0, 55.75], [0.0, 0.0, 1.0]]
 safety:
-  max_step_translation_m: 0.02  # 0.4 m/s at 20 Hz
-  max_step_rotation_rad: 0.15
+  max_step_translation_m: 0.04  # 0.4 m/s at 10 Hz
+  max_step_rotation_rad: 0.3  # 3 rad/s
   workspace_min: [0.15, -0.45, 0.0]
   workspace_max: [0.85, 0.45, 0.5]
   gripper_debounce_ticks: 2
   watchdog_s: 0.5
 adapter:
-  episode_steps: 300  # 15 s at 20 Hz
+  episode_steps: 150  # 15 s at 10 Hz
   max_speed_m_s: 0.5
   max_rotation_speed_rad_s: 3.0
   tracking_time_constant_s: 0.03
   gripper_close_time_s: 0.2
+  expert_speed_m_s: 0.3  # the scripted expert: 3 cm a tick at 10 Hz
+  expert_turn_rad_s: 1.6
   home: [0.45, 0.0, 0.30, 3.141593, 0.0, 0.0]  # pose6: tool point 30 cm above the table, pointing down
   start_jitter_m: [0.08, 0.15, 0.05]  # each episode starts up to this far from home (per axis, from its seed)
   advance_on_command: true  # each send_target / hold advances the simulation by 1 / control_hz

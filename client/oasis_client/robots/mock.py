@@ -50,6 +50,10 @@ class MockSettings:
     max_rotation_speed_rad_s: float = 3.0
     tracking_time_constant_s: float = 0.03
     gripper_close_time_s: float = 0.2
+    # The scripted expert's pace: per second, so its path is the same at any control rate. At 10 Hz one tick
+    # moves it 3 cm, and an 8-step chunk spans most of a reach.
+    expert_speed_m_s: float = 0.3
+    expert_turn_rad_s: float = 1.6
     home: list[float] = field(default_factory=lambda: [0.45, 0.0, 0.30, math.pi, 0.0, 0.0])  # pose6, base frame
     # Each episode starts at home moved by up to this much per axis (metres, drawn from the episode's seed): from
     # one fixed start, a policy can tell where to go from where the arm already is and never look at the blocks.
@@ -162,7 +166,9 @@ class MockRobot:
         self._target_gripper = 0.0
         self.time = 0.0
         self.steps = 0
-        self._expert = ScriptedExpert(chosen, self.scene)
+        hz = self.config.control_hz
+        self._expert = ScriptedExpert(chosen, self.scene, self.settings.expert_speed_m_s / hz,
+                                      self.settings.expert_turn_rad_s / hz)
         return chosen.instruction
 
     def _pose_task(self, rng: np.random.Generator, scene: Scene, wanted: MockTask | str | None) -> MockTask | None:

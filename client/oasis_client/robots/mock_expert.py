@@ -87,9 +87,9 @@ def plan(task: MockTask, scene: Scene, start_yaw: float) -> list[Waypoint]:
 
 
 class ScriptedExpert:
-    """Follows :func:`plan` with at most ``step_m`` / ``step_rad`` per call."""
+    """Follows :func:`plan` with at most ``step_m`` / ``step_rad`` per call (one control tick)."""
 
-    def __init__(self, task: MockTask, scene: Scene, step_m: float = 0.015, step_rad: float = 0.08) -> None:
+    def __init__(self, task: MockTask, scene: Scene, step_m: float, step_rad: float) -> None:
         self.task = task
         self._scene = scene
         self.step_m = step_m
