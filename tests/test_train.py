@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -338,6 +339,12 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
     prepare_dataset(cfg.dataset, record, progress=False)
     ds = DemonstrationDataset(cfg.dataset, load_images=False)
     assert ds.episode_seeds() == [77, 77] and len(set(ds.tasks.values())) == 2  # two tasks on one scene
+    assert prepare_dataset(cfg.dataset, record, progress=False) == Path(cfg.dataset)  # there: used as it is
+    faster = yaml.safe_load((REPO / "configs/robot/mock.yaml").read_text())
+    faster["control_hz"] = 20.0
+    (tmp_path / "mock20.yaml").write_text(yaml.safe_dump(faster))
+    with pytest.raises(ValueError, match="demos was recorded at 10 fps, .*mock20.yaml runs at 20 Hz: delete it"):
+        prepare_dataset(cfg.dataset, dataclasses.replace(record, robot=str(tmp_path / "mock20.yaml")), progress=False)
     for key, value, message in [("tasks_per_scene", 0, "tasks_per_scene must be at least 1, got 0"),
                                 ("noise_m", -0.01, "noise_m must be zero or positive"),
                                 ("episodes", 0, "episodes must be at least 1")]:  # fmt: skip

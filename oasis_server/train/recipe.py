@@ -83,15 +83,23 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
 
     root = Path(dataset)
     info = root / "meta" / "info.json"
+    config = RobotConfig.from_yaml(record.robot)
     if info.exists():
-        episodes = json.loads(info.read_text()).get("total_episodes")
+        meta = json.loads(info.read_text())
+        episodes, fps = meta.get("total_episodes"), meta.get("fps")
         if episodes != record.episodes:
             raise ValueError(
                 f"{root} already holds a dataset of {episodes} episodes, the recipe records {record.episodes}: "
                 "delete it or point --dataset elsewhere"
             )
+        if fps != config.control_hz:
+            # An 8-step chunk of a 20 fps dataset is half the motion of one at 10 Hz: a policy trained on it
+            # would move at the wrong pace on this robot.
+            raise ValueError(
+                f"{root} was recorded at {fps} fps, {record.robot} runs at {config.control_hz:g} Hz: delete it "
+                "or point --dataset elsewhere"
+            )
         return root
-    config = RobotConfig.from_yaml(record.robot)
     if record.image_size is not None:
         for cam in config.cameras:
             if cam.intrinsics is not None:
