@@ -6,10 +6,14 @@
 # 7 px patches (an 8x8 grid on the 56 px input) instead of oasis-tiny's 14: a 4 cm block is ~3 px here, and on a
 # 4x4 grid a from-scratch model did not learn where it is (see the README's Training section); depth on the
 # third-person view only and 2 predictor layers pay for part of the longer sequences.
+# The instruction needs three things a pretrained VLM would not (each off in the paper's config): the bare
+# instruction as the prompt, unit-scale word embeddings, and the predictor's queries started from the mean
+# language state. Without them the model ignored the words entirely (see the README's Training section).
 name: oasis-tiny-mock
 image_size: 56
 cameras: [cam_high, cam_wrist]
 trajectory_frame: cam_high
+prompt: instruction
 
 featurizer:                      # DINO-like: cls + 4 registers, LayerScale
   embed_dim: 32
@@ -58,6 +62,7 @@ llm:
   max_position_embeddings: 32768
   tie_word_embeddings: true
   feature_layer: -1
+  embedding_init_std: 1.0
 
 depth:
   embed_dim: 32
@@ -87,3 +92,4 @@ heads:
   state_dim: 7
   action_dim: 7
   rope_theta: 10000.0
+  instruction_queries: true
