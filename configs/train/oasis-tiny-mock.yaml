@@ -1,20 +1,19 @@
 # The mock recipe, meant to make the bundled checkpoint (oasis_server/assets/oasis-tiny-mock.safetensors): a tiny
-# OASIS trained from scratch on scripted-expert demonstrations of the mock suite. From the repository root, one
-# command records the demonstrations (into out/mock-demos, unless they are already there) and trains (about 30
-# minutes on 2 cores: 280 s recording, 1528 s training beside a second one). Its policy does not solve the tasks
-# yet (0% closed-loop; see the README's Training section), so no checkpoint ships.
+# OASIS trained from scratch on scripted-expert demonstrations of the mock suite (at 10 Hz). From the repository
+# root, one command records the demonstrations (into out/mock-demos, unless they are already there) and trains.
+# Its policy does not solve the suite yet (see the README's Training section), so no checkpoint ships.
 #
 #   oasis-train --recipe configs/train/oasis-tiny-mock.yaml
 #
-# Demonstration scenes use seeds 1,000,000 .. 1,000,399: any evaluation seed range below that is unseen.
+# Demonstration scenes use seeds 1,000,000 .. 1,000,799: any evaluation seed range below that is unseen.
 record:
   robot: configs/robot/mock.yaml
-  episodes: 400       # scene variety is what makes the policy generalise to new layouts
+  episodes: 800       # scene variety is what makes the policy generalise to new layouts
   seed: 1000000
 dataset: out/mock-demos
 model_config: configs/model/oasis-tiny-mock.yaml
 out: oasis_server/assets/oasis-tiny-mock.safetensors
-steps: 4000          # 7 px patches make a step ~2.2x as long as 14 px ones did (8000 steps then)
+steps: 3000
 batch_size: 32
 lr: 2.0e-3            # the paper's 2e-4 suits a pretrained 1.7B model; this tiny one learns from scratch
 warmup_steps: 200
