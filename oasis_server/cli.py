@@ -297,7 +297,10 @@ def train_main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as exc:
         parser.error(str(exc))
     if record is not None:
-        prepare_dataset(cfg.dataset, record, progress=not args.quiet)
+        try:
+            prepare_dataset(cfg.dataset, record, progress=not args.quiet)
+        except ValueError as exc:  # a dataset already there that the recipe would not have recorded
+            parser.error(str(exc))
     try:
         result = train(cfg, progress=not args.quiet)
     except KeyboardInterrupt:

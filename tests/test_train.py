@@ -326,7 +326,8 @@ def test_oasis_train_cli_records_trains_and_resumes(tmp_path: Path, tiny_config:
     assert load_checkpoint(out).train["dataset_seeds"] == [77, 78]
 
 
-def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp_path: Path) -> None:
+def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
     from oasis_server.train.recipe import load_recipe, prepare_dataset
 
     recipe = {"dataset": str(tmp_path / "demos"), "model_config": "c.yaml", "out": "m.safetensors",
@@ -345,6 +346,14 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
     (tmp_path / "mock20.yaml").write_text(yaml.safe_dump(faster))
     with pytest.raises(ValueError, match="demos was recorded at 10 fps, .*mock20.yaml runs at 20 Hz: delete it"):
         prepare_dataset(cfg.dataset, dataclasses.replace(record, robot=str(tmp_path / "mock20.yaml")), progress=False)
+    # oasis-train says so in one line and exits 2, like any other usage error.
+    from oasis_server.cli import train_main
+
+    recipe["record"]["robot"] = str(tmp_path / "mock20.yaml")
+    path.write_text(yaml.safe_dump(recipe))
+    with pytest.raises(SystemExit) as exit_info:
+        train_main(["--recipe", str(path), "--quiet"])
+    assert exit_info.value.code == 2 and "recorded at 10 fps" in capsys.readouterr().err
     for key, value, message in [("tasks_per_scene", 0, "tasks_per_scene must be at least 1, got 0"),
                                 ("noise_m", -0.01, "noise_m must be zero or positive"),
                                 ("episodes", 0, "episodes must be at least 1")]:  # fmt: skip
@@ -403,3 +412,7 @@ def test_a_model_trained_from_scratch_reads_its_tasks_word_by_word() -> None:
     assert prompt_ids(bare, "push the blue block to the left", "instruction")[0] == bare.token_to_id("<|im_start|>")
     with pytest.raises(ValueError, match="unknown prompt style 'chat'"):
         prompt_text("push the blue block to the left", "chat")
+    from oasis_server.model.config import PROMPT_STYLES
+    from oasis_server.tokenizer import PROMPT_TEMPLATES
+
+    assert sorted(PROMPT_TEMPLATES) == sorted(PROMPT_STYLES)  # every style the config accepts has a template
