@@ -19,6 +19,7 @@ from oasis_client.robots.mock_scene import (
     BLOCK_SIZE,
     BOWL,
     FAMILIES,
+    PUSHER_RADIUS,
     TABLE,
     MockTask,
     MockTaskSuite,
@@ -87,6 +88,23 @@ def test_bad_configs_are_refused(config):
     floating = dataclasses.replace(config, adapter={**config.adapter, "wrist_camera": None})
     with pytest.raises(ValueError, match="no extrinsic"):
         MockRobot(floating)
+    for counts in ([0, 2], [3, 2], [2, 6], [3]):
+        with pytest.raises(ValueError, match=r"adapter.blocks_per_scene must be \[min, max\]"):
+            MockRobot(dataclasses.replace(config, adapter={**config.adapter, "blocks_per_scene": counts}))
+
+
+@pytest.mark.parametrize("counts", [[1, 1], [2, 2], [2, 3]])
+def test_blocks_per_scene_sets_how_many_blocks_a_scene_holds(config, counts):
+    robot = MockRobot(dataclasses.replace(config, adapter={**config.adapter, "blocks_per_scene": counts}))
+    sizes = set()
+    for seed in range(12):
+        robot.reset(task="put_in_bowl" if counts[0] == 1 else None, seed=seed)
+        sizes.add(len(robot.scene.blocks))
+        assert len({b.color for b in robot.scene.blocks}) == len(robot.scene.blocks)
+    assert sizes == set(range(counts[0], counts[1] + 1))
+    if counts[1] == 1:
+        with pytest.raises(ValueError, match=r"stack needs two blocks, adapter.blocks_per_scene is \[1, 1\]"):
+            robot.reset(task="stack", seed=0)
 
 
 # --- determinism and kinematics --------------------------------------------------------------------------------
@@ -260,18 +278,29 @@ def test_release_over_a_block_stacks_and_over_the_table_drops(config):
     assert first.support == TABLE and first.position[2] == pytest.approx(BLOCK_SIZE / 2)
 
 
-def test_closed_gripper_pushes_and_open_gripper_does_not(config):
+@pytest.mark.parametrize("off_centre", [0.0, 0.015])
+def test_closed_gripper_pushes_and_open_gripper_does_not(config, off_centre):
     robot = MockRobot(config, seed=6)
     block = robot.scene.blocks[0]
     start = block.position.copy()
     drive(robot, start, 0.0)  # open fingers straddle the block
     np.testing.assert_allclose(block.position, start)
     drive(robot, start + [0, 0, 0.1], 0.0)
-    behind = start - [0, 0.07, 0]
+    behind = start + [off_centre, -0.07, 0]
     drive(robot, behind + [0, 0, 0.1], 1.0)
     drive(robot, behind, 1.0)
-    drive(robot, start + [0, 0.06, 0], 1.0)
-    assert block.position[1] - start[1] > 0.07 and abs(block.position[0] - start[0]) < 0.01
+    drive(robot, behind + [0, 0.16, 0], 1.0)
+    # pushed on a face, the block goes where it is pushed, off centre too (a disc would slide off the fingers)
+    assert block.position[1] - start[1] > 0.08 and abs(block.position[0] - start[0]) < 0.002
+
+
+def test_a_pusher_coming_down_on_a_block_shoves_it_aside(config):
+    robot = MockRobot(config, seed=6)
+    block = robot.scene.blocks[0]
+    start = block.position.copy()
+    drive(robot, start + [0.0, 0.025, 0.1], 1.0)
+    drive(robot, start + [0.0, 0.025, 0.0], 1.0)  # straight down, 2.5 cm beside its centre
+    assert block.position[1] == pytest.approx(start[1] - (PUSHER_RADIUS + BLOCK_SIZE / 2 - 0.025), abs=2e-3)
 
 
 def test_pushing_the_top_block_off_a_stack_drops_it_to_the_table(config):

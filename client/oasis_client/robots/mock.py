@@ -24,6 +24,7 @@ from oasis_client.robots.base import CameraConfig, RobotConfig, RobotObservation
 from oasis_client.robots.mock_expert import ScriptedExpert
 from oasis_client.robots.mock_render import Camera, render_view
 from oasis_client.robots.mock_scene import (
+    BLOCK_COLORS,
     BLOCK_SIZE,
     BOWL_RADIUS_TOP,
     FAMILIES,
@@ -58,9 +59,19 @@ class MockSettings:
     # Each episode starts at home moved by up to this much per axis (metres, drawn from the episode's seed): from
     # one fixed start, a policy can tell where to go from where the arm already is and never look at the blocks.
     start_jitter_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    # How many differently coloured blocks a scene holds, [min, max]: the colour in the instruction picks one.
+    blocks_per_scene: list[int] = field(default_factory=lambda: [3, 4])
     wrist_camera: str | None = "cam_wrist"
     ee_from_wrist_camera: list[list[float]] | None = None
     advance_on_command: bool = True
+
+    def __post_init__(self) -> None:
+        counts = self.blocks_per_scene
+        if len(counts) != 2 or not 1 <= counts[0] <= counts[1] <= len(BLOCK_COLORS):
+            raise ValueError(
+                f"mock robot: adapter.blocks_per_scene must be [min, max] with 1 <= min <= max <= "
+                f"{len(BLOCK_COLORS)} (one block per colour), got {counts}"
+            )
 
     @classmethod
     def from_adapter(cls, adapter: dict[str, Any]) -> MockSettings:
@@ -116,8 +127,13 @@ class MockRobot:
         """
         rng = self._rng if seed is None else np.random.default_rng(seed)
         wanted = MockTask.from_instruction(task) if isinstance(task, str) and task not in FAMILIES else task
+        family = wanted.family if isinstance(wanted, MockTask) else wanted
+        if family == "stack" and self.settings.blocks_per_scene[1] < 2:
+            raise ValueError(f"mock robot: stack needs two blocks, adapter.blocks_per_scene is "
+                             f"{self.settings.blocks_per_scene}")
         for _ in range(MAX_SCENE_DRAWS):
-            scene = sample_scene(rng)
+            low, high = self.settings.blocks_per_scene
+            scene = sample_scene(rng, blocks=(low, high))
             chosen = self._pose_task(rng, scene, wanted)
             if chosen is not None:
                 break
@@ -255,7 +271,7 @@ class MockRobot:
         if self.scene.held is None and was >= GRIPPER_HALF_CLOSED:
             substeps = max(1, math.ceil(float(np.linalg.norm(move)) / MAX_SUBSTEP_M))
             for k in range(1, substeps + 1):
-                self.scene.push(start[:3, 3] + move * (k / substeps))
+                self.scene.push(start[:3, 3] + move * (k / substeps), move / substeps)
         self._pose = np.eye(4)
         self._pose[:3, :3] = start[:3, :3] @ se3.so3_exp(turn)
         self._pose[:3, 3] = start[:3, 3] + move

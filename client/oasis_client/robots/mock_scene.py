@@ -6,9 +6,10 @@ rest on the table, in the bowl or on another block. Contact is rule-based and in
 - grasp: when the gripper closes (crosses half-closed) with the tool point inside a free block, it attaches;
 - release: when the gripper opens, the held block drops onto the highest block below it, into the bowl, or onto
   the table;
-- push: a closed, empty gripper below a block's top pushes it out of the way (a disc against a disc).
+- push: a closed, empty gripper below a block's top pushes it along its motion (or out of the way when it comes
+  down on it).
 
-Task families (all admitted by every scene, so the instruction decides what counts as success)::
+Task families (all admitted by every scene of two or more blocks, so the instruction decides what counts as success)::
 
     put the {color} block in the bowl
     push the {color} block to the {left|right}        (the robot's left is +y)
@@ -149,9 +150,19 @@ class Scene:
             rest_z = BLOCK_SIZE / 2
         self._move_stack(i, np.array([0.0, 0.0, rest_z - block.position[2]]))
 
-    def push(self, tool: np.ndarray) -> None:
-        """A closed, empty gripper at ``tool`` shoves blocks it overlaps (and whatever stands on them) aside."""
+    def push(self, tool: np.ndarray, motion: np.ndarray | None = None) -> None:
+        """A closed, empty gripper at ``tool`` that just moved by ``motion`` (3,) shoves blocks it overlaps.
+
+        A block ahead of a sideways-moving pusher is carried along the motion, keeping its offset across it, as a
+        cube pushed on a face goes where it is pushed (a disc against a disc would slide off the fingers at any
+        few millimetres off centre); a block the pusher came down on or backed into is shoved straight out.
+        """
         reach = PUSHER_RADIUS + BLOCK_SIZE / 2
+        along = None if motion is None else np.asarray(motion[:2], dtype=float)
+        if along is not None and np.linalg.norm(along) > 1e-9:
+            along = along / np.linalg.norm(along)
+        else:
+            along = None
         for i, block in enumerate(self.blocks):
             if i == self.held or self.in_bowl(i):
                 continue
@@ -161,8 +172,15 @@ class Scene:
             distance = float(np.linalg.norm(offset))
             if distance >= reach:
                 continue
-            direction = offset / distance if distance > 1e-9 else np.array([1.0, 0.0])
-            self._move_stack(i, np.append(tool[:2] + direction * reach - block.position[:2], 0.0))
+            ahead = None if along is None else float(offset @ along)
+            if ahead is not None and ahead > 0:
+                # the least travel along the motion that puts the block back at arm's length
+                travel = -ahead + math.sqrt(ahead**2 - distance**2 + reach**2)
+                shove = along * travel
+            else:
+                direction = offset / distance if distance > 1e-9 else np.array([1.0, 0.0])
+                shove = tool[:2] + direction * reach - block.position[:2]
+            self._move_stack(i, np.append(shove, 0.0))
             under = block.support
             if under >= 0 and np.linalg.norm(self.blocks[under].position[:2] - block.position[:2]) > SUPPORT_OVERLAP:
                 self._settle(i)  # shoved off the block it stood on
@@ -184,9 +202,13 @@ def block_pose(block: Block) -> np.ndarray:
     return pose
 
 
-def sample_scene(rng: np.random.Generator, max_tries: int = 2000) -> Scene:
-    """A bowl and 3-4 differently coloured blocks, spaced so each can be grasped and pushed."""
-    n_blocks = int(rng.integers(3, 5))
+def sample_scene(rng: np.random.Generator, blocks: tuple[int, int] = (3, 4), max_tries: int = 2000) -> Scene:
+    """A bowl and ``blocks[0]``..``blocks[1]`` differently coloured blocks, spaced so each can be grasped and
+    pushed."""
+    low_count, high_count = blocks
+    if not 1 <= low_count <= high_count <= len(BLOCK_COLORS):
+        raise ValueError(f"blocks per scene must be 1 <= min <= max <= {len(BLOCK_COLORS)}, got {list(blocks)}")
+    n_blocks = int(rng.integers(low_count, high_count + 1))
     colors = [str(c) for c in rng.choice(list(BLOCK_COLORS), size=n_blocks, replace=False)]
     low, high = np.array(PLACEMENT_MIN), np.array(PLACEMENT_MAX)
     bowl = rng.uniform(low, high)
@@ -306,6 +328,8 @@ class MockTaskSuite:
         if family == "put_in_bowl":
             return MockTask(family, str(rng.choice(colors)))
         if family == "stack":
+            if len(colors) < 2:
+                return None
             top, bottom = rng.choice(colors, size=2, replace=False)
             return MockTask(family, str(top), target_color=str(bottom))
         if family == "push":
