@@ -88,23 +88,20 @@ def test_bad_configs_are_refused(config):
     floating = dataclasses.replace(config, adapter={**config.adapter, "wrist_camera": None})
     with pytest.raises(ValueError, match="no extrinsic"):
         MockRobot(floating)
-    for counts in ([0, 2], [3, 2], [2, 6], [3]):
+    for counts in ([1, 1], [3, 2], [2, 6], [3]):
         with pytest.raises(ValueError, match=r"adapter.blocks_per_scene must be \[min, max\]"):
             MockRobot(dataclasses.replace(config, adapter={**config.adapter, "blocks_per_scene": counts}))
 
 
-@pytest.mark.parametrize("counts", [[1, 1], [2, 2], [2, 3]])
+@pytest.mark.parametrize("counts", [[2, 2], [2, 3], [4, 5]])
 def test_blocks_per_scene_sets_how_many_blocks_a_scene_holds(config, counts):
     robot = MockRobot(dataclasses.replace(config, adapter={**config.adapter, "blocks_per_scene": counts}))
     sizes = set()
     for seed in range(12):
-        robot.reset(task="put_in_bowl" if counts[0] == 1 else None, seed=seed)
+        robot.reset(seed=seed)
         sizes.add(len(robot.scene.blocks))
         assert len({b.color for b in robot.scene.blocks}) == len(robot.scene.blocks)
     assert sizes == set(range(counts[0], counts[1] + 1))
-    if counts[1] == 1:
-        with pytest.raises(ValueError, match=r"stack needs two blocks, adapter.blocks_per_scene is \[1, 1\]"):
-            robot.reset(task="stack", seed=0)
 
 
 # --- determinism and kinematics --------------------------------------------------------------------------------

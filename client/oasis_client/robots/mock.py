@@ -59,7 +59,8 @@ class MockSettings:
     # Each episode starts at home moved by up to this much per axis (metres, drawn from the episode's seed): from
     # one fixed start, a policy can tell where to go from where the arm already is and never look at the blocks.
     start_jitter_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    # How many differently coloured blocks a scene holds, [min, max]: the colour in the instruction picks one.
+    # How many differently coloured blocks a scene holds, [min, max] (at least 2, for stack): the colour in the
+    # instruction picks one.
     blocks_per_scene: list[int] = field(default_factory=lambda: [3, 4])
     wrist_camera: str | None = "cam_wrist"
     ee_from_wrist_camera: list[list[float]] | None = None
@@ -67,10 +68,10 @@ class MockSettings:
 
     def __post_init__(self) -> None:
         counts = self.blocks_per_scene
-        if len(counts) != 2 or not 1 <= counts[0] <= counts[1] <= len(BLOCK_COLORS):
+        if len(counts) != 2 or not 2 <= counts[0] <= counts[1] <= len(BLOCK_COLORS):
             raise ValueError(
-                f"mock robot: adapter.blocks_per_scene must be [min, max] with 1 <= min <= max <= "
-                f"{len(BLOCK_COLORS)} (one block per colour), got {counts}"
+                f"mock robot: adapter.blocks_per_scene must be [min, max] with 2 <= min <= max <= "
+                f"{len(BLOCK_COLORS)} (stack needs two blocks; one block per colour), got {counts}"
             )
 
     @classmethod
@@ -127,10 +128,6 @@ class MockRobot:
         """
         rng = self._rng if seed is None else np.random.default_rng(seed)
         wanted = MockTask.from_instruction(task) if isinstance(task, str) and task not in FAMILIES else task
-        family = wanted.family if isinstance(wanted, MockTask) else wanted
-        if family == "stack" and self.settings.blocks_per_scene[1] < 2:
-            raise ValueError(f"mock robot: stack needs two blocks, adapter.blocks_per_scene is "
-                             f"{self.settings.blocks_per_scene}")
         for _ in range(MAX_SCENE_DRAWS):
             low, high = self.settings.blocks_per_scene
             scene = sample_scene(rng, blocks=(low, high))

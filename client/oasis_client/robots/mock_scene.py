@@ -9,7 +9,7 @@ rest on the table, in the bowl or on another block. Contact is rule-based and in
 - push: a closed, empty gripper below a block's top pushes it along its motion (or out of the way when it comes
   down on it).
 
-Task families (all admitted by every scene of two or more blocks, so the instruction decides what counts as success)::
+Task families (all admitted by every scene, so the instruction decides what counts as success)::
 
     put the {color} block in the bowl
     push the {color} block to the {left|right}        (the robot's left is +y)
@@ -206,8 +206,8 @@ def sample_scene(rng: np.random.Generator, blocks: tuple[int, int] = (3, 4), max
     """A bowl and ``blocks[0]``..``blocks[1]`` differently coloured blocks, spaced so each can be grasped and
     pushed."""
     low_count, high_count = blocks
-    if not 1 <= low_count <= high_count <= len(BLOCK_COLORS):
-        raise ValueError(f"blocks per scene must be 1 <= min <= max <= {len(BLOCK_COLORS)}, got {list(blocks)}")
+    if not 2 <= low_count <= high_count <= len(BLOCK_COLORS):
+        raise ValueError(f"blocks per scene must be 2 <= min <= max <= {len(BLOCK_COLORS)}, got {list(blocks)}")
     n_blocks = int(rng.integers(low_count, high_count + 1))
     colors = [str(c) for c in rng.choice(list(BLOCK_COLORS), size=n_blocks, replace=False)]
     low, high = np.array(PLACEMENT_MIN), np.array(PLACEMENT_MAX)
@@ -328,8 +328,6 @@ class MockTaskSuite:
         if family == "put_in_bowl":
             return MockTask(family, str(rng.choice(colors)))
         if family == "stack":
-            if len(colors) < 2:
-                return None
             top, bottom = rng.choice(colors, size=2, replace=False)
             return MockTask(family, str(top), target_color=str(bottom))
         if family == "push":
