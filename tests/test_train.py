@@ -346,6 +346,12 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
     (tmp_path / "mock20.yaml").write_text(yaml.safe_dump(faster))
     with pytest.raises(ValueError, match="demos was recorded at 10 fps, .*mock20.yaml runs at 20 Hz: delete it"):
         prepare_dataset(cfg.dataset, dataclasses.replace(record, robot=str(tmp_path / "mock20.yaml")), progress=False)
+    two_blocks = yaml.safe_load((REPO / "configs/robot/mock.yaml").read_text())
+    two_blocks["adapter"]["blocks_per_scene"] = [2, 2]
+    (tmp_path / "mock2.yaml").write_text(yaml.safe_dump(two_blocks))
+    with pytest.raises(ValueError, match=r"demos was recorded with other settings than .*mock2.yaml has "
+                                         r"\(blocks_per_scene\): delete it"):
+        prepare_dataset(cfg.dataset, dataclasses.replace(record, robot=str(tmp_path / "mock2.yaml")), progress=False)
     # oasis-train says so in one line and exits 2, like any other usage error.
     from oasis_server.cli import train_main
 

@@ -161,7 +161,8 @@ def record_episodes(
                             per_family={family: 0 for family in FAMILIES})  # fmt: skip
     robot.connect()
     attempt = scenes_tried = 0
-    with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot) as writer:
+    with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot,
+                       robot_settings=robot.config.adapter) as writer:  # fmt: skip
         while summary.episodes < episodes:
             if attempt >= max_attempts_factor * episodes:
                 raise RuntimeError(

@@ -160,6 +160,7 @@ class DatasetWriter:
         data_file_size_mb: int = 100,
         video_file_size_mb: int = 200,
         overwrite: bool = False,
+        robot_settings: dict[str, Any] | None = None,
     ) -> None:
         if fps <= 0:
             raise ValueError(f"fps must be a positive integer, got {fps}")
@@ -177,6 +178,7 @@ class DatasetWriter:
         self.fps = int(fps)
         self.cameras = list(cameras)
         self.robot_type = robot_type
+        self.robot_settings = robot_settings
         self.video = video
         self.data_file_size_bytes = data_file_size_mb * 1024 * 1024
         self.video_file_size_bytes = video_file_size_mb * 1024 * 1024
@@ -477,6 +479,7 @@ class DatasetWriter:
             "oasis": {
                 "state": "measured end-effector pose in the robot base frame [x, y, z, axis-angle, gripper]",
                 "action": "commanded absolute end-effector pose in the base frame + gripper command (0 open, 1 closed)",
+                **({"robot_settings": self.robot_settings} if self.robot_settings is not None else {}),
             },
         }
         (self.root / INFO_PATH).write_text(json.dumps(info_json, indent=2))

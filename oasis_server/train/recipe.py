@@ -99,6 +99,14 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
                 f"{root} was recorded at {fps} fps, {record.robot} runs at {config.control_hz:g} Hz: delete it "
                 "or point --dataset elsewhere"
             )
+        recorded = meta.get("oasis", {}).get("robot_settings")
+        wanted = json.loads(json.dumps(config.adapter))
+        if recorded is not None and recorded != wanted:
+            changed = sorted(k for k in {*recorded, *wanted} if recorded.get(k) != wanted.get(k))
+            raise ValueError(
+                f"{root} was recorded with other settings than {record.robot} has ({', '.join(changed)}): delete it "
+                "or point --dataset elsewhere"
+            )
         return root
     if record.image_size is not None:
         for cam in config.cameras:
