@@ -150,7 +150,7 @@ class Scene:
             rest_z = BLOCK_SIZE / 2
         self._move_stack(i, np.array([0.0, 0.0, rest_z - block.position[2]]))
 
-    def push(self, tool: np.ndarray, motion: np.ndarray | None = None) -> None:
+    def push(self, tool: np.ndarray, motion: np.ndarray) -> None:
         """A closed, empty gripper at ``tool`` that just moved by ``motion`` (3,) shoves blocks it overlaps.
 
         A block ahead of a sideways-moving pusher is carried along the motion, keeping its offset across it, as a
@@ -158,11 +158,8 @@ class Scene:
         few millimetres off centre); a block the pusher came down on or backed into is shoved straight out.
         """
         reach = PUSHER_RADIUS + BLOCK_SIZE / 2
-        along = None if motion is None else np.asarray(motion[:2], dtype=float)
-        if along is not None and np.linalg.norm(along) > 1e-9:
-            along = along / np.linalg.norm(along)
-        else:
-            along = None
+        horizontal = float(np.linalg.norm(motion[:2]))
+        along = motion[:2] / horizontal if horizontal > 1e-9 else None
         for i, block in enumerate(self.blocks):
             if i == self.held or self.in_bowl(i):
                 continue
@@ -172,8 +169,8 @@ class Scene:
             distance = float(np.linalg.norm(offset))
             if distance >= reach:
                 continue
-            ahead = None if along is None else float(offset @ along)
-            if ahead is not None and ahead > 0:
+            ahead = float(offset @ along) if along is not None else 0.0
+            if ahead > 0:
                 # the least travel along the motion that puts the block back at arm's length
                 travel = -ahead + math.sqrt(ahead**2 - distance**2 + reach**2)
                 shove = along * travel
