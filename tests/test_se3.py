@@ -126,6 +126,32 @@ def test_fold_rotvec_is_continuous_for_a_gripper_pointing_down() -> None:
     assert np.abs(np.diff(folded, axis=0)).max() < 2e-3
 
 
+def test_unwrap_rotvec_keeps_a_sweep_through_a_half_turn_continuous() -> None:
+    # A tool seen from a top-down camera turning 1.2 rad either side of a half-turn about the camera's z:
+    # so3_log jumps from ~+pi z to ~-pi z in the middle; around the mean rotation it does not.
+    angles = np.linspace(math.pi - 1.2, math.pi + 1.2, 41)
+    rots = se3.so3_exp(angles[:, None] * np.array([0.0, 0.0, 1.0]))
+    raw = se3.so3_log(rots)
+    assert np.abs(np.diff(raw, axis=0)).max() > 6.0  # the jump
+    center = se3.so3_log(se3.mean_rotation(rots))
+    unwrapped = se3.unwrap_rotvec(raw, center)
+    np.testing.assert_allclose(se3.so3_exp(unwrapped), rots, atol=1e-12)
+    assert np.abs(np.diff(unwrapped, axis=0)).max() < 0.07
+    np.testing.assert_allclose(np.abs(unwrapped[:, 2]), angles, atol=1e-12)
+
+
+@given(rotvecs(0.0, 2.0))
+def test_unwrap_rotvec_leaves_rotations_near_the_center_alone(rotvec: np.ndarray) -> None:
+    # Far from a half-turn both ways of writing a rotation are 2 pi - 2 theta apart: the log's own is nearer.
+    np.testing.assert_array_equal(se3.unwrap_rotvec(rotvec, np.zeros(3)), rotvec)
+
+
+def test_mean_rotation_of_rotations_about_one_axis_is_their_middle() -> None:
+    rots = se3.so3_exp(np.array([[0.0, 0.0, a] for a in (2.6, 3.0, -2.9)]))  # -2.9 is 3.383 the other way
+    np.testing.assert_allclose(se3.rotation_angle(se3.mean_rotation(rots).T @ se3.so3_exp(np.array([0, 0, 2.994]))),
+                               0.0, atol=2e-3)
+
+
 def test_fold_rotvec_folds_a_half_turn_that_went_through_float32() -> None:
     # Datasets store states as float32: -pi reads back as -3.1415927, a hair past pi, and must still fold.
     stored = np.array([-math.pi, 0.0, 0.0], dtype=np.float32).astype(np.float64)

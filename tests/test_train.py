@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -121,6 +122,28 @@ def test_targets_equal_a_direct_se3_computation(synthetic_dataset: Path, frame: 
     if source == "state":  # past the episode's end the arm holds: zero motion
         assert np.allclose(ds[10]["actions"][:, :6], 0.0, atol=1e-6)
     assert ds[0]["instruction"] == "put the red block in the bowl" and ds[12]["instruction"].startswith("stack")
+
+
+def test_trajectory_targets_stay_continuous_where_the_camera_sees_a_half_turn(tmp_path: Path) -> None:
+    # A camera looking straight down, its x along the base's -y: a gripper pointing down whose yaw sweeps 1.2 rad
+    # either side of 90 degrees is a half-turn about the camera's z in the middle of the sweep.
+    down = np.array([[0.0, -1.0, 0.0, 0.5], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.9], [0.0, 0.0, 0.0, 1.0]])
+    cams = [CameraConfig("cam_high", 28, 28, [[30, 0, 14], [0, 30, 14], [0, 0, 1]], down.tolist())]
+    yaws = np.linspace(math.pi / 2 - 1.2, math.pi / 2 + 1.2, 25)
+    with DatasetWriter(tmp_path / "ds", 10, cams, "test") as writer:
+        for yaw in yaws:
+            pose = np.eye(4)
+            pose[:3, :3] = se3.so3_exp(np.array([0.0, 0.0, yaw])) @ np.diag([1.0, -1.0, -1.0])
+            pose[:3, 3] = [0.5, 0.0, 0.2]
+            state = np.r_[se3.matrix_to_pose(pose), 0.0]
+            writer.add_frame({"cam_high": np.zeros((28, 28, 3), np.uint8)}, state, state)
+        writer.save_episode("put the red block in the bowl")
+    ds = DemonstrationDataset(tmp_path / "ds", chunk_size=8)
+    rotvecs = ds.trajectories[:, 0, 3:].astype(np.float64)  # the pose one tick ahead, frame by frame
+    assert np.abs(se3.so3_log(se3.so3_exp(rotvecs))[:, 2]).max() > 3.1  # so3_log alone flips sign mid-sweep
+    assert np.abs(np.diff(rotvecs, axis=0)).max() < 0.15  # 0.1 rad a frame, no jump
+    camera = se3.world_to_camera(se3.pose_to_matrix(ds.states[1:, :6].astype(np.float64)), down)
+    np.testing.assert_allclose(se3.so3_exp(rotvecs[:-1]), camera[:, :3, :3], atol=1e-5)
 
 
 def test_normalization_bounds_are_quantiles_with_a_floor(synthetic_dataset: Path) -> None:

@@ -140,6 +140,27 @@ def fold_rotvec(rotvec: np.ndarray, margin: float = 0.5) -> np.ndarray:
     return np.where(fold, folded, rotvec).astype(np.result_type(rotvec, np.float32), copy=False)
 
 
+def mean_rotation(rot: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) -> (3, 3): the rotation nearest their elementwise mean (chordal L2 mean, by SVD)."""
+    rot = _as_array(rot, (3, 3), "mean_rotation")
+    u, _, vt = np.linalg.svd(rot.reshape(-1, 3, 3).mean(axis=0))
+    return u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+
+
+def unwrap_rotvec(rotvec: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle -> the same rotations, each as whichever of ``theta a`` and ``(theta - 2 pi) a`` lies
+    nearer ``center`` (3,) (angles then run up to 2 pi).
+
+    With ``center`` the log of a set's mean rotation, rotations on either side of a half-turn keep nearby
+    vectors where :func:`so3_log` flips their sign: the seam goes to the rotation opposite the set's middle.
+    """
+    rotvec = _as_array(rotvec, (3,), "unwrap_rotvec")
+    theta = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    other = rotvec * (1.0 - 2.0 * np.pi / np.maximum(theta, _SMALL_ANGLE_SQ))
+    nearer = np.linalg.norm(other - center, axis=-1) < np.linalg.norm(rotvec - center, axis=-1)
+    return np.where(nearer[..., None] & (theta > 0.0), other, rotvec)
+
+
 def rotation_angle(rot: np.ndarray) -> np.ndarray:
     """(..., 3, 3) -> (...) rotation angle in [0, pi]."""
     return np.linalg.norm(so3_log(rot), axis=-1)

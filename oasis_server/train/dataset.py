@@ -10,7 +10,8 @@ frame, so the arm holds still there):
 - ``actions`` (H, 7): ``a_h = relative motion from pose t+h-1 to pose t+h`` (se3.relative_actions, in the
   checkpoint's action frame) + the gripper command of tick t+h-1;
 - ``trajectory`` (H, 6): poses t+1 .. t+H in the trajectory camera's frame (world_to_camera through the extrinsic)
-  as [position, axis-angle] (the paper's camera-frame SE(3) targets).
+  as [position, axis-angle] (the paper's camera-frame SE(3) targets), each rotation vector taken on the side of
+  the half-turn nearer the data's mean rotation, so targets do not flip sign between nearby poses.
 """
 
 from __future__ import annotations
@@ -341,10 +342,15 @@ class DemonstrationDataset:
             rel = se3.relative_actions(seq, frame=self.action_frame)  # (L, H, 6)
             gripper = self.commanded[rows, 6][future[:, :H]]  # command of tick t+h-1
             actions.append(np.concatenate([rel, gripper[..., None]], axis=-1))
-            camera = se3.world_to_camera(seq[:, 1:], self.extrinsic)
-            trajectories.append(se3.matrix_to_pose(camera))
+            trajectories.append(se3.world_to_camera(seq[:, 1:], self.extrinsic))
         self.actions = np.concatenate(actions).astype(np.float32)
-        self.trajectories = np.concatenate(trajectories).astype(np.float32)
+        camera = np.concatenate(trajectories)  # (N, H, 4, 4)
+        poses = se3.matrix_to_pose(camera)
+        # A camera that sees the tool near a half-turn (a top-down one, say) would get targets whose rotation
+        # vector flips sign between nearby poses: unwrap them around the data's mean rotation instead.
+        center = se3.so3_log(se3.mean_rotation(camera[..., :3, :3].reshape(-1, 3, 3)))
+        poses[..., 3:] = se3.unwrap_rotvec(poses[..., 3:], center)
+        self.trajectories = poses.astype(np.float32)
 
     def episode_seeds(self) -> list[int] | None:
         """[lowest, highest] scene seed of the episodes, when the recorder stored them (mock datasets)."""
