@@ -727,6 +727,7 @@ def _read_tensors(
 
 # Top-level parts of OASIS, in forward order, with the names people know them by.
 MODEL_PARTS = (
+    ("film", "instruction FiLM (film)"),
     ("vlm.featurizer", "DINOv2 tower (vlm.featurizer)"),
     ("vlm.fused_featurizer", "SigLIP tower (vlm.fused_featurizer)"),
     ("vlm.projector", "fused projector (vlm.projector)"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import pytest
@@ -179,6 +180,54 @@ def test_embedding_init_std_sets_the_word_embeddings_scale(tiny_cfg: OasisConfig
     torch.manual_seed(0)
     unit = OASIS(cfg).vlm.llm.embed_tokens.weight.detach()
     assert float(default.std()) == pytest.approx(0.02, rel=0.1) and float(unit.std()) == pytest.approx(1.0, rel=0.1)
+
+
+def _film_model(tiny_cfg: OasisConfig, seed: int, frozen_depth: bool = False) -> OASIS:
+    cfg = dataclasses.replace(tiny_cfg, instruction_film=True,
+                              depth=dataclasses.replace(tiny_cfg.depth, frozen=frozen_depth))
+    torch.manual_seed(seed)
+    return OASIS(cfg).eval()
+
+
+def test_instruction_film_starts_as_the_plain_model_and_then_conditions_the_patches(tiny_cfg: OasisConfig) -> None:
+    model = _film_model(tiny_cfg, 5)
+    assert set(model.film.maps) == {"featurizer", "fused_featurizer", "depth"}
+    x = inputs(tiny_cfg)
+    other_ids = x["input_ids"].clone()
+    other_ids[:, 1:] = (other_ids[:, 1:] + 1) % 256  # other words after the first token, which the patches follow
+    other_words = dict(x, input_ids=other_ids)
+    with torch.no_grad():
+        film_out = model(**x)
+        film, model.film = model.film, None
+        plain_out = model(**x)
+        h_v = [model.vlm(x["vlm_pixels"], ids)[1] for ids in (x["input_ids"], other_words["input_ids"])]
+        model.film = film
+        torch.testing.assert_close(film_out.trajectory, plain_out.trajectory)  # zero-initialised: identity
+        torch.testing.assert_close(h_v[0], h_v[1])  # causal: without FiLM the patches never see the words
+        for layer in model.film.maps.values():
+            torch.nn.init.normal_(layer.weight, std=0.1)
+        cond = [model.film.condition(model.vlm.llm.embed_tokens(w["input_ids"]), None) for w in (x, other_words)]
+        conditioned = [model.vlm(w["vlm_pixels"], w["input_ids"], None, model.film, c)[1]
+                       for w, c in zip((x, other_words), cond)]
+        assert not torch.allclose(conditioned[0], conditioned[1], atol=1e-3)
+        depth = [model.depth.features(x["depth_pixels"], functools.partial(model.film.modulate, "depth", cond=c))[0]
+                 for c in cond]
+        assert not torch.allclose(depth[0], depth[1], atol=1e-3)
+
+
+def test_instruction_film_ignores_padding_and_skips_a_frozen_depth_model(tiny_cfg: OasisConfig) -> None:
+    model = _film_model(tiny_cfg, 6)
+    for layer in model.film.maps.values():
+        torch.nn.init.normal_(layer.weight, std=0.1)
+    x = inputs(tiny_cfg)
+    short = 25
+    mask = torch.ones(B, T, dtype=torch.long)
+    mask[1, short:] = 0
+    with torch.no_grad():
+        batched = model(x["vlm_pixels"], x["depth_pixels"], x["input_ids"], mask, x["state"])
+        alone = model(x["vlm_pixels"][1:], x["depth_pixels"][1:], x["input_ids"][1:, :short], None, x["state"][1:])
+    torch.testing.assert_close(batched.trajectory[1:], alone.trajectory, atol=1e-5, rtol=1e-4)
+    assert set(_film_model(tiny_cfg, 6, frozen_depth=True).film.maps) == {"featurizer", "fused_featurizer"}
 
 
 # --- DA3 ---------------------------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ attention), so a batch of B x S views runs as B*S images.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -125,11 +126,16 @@ class DinoV2Backbone(nn.Module):
             self._pos_cache[(grid_h, grid_w)] = (key, out.detach())
         return out
 
-    def forward(self, pixels: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """(B, S, 3, H, W) ImageNet-normalised -> per out_layer (tokens (B, S, N, C) normed, cls (B, S, C) raw)."""
+    def forward(self, pixels: torch.Tensor, condition: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                ) -> list[tuple[torch.Tensor, torch.Tensor]]:  # fmt: skip
+        """(B, S, 3, H, W) ImageNet-normalised -> per out_layer (tokens (B, S, N, C) normed, cls (B, S, C) raw).
+
+        ``condition``, if given, maps the patch embeddings (B*S, N, C) first (the instruction FiLM)."""
         b, s, _, h, w = pixels.shape
         gh, gw = h // self.patch_size, w // self.patch_size
         x = self.patch_embed(pixels.flatten(0, 1))  # (B*S, N, C)
+        if condition is not None:
+            x = condition(x)
         x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1)
         x = x + self._pos_for(gh, gw)
         outputs = []
@@ -239,11 +245,13 @@ class DepthAnything3(nn.Module):
             "T1": [cfg.embed_dim] * len(cfg.out_layers), "T2": list(cfg.out_channels), "T3": [cfg.features],
         }[cfg.taps]
 
-    def features(self, pixels: torch.Tensor) -> list[torch.Tensor]:
-        """(B, S, 3, H, W) -> list of (B, S * N_i, C_i) token sets, views joined on the sequence axis."""
+    def features(self, pixels: torch.Tensor,
+                 condition: Callable[[torch.Tensor], torch.Tensor] | None = None) -> list[torch.Tensor]:  # fmt: skip
+        """(B, S, 3, H, W) -> list of (B, S * N_i, C_i) token sets, views joined on the sequence axis
+        (``condition``: see :meth:`DinoV2Backbone.forward`)."""
         b, s = pixels.shape[:2]
         gh, gw = pixels.shape[-2] // self.patch_size, pixels.shape[-1] // self.patch_size
-        taps = self.backbone(pixels)
+        taps = self.backbone(pixels, condition)
         if self.taps == "T1":
             return [tokens.flatten(1, 2) for tokens, _ in taps]
         maps = self.head.pyramid([tokens.flatten(0, 1) for tokens, _ in taps], gh, gw)

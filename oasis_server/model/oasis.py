@@ -5,10 +5,12 @@ The predictor's H queries cross-attend to h3D and a linear head reads a camera-f
 position + axis-angle) off their hidden states h_traj (with `heads.instruction_queries`, the queries start from
 the mean of h_l: a from-scratch model's path to the instruction); the decoder's H queries cross-attend to
 [h_traj, Linear(state)] and output H x 7 actions (6-DoF relative motion + gripper), in normalised units.
+With `instruction_film` the towers' patch embeddings are conditioned on the prompt's words (see `film`).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import torch
@@ -17,6 +19,7 @@ from torch import nn
 from .blocks import QueryTransformer
 from .config import OasisConfig
 from .depth import DepthAnything3
+from .film import InstructionFiLM
 from .vlm import PrismaticVLM
 
 TRAJECTORY_DIM = 6  # camera-frame position (3) + axis-angle (3)
@@ -69,6 +72,12 @@ class OASIS(nn.Module):
         self.depth_proj = nn.ModuleList(
             TokenProjector(c, cfg.depth.proj_hidden or c, d) for c in self.depth.tap_dims
         )
+        self.film = None
+        if cfg.instruction_film:
+            dims = {"featurizer": cfg.featurizer.embed_dim, "fused_featurizer": cfg.fused_featurizer.embed_dim}
+            if not cfg.depth.frozen:  # a frozen depth model runs without gradients: nothing would train its map
+                dims["depth"] = cfg.depth.embed_dim
+            self.film = InstructionFiLM(cfg.llm.hidden_size, dims)
         self.lang_proj = nn.Linear(cfg.llm.hidden_size, d)
         self.vis_proj = nn.Linear(cfg.llm.hidden_size, d)
         h = cfg.heads
@@ -79,12 +88,16 @@ class OASIS(nn.Module):
     def encode(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
                attention_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """-> h3D (B, T + V*N + N_d, D) and its key mask (B, L) bool (None when nothing is padded)."""
-        h_l, h_v = self.vlm(vlm_pixels, input_ids, attention_mask)
+        cond = None
+        if self.film is not None:  # the prompt's mean word embedding
+            cond = self.film.condition(self.vlm.llm.embed_tokens(input_ids), attention_mask)
+        h_l, h_v = self.vlm(vlm_pixels, input_ids, attention_mask, self.film, cond)
         if self.config.depth.frozen:
             with torch.no_grad():
                 depth_feats = self.depth.features(depth_pixels)
         else:
-            depth_feats = self.depth.features(depth_pixels)
+            condition = None if cond is None else functools.partial(self.film.modulate, "depth", cond=cond)
+            depth_feats = self.depth.features(depth_pixels, condition)
         h_d = [proj(f) for proj, f in zip(self.depth_proj, depth_feats)]
         h3d = torch.cat([self.lang_proj(h_l), self.vis_proj(h_v), *h_d], dim=1)
         if attention_mask is None:

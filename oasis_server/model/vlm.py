@@ -6,6 +6,9 @@ module tree so the HF/OpenVLA keys map 1:1 (`vision_backbone.featurizer` -> `fea
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+
 import torch
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
@@ -13,6 +16,7 @@ from transformers import Qwen2Config, Qwen2Model
 
 from .blocks import sincos_2d
 from .config import LLMConfig, OasisConfig, VisionTowerConfig
+from .film import InstructionFiLM
 
 
 def build_tower(cfg: VisionTowerConfig, image_size: int) -> VisionTransformer:
@@ -31,15 +35,21 @@ def build_tower(cfg: VisionTowerConfig, image_size: int) -> VisionTransformer:
     return tower
 
 
-def tower_tokens(tower: VisionTransformer, tap: int, pixels: torch.Tensor) -> torch.Tensor:
+def tower_tokens(tower: VisionTransformer, tap: int, pixels: torch.Tensor,
+                 condition: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:  # fmt: skip
     """(B, 3, S, S) -> (B, N, C): block `tap`'s output, prefix tokens dropped, no final norm.
 
-    Same result as `get_intermediate_layers(x, n={tap})[0]`, but stops after block `tap` instead of
-    running (and discarding) the blocks above it.
+    Same result as `get_intermediate_layers(x, n={tap})[0]` (timm's `forward_intermediates`, step by step), but
+    stops after block `tap`, and `condition`, if given, maps the patch embeddings before the position codes are
+    added (the instruction FiLM).
     """
-    return tower.forward_intermediates(
-        pixels, indices=[tap], stop_early=True, intermediates_only=True, output_fmt="NLC",
-    )[0]
+    x = tower.patch_embed(pixels)
+    if condition is not None:
+        x = condition(x)
+    x = tower.norm_pre(tower.patch_drop(tower._pos_embed(x)))
+    for block in tower.blocks[: tap + 1]:
+        x = block(x)
+    return x[:, tower.num_prefix_tokens :]
 
 
 def qwen2_config(cfg: LLMConfig) -> Qwen2Config:
@@ -81,24 +91,33 @@ class PrismaticVLM(nn.Module):
         if cfg.llm.embedding_init_std is not None:
             nn.init.normal_(self.llm.embed_tokens.weight, std=cfg.llm.embedding_init_std)
 
-    def patch_embeddings(self, pixels: torch.Tensor) -> torch.Tensor:
-        """(B, V, 6, S, S): per view 3 DINO- then 3 SigLIP-normalised channels -> (B, V * N, D_llm)."""
+    def patch_embeddings(self, pixels: torch.Tensor, film: InstructionFiLM | None = None,
+                         cond: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+        """(B, V, 6, S, S): per view 3 DINO- then 3 SigLIP-normalised channels -> (B, V * N, D_llm).
+
+        With ``film`` (and ``cond`` (B, D_llm), the prompt's mean word embedding) each tower's patch embeddings
+        are conditioned on the instruction."""
         b, v = pixels.shape[:2]
         flat = pixels.flatten(0, 1)
-        dino = tower_tokens(self.featurizer, self.dino_tap, flat[:, :3])
-        siglip = tower_tokens(self.fused_featurizer, self.siglip_tap, flat[:, 3:])
+
+        def conditioned(name: str) -> Callable[[torch.Tensor], torch.Tensor] | None:
+            return None if film is None or cond is None else functools.partial(film.modulate, name, cond=cond)
+
+        dino = tower_tokens(self.featurizer, self.dino_tap, flat[:, :3], conditioned("featurizer"))
+        siglip = tower_tokens(self.fused_featurizer, self.siglip_tap, flat[:, 3:], conditioned("fused_featurizer"))
         patches = self.projector(torch.cat([dino, siglip], dim=-1))  # towers joined on channels, DINO first
         return patches.reshape(b, v * patches.shape[1], -1)  # views joined on the sequence axis
 
-    def forward(self, pixels: torch.Tensor, input_ids: torch.Tensor,
-                attention_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, pixels: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None,
+                film: InstructionFiLM | None = None, cond: torch.Tensor | None = None,
+                ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
         """-> (h_l (B, T, D_llm) at the T prompt tokens, h_v (B, V * N, D_llm) at the patches).
 
         The patches go in after prompt token 0 (`<|im_start|>`): [tok0, patches, tok1...]. `attention_mask`
         (B, T) marks right-padding of shorter prompts in a batch (None = no padding); the model is causal,
         so padding after a prompt never changes that prompt's hidden states.
         """
-        patches = self.patch_embeddings(pixels)
+        patches = self.patch_embeddings(pixels, film, cond)
         tokens = self.llm.embed_tokens(input_ids)
         n_vis = patches.shape[1]
         embeds = torch.cat([tokens[:, :1], patches.to(tokens.dtype), tokens[:, 1:]], dim=1)
