@@ -25,7 +25,7 @@ from oasis_client.robots.mock import MockRobot
 from oasis_client.robots.mock_eval import format_table
 
 from oasis_server.train.evaluate import evaluate_with_baselines
-from oasis_server.train.recipe import load_recipe, prepare_dataset
+from oasis_server.train.recipe import load_recipe, prepare_datasets
 from oasis_server.train.trainer import train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,9 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {"out": str(work / "unused.safetensors")}
     if args.steps:
         overrides["steps"] = args.steps
-    base, record = load_recipe(args.recipe, overrides)
-    if record is not None:
-        prepare_dataset(base.dataset, record)
+    base, record, pretrain_record = load_recipe(args.recipe, overrides)
+    prepare_datasets(base, record, pretrain_record)
     torch.set_num_threads(base.threads or torch.get_num_threads())
 
     policies, notes = {}, []

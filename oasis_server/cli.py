@@ -261,6 +261,8 @@ def _train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--config", dest="model_config", help="model config YAML, e.g. configs/model/oasis-tiny.yaml")
     parser.add_argument("--out", help="checkpoint to write; training state goes beside it as *.train.safetensors/json")
     parser.add_argument("--steps", type=int, help="optimizer steps in all (default 2000)")
+    parser.add_argument("--pretrain-dataset", help="dataset the first --pretrain-steps steps sample (a curriculum)")
+    parser.add_argument("--pretrain-steps", type=int, help="steps on --pretrain-dataset before --dataset (default 0)")
     parser.add_argument("--resume", action="store_true", default=None, help="continue from the saved training state")
     parser.add_argument("--batch-size", type=int, help="samples per step and process (default 32)")
     parser.add_argument("--lr", type=float, help="peak learning rate (default 2e-4)")
@@ -281,7 +283,7 @@ def _train_parser() -> argparse.ArgumentParser:
 
 
 def train_main(argv: list[str] | None = None) -> int:
-    from oasis_server.train.recipe import load_recipe, prepare_dataset
+    from oasis_server.train.recipe import load_recipe, prepare_datasets
     from oasis_server.train.trainer import train
 
     parser = _train_parser()
@@ -293,14 +295,13 @@ def train_main(argv: list[str] | None = None) -> int:
             parser.error("--camera-map takes MODEL=DATASET pairs")
         overrides["camera_map"] = dict(pairs)
     try:
-        cfg, record = load_recipe(args.recipe, overrides)
+        cfg, record, pretrain_record = load_recipe(args.recipe, overrides)
     except (OSError, ValueError) as exc:
         parser.error(str(exc))
-    if record is not None:
-        try:
-            prepare_dataset(cfg.dataset, record, progress=not args.quiet)
-        except ValueError as exc:  # a dataset already there that the recipe would not have recorded
-            parser.error(str(exc))
+    try:
+        prepare_datasets(cfg, record, pretrain_record, progress=not args.quiet)
+    except ValueError as exc:  # a dataset already there that the recipe would not have recorded
+        parser.error(str(exc))
     try:
         result = train(cfg, progress=not args.quiet)
     except KeyboardInterrupt:

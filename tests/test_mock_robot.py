@@ -88,14 +88,34 @@ def test_bad_configs_are_refused(config):
     floating = dataclasses.replace(config, adapter={**config.adapter, "wrist_camera": None})
     with pytest.raises(ValueError, match="no extrinsic"):
         MockRobot(floating)
-    for counts in ([1, 1], [3, 2], [2, 6], [3]):
+    for counts in ([0, 1], [3, 2], [2, 6], [3]):
         with pytest.raises(ValueError, match=r"adapter.blocks_per_scene must be \[min, max\]"):
             MockRobot(dataclasses.replace(config, adapter={**config.adapter, "blocks_per_scene": counts}))
+    with pytest.raises(ValueError, match="stack, which needs two blocks"):
+        MockRobot(dataclasses.replace(config, adapter={**config.adapter, "blocks_per_scene": [1, 2]}))
+    for families in ([], ["put_in_bowl", "put_in_bowl"], ["lift"]):
+        with pytest.raises(ValueError, match="adapter.families must be distinct names"):
+            MockRobot(dataclasses.replace(config, adapter={**config.adapter, "families": families}))
 
 
-@pytest.mark.parametrize("counts", [[2, 2], [2, 3], [4, 5]])
+def test_families_set_what_a_one_block_mock_poses(config):
+    adapter = {**config.adapter, "blocks_per_scene": [1, 1], "families": ["put_in_bowl", "push"]}
+    robot = MockRobot(dataclasses.replace(config, adapter=adapter))
+    posed = set()
+    for seed in range(12):
+        robot.reset(seed=seed)
+        posed.add(robot.task.family)
+        assert len(robot.scene.blocks) == 1
+    assert posed == {"put_in_bowl", "push"}
+    with pytest.raises(ValueError, match=r"poses \['put_in_bowl', 'push'\], not stack"):
+        robot.reset(task="stack", seed=0)
+
+
+@pytest.mark.parametrize("counts", [[1, 2], [2, 2], [2, 3], [4, 5]])
 def test_blocks_per_scene_sets_how_many_blocks_a_scene_holds(config, counts):
-    robot = MockRobot(dataclasses.replace(config, adapter={**config.adapter, "blocks_per_scene": counts}))
+    families = ["put_in_bowl", "push"] if counts[0] == 1 else ["put_in_bowl", "push", "stack"]
+    adapter = {**config.adapter, "blocks_per_scene": counts, "families": families}
+    robot = MockRobot(dataclasses.replace(config, adapter=adapter))
     sizes = set()
     for seed in range(12):
         robot.reset(seed=seed)

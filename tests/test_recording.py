@@ -195,6 +195,15 @@ def test_record_episodes_writes_balanced_successful_expert_demonstrations(tmp_pa
     assert np.abs(ds.actions[:, :, :3]).max() <= pace + 1e-4
 
 
+def test_record_episodes_takes_the_families_of_the_robots_config(tmp_path: Path) -> None:
+    config = _small_mock_config()
+    config.adapter = {**config.adapter, "blocks_per_scene": [1, 1], "families": ["put_in_bowl", "push"]}
+    summary = record_episodes(MockRobot(config, seed=3), 4, tmp_path / "demos", seed=500, progress=False)
+    assert summary.episodes == 4 and summary.per_family == {"put_in_bowl": 2, "push": 2}
+    info = json.loads((tmp_path / "demos/meta/info.json").read_text())
+    assert info["oasis"]["robot_settings"]["families"] == ["put_in_bowl", "push"]
+
+
 def test_perturbed_recording_keeps_the_experts_commands_and_shows_the_way_back(tmp_path: Path) -> None:
     clean = record_episodes(MockRobot(_small_mock_config(), seed=3), 3, tmp_path / "clean", seed=500, progress=False)
     noisy = record_episodes(MockRobot(_small_mock_config(), seed=3), 3, tmp_path / "noisy", seed=500, progress=False,

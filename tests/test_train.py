@@ -272,6 +272,71 @@ def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(
         train(_config(synthetic_dataset, tiny_config, cut, steps=6, batch_size=2, resume=True), progress=False)
 
 
+@pytest.fixture(scope="module")
+def pretrain_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One episode of another task, with the same cameras as ``synthetic_dataset``: a curriculum's first stage."""
+    root = tmp_path_factory.mktemp("pretrain") / "ds"
+    cams = [CameraConfig("cam_high", 28, 28, [[30, 0, 14], [0, 30, 14], [0, 0, 1]], _extrinsic().tolist()),
+            CameraConfig("cam_wrist", 28, 28, [[20, 0, 14], [0, 20, 14], [0, 0, 1]])]  # fmt: skip
+    rng = np.random.default_rng(1)
+    with DatasetWriter(root, 20, cams, "test") as writer:
+        for state in _states(14, 1.5):
+            images = {c: rng.integers(0, 256, (28, 28, 3), dtype=np.uint8) for c in CAMERAS}
+            writer.add_frame(images, state, state)
+        writer.save_episode("push the green block to the left")
+    return root
+
+
+def test_a_curriculum_trains_on_the_pretraining_dataset_first_and_resumes_inside_it(
+    synthetic_dataset: Path, pretrain_dataset: Path, tiny_config: Path, tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    kw = dict(steps=5, pretrain_dataset=str(pretrain_dataset), pretrain_steps=3)
+    sampled: list[Path] = []
+    make = trainer.BatchMaker.__call__
+
+    def recording(self: trainer.BatchMaker, indices: list[int], generator: object = None) -> dict[str, object]:
+        sampled.append(self.dataset.root)
+        return make(self, indices, generator)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(trainer.BatchMaker, "__call__", recording)
+    full = tmp_path / "full" / "model.safetensors"
+    train(_config(synthetic_dataset, tiny_config, full, **kw), progress=False)
+    monkeypatch.undo()
+    assert sampled == [pretrain_dataset] * 3 + [synthetic_dataset] * 2
+    ckpt = load_checkpoint(full)
+    assert ckpt.train["pretrain_steps"] == 3 and ckpt.train["pretrain_dataset"] == pretrain_dataset.name
+    words = tokenizer_from_json(ckpt.tokenizer_json)
+    assert 0 not in words.encode("push the green block to the left").ids  # no [UNK]: both stages' words
+    main_stats = DemonstrationDataset(synthetic_dataset).normalization_stats()
+    assert np.allclose(ckpt.normalization.action_q99, main_stats["action"]["q99"])  # the main dataset's
+
+    cut = tmp_path / "cut" / "model.safetensors"
+    save = trainer.save_train_state
+
+    def save_then_crash(cfg: TrainConfig, step: int, *args: object, **kwargs: object) -> None:
+        save(cfg, step, *args, **kwargs)  # type: ignore[arg-type]
+        if step == 2:
+            raise _Interrupted
+
+    monkeypatch.setattr(trainer, "save_train_state", save_then_crash)
+    with pytest.raises(_Interrupted):
+        train(_config(synthetic_dataset, tiny_config, cut, **kw), progress=False)
+    monkeypatch.undo()
+    train(_config(synthetic_dataset, tiny_config, cut, resume=True, **kw), progress=False)  # from step 2 of 3
+    a, b = safetensors.torch.load_file(full), safetensors.torch.load_file(cut)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="pretrain_steps was 3 when the state was saved, now 2"):
+        train(_config(synthetic_dataset, tiny_config, cut, resume=True, **{**kw, "pretrain_steps": 2}), progress=False)
+
+
+def test_train_config_names_a_bad_curriculum() -> None:
+    with pytest.raises(ValueError, match=r"pretrain_steps must be in \[0, steps 5\), got 5"):
+        TrainConfig(dataset="d", model_config="c", out="o", steps=5, pretrain_dataset="p", pretrain_steps=5)
+    with pytest.raises(ValueError, match="pretrain_dataset and pretrain_steps go together"):
+        TrainConfig(dataset="d", model_config="c", out="o", steps=5, pretrain_steps=2)
+
+
 def test_fine_tuning_from_a_checkpoint_adapts_the_vlm_through_low_rank_updates_only(
     synthetic_dataset: Path, tiny_config: Path, tmp_path: Path
 ) -> None:
@@ -358,8 +423,8 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
                          "image_size": 28, "tasks_per_scene": 2}}  # fmt: skip
     path = tmp_path / "recipe.yaml"
     path.write_text(yaml.safe_dump(recipe))
-    cfg, record = load_recipe(str(path), {})
-    assert record is not None and record.tasks_per_scene == 2
+    cfg, record, pretrain_record = load_recipe(str(path), {})
+    assert record is not None and record.tasks_per_scene == 2 and pretrain_record is None
     prepare_dataset(cfg.dataset, record, progress=False)
     ds = DemonstrationDataset(cfg.dataset, load_images=False)
     assert ds.episode_seeds() == [77, 77] and len(set(ds.tasks.values())) == 2  # two tasks on one scene
@@ -389,6 +454,34 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
         path.write_text(yaml.safe_dump({**recipe, "record": {**recipe["record"], key: value}}))
         with pytest.raises(ValueError, match=f"recipe.yaml: record: {message}"):
             load_recipe(str(path), {})
+
+
+def test_recipe_pretrain_block_records_its_own_dataset_first(tmp_path: Path) -> None:
+    from oasis_server.train.recipe import load_recipe, prepare_datasets
+
+    one_block = yaml.safe_load((REPO / "configs/robot/mock.yaml").read_text())
+    one_block["adapter"].update(blocks_per_scene=[1, 1], families=["put_in_bowl", "push"])
+    (tmp_path / "one.yaml").write_text(yaml.safe_dump(one_block))
+    recipe = {"dataset": str(tmp_path / "suite"), "model_config": "c.yaml", "out": "m.safetensors", "steps": 10,
+              "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 1, "seed": 5, "image_size": 28},
+              "pretrain": {"dataset": str(tmp_path / "one"), "steps": 4,
+                           "record": {"robot": str(tmp_path / "one.yaml"), "episodes": 2, "seed": 9,
+                                      "image_size": 28}}}  # fmt: skip
+    path = tmp_path / "recipe.yaml"
+    path.write_text(yaml.safe_dump(recipe))
+    cfg, record, pretrain_record = load_recipe(str(path), {})
+    assert cfg.pretrain_dataset == str(tmp_path / "one") and cfg.pretrain_steps == 4
+    assert record is not None and pretrain_record is not None and pretrain_record.seed == 9
+    prepare_datasets(cfg, record, pretrain_record, progress=False)
+    pre = DemonstrationDataset(cfg.pretrain_dataset, load_images=False)
+    assert sorted(t.split()[0] for t in pre.tasks.values()) == ["push", "put"]
+    assert DemonstrationDataset(cfg.dataset, load_images=False).episode_seeds() == [5, 5]
+    path.write_text(yaml.safe_dump({**recipe, "pretrain": {**recipe["pretrain"], "epochs": 2}}))
+    with pytest.raises(ValueError, match="pretrain: a mapping of dataset, steps and record"):
+        load_recipe(str(path), {})
+    path.write_text(yaml.safe_dump({**recipe, "pretrain": {**recipe["pretrain"], "record": {"episodes": 0}}}))
+    with pytest.raises(ValueError, match="recipe.yaml: pretrain: "):
+        load_recipe(str(path), {})
 
 
 def test_ctrl_c_stops_oasis_train_with_a_resume_hint(synthetic_dataset: Path, tiny_config: Path, tmp_path: Path) -> None:

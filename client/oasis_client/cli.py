@@ -398,7 +398,8 @@ def run_episodes(
             from oasis_client.robots.mock import MockRobot
 
             # The mock poses the task and reports whether it was done.
-            instruction = cast(MockRobot, robot).reset(task=mock_task(args, index), seed=args.seed + index)
+            mock = cast(MockRobot, robot)
+            instruction = mock.reset(task=mock_task(args, index, mock.settings.families), seed=args.seed + index)
         else:
             instruction = args.instruction
             if index > 0 and sys.stdin.isatty():
@@ -430,7 +431,7 @@ def mock_success_table(args: argparse.Namespace, summaries: Sequence[EpisodeSumm
     config = load_config("mock", args.config)
     config.adapter["advance_on_command"] = True
     robot = MockRobot(config)
-    episodes = [(args.seed + i, mock_task(args, i)) for i in range(len(summaries))]
+    episodes = [(args.seed + i, mock_task(args, i, robot.settings.families)) for i in range(len(summaries))]
     baselines = run_baselines(robot, episodes)
     expert = baselines[EXPERT]
     if [r.instruction for r in expert] != [s.instruction for s in summaries]:
@@ -439,10 +440,10 @@ def mock_success_table(args: argparse.Namespace, summaries: Sequence[EpisodeSumm
     return format_table({policy: served, **baselines})
 
 
-def mock_task(args: argparse.Namespace, index: int) -> str:
-    """What episode ``index`` asks of the mock: ``--instruction``, else the task families in turn (as the recorder
-    and the evaluator do, so that a run of 3k episodes is balanced)."""
-    return args.instruction or FAMILIES[index % len(FAMILIES)]
+def mock_task(args: argparse.Namespace, index: int, families: Sequence[str]) -> str:
+    """What episode ``index`` asks of the mock: ``--instruction``, else its config's task families in turn (as the
+    recorder and the evaluator do, so that a run of 3k episodes is balanced)."""
+    return args.instruction or families[index % len(families)]
 
 
 def totals_line(summaries: Sequence[EpisodeSummary]) -> str:

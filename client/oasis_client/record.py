@@ -1,8 +1,9 @@
 """Record scripted-expert demonstrations on the mock robot as a LeRobot v3 dataset (``oasis-robot record``).
 
-Episode ``i`` is task family ``FAMILIES[i % 3]`` (so the families stay balanced) on the scene drawn from seed
-``seed + i``. With ``tasks_per_scene`` K > 1, each scene is recorded K times with K different tasks of its family
-(other blocks first), from the same start pose: scene ``j`` (seed ``seed + j``) is family ``FAMILIES[j % 3]`` and
+Episode ``i`` is task family ``F[i % len(F)]`` of the robot's families F (``adapter.families``, all of
+``mock_scene.FAMILIES`` by default; so the families stay balanced) on the scene drawn from seed ``seed + i``. With
+``tasks_per_scene`` K > 1, each scene is recorded K times with K different tasks of its family (other blocks
+first), from the same start pose: scene ``j`` (seed ``seed + j``) is family ``F[j % len(F)]`` and
 episodes ``jK .. jK + K - 1``. Then the first frames of those episodes are identical and only the instruction tells
 them apart, so a policy cannot learn its demonstrations from the image alone.
 
@@ -31,7 +32,7 @@ import numpy as np
 from oasis_client import se3
 from oasis_client.recording import DatasetWriter
 from oasis_client.robots.mock import GRIPPER_HALF_CLOSED, MockRobot
-from oasis_client.robots.mock_scene import BLOCK_SIZE, FAMILIES, MockTask, MockTaskSuite
+from oasis_client.robots.mock_scene import BLOCK_SIZE, MockTask, MockTaskSuite
 from oasis_client.safety import Safety
 
 # Ticks the scene keeps running after success, so the final frames show the task done and the arm at rest.
@@ -156,9 +157,10 @@ def record_episodes(
     fps = int(round(fps if fps is not None else robot.config.control_hz))
     started = time.perf_counter()
     safety = Safety(robot.config.safety)
-    suite = MockTaskSuite()
+    families = tuple(robot.settings.families)
+    suite = MockTaskSuite(families)
     summary = RecordSummary(Path(out_dir), episodes=0, frames=0, scenes=0, failed=0,
-                            per_family={family: 0 for family in FAMILIES})  # fmt: skip
+                            per_family={family: 0 for family in families})  # fmt: skip
     robot.connect()
     attempt = scenes_tried = 0
     with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot,
@@ -169,7 +171,7 @@ def record_episodes(
                     f"the scripted expert failed {summary.failed} of {attempt} episodes: "
                     f"stopping before {episodes} successes"
                 )
-            family = FAMILIES[summary.scenes % len(FAMILIES)]
+            family = families[summary.scenes % len(families)]
             scene_seed = seed + scenes_tried
             scenes_tried += 1
             robot.reset(task=family, seed=scene_seed)

@@ -41,7 +41,8 @@ adapter:
   home: [0.45, 0.0, 0.30, 3.141593, 0.0, 0.0]  # pose6: tool point 30 cm above the table, pointing down
   start_jitter_m: [0.08, 0.15, 0.05]  # each episode starts up to this far from home (per axis, from its seed)
   advance_on_command: true  # each send_target / hold advances the simulation by 1 / control_hz
-  blocks_per_scene: [3, 4]  # differently coloured blocks in a scene, [min, max], min >= 2: the colour picks one
+  blocks_per_scene: [3, 4]  # differently coloured blocks in a scene, [min, max]: the colour picks one
+  families: [put_in_bowl, push, stack]  # posed, recorded and run in turn; stack needs blocks_per_scene min >= 2
   wrist_camera: cam_wrist
   ee_from_wrist_camera:  # 4 cm ahead of the fingers, 6 cm up, tilted 25 deg back towards them
     - [0.906308, 0.0, -0.422618, 0.04]

@@ -82,7 +82,7 @@ def evaluate(
     stream: TextIO = sys.stderr,
 ) -> dict[str, list[EpisodeResult]]:
     """Run every runner on the same episodes (same seeds, same families); results per runner name."""
-    plan = episode_plan(episodes, seed)
+    plan = episode_plan(episodes, seed, robot.settings.families)
     results: dict[str, list[EpisodeResult]] = {name: [] for name in runners}
     for name, runner in runners.items():
         started = time.perf_counter()

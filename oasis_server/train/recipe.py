@@ -6,6 +6,9 @@ a dataset is already there. So one command goes from nothing to a trained checkp
 renders the cameras at P x P (intrinsics scaled): cheaper to record, and still above the model's input size, which
 training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres while recording (DART-style, see
 :mod:`oasis_client.record`). ``tasks_per_scene`` (optional, default 1) records each scene with K different tasks.
+
+``pretrain: {dataset: DIR, steps: N, record: {...}}`` is a curriculum: the first N steps train on DIR (recorded
+first from its own ``record:`` block, as above), the rest on ``dataset``.
 """
 
 from __future__ import annotations
@@ -39,10 +42,34 @@ class RecordSpec:
             raise ValueError(f"record: tasks_per_scene must be at least 1, got {self.tasks_per_scene}")
 
 
-def load_recipe(path: str | None, overrides: dict[str, Any]) -> tuple[TrainConfig, RecordSpec | None]:
-    """TrainConfig from the recipe at ``path`` (if any) with ``overrides`` on top; dataset/config/out required."""
+_RECORD_KEYS = {"robot", "episodes", "seed", "image_size", "noise_m", "tasks_per_scene"}
+
+
+def _record_spec(block: Any, where: str) -> RecordSpec:
+    """A ``record:`` block -> RecordSpec; errors start with ``where`` (the recipe, and the block it is in)."""
+    if not isinstance(block, dict):
+        raise ValueError(f"{where}: record: expected a mapping")
+    unknown = set(block) - _RECORD_KEYS
+    if unknown:
+        raise ValueError(f"{where}: record: unknown keys {sorted(unknown)} (known: {sorted(_RECORD_KEYS)})")
+    missing = sorted({"robot", "episodes"} - set(block))
+    if missing:
+        raise ValueError(f"{where}: record: needs {' and '.join(missing)}")
+    size = block.get("image_size")
+    try:
+        return RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
+                          None if size is None else int(size), float(block.get("noise_m", 0.0)),
+                          int(block.get("tasks_per_scene", 1)))  # fmt: skip
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def load_recipe(path: str | None, overrides: dict[str, Any],
+                ) -> tuple[TrainConfig, RecordSpec | None, RecordSpec | None]:  # fmt: skip
+    """TrainConfig from the recipe at ``path`` (if any) with ``overrides`` on top; dataset/config/out required.
+    Also the record specs of the dataset and of the pretraining dataset, where the recipe has them."""
     data: dict[str, Any] = {}
-    record = None
+    record = pretrain_record = None
     if path is not None:
         import yaml
 
@@ -53,24 +80,23 @@ def load_recipe(path: str | None, overrides: dict[str, Any]) -> tuple[TrainConfi
         data = dict(loaded)
         block = data.pop("record", None)
         if block is not None:
-            known = {"robot", "episodes", "seed", "image_size", "noise_m", "tasks_per_scene"}
-            unknown = set(block) - known
+            record = _record_spec(block, str(path))
+        pretrain = data.pop("pretrain", None)
+        if pretrain is not None:
+            unknown = set(pretrain) - {"dataset", "steps", "record"} if isinstance(pretrain, dict) else {"?"}
             if unknown:
-                raise ValueError(f"{path}: record: unknown keys {sorted(unknown)} (known: {sorted(known)})")
-            size = block.get("image_size")
-            try:
-                record = RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
-                                    None if size is None else int(size), float(block.get("noise_m", 0.0)),
-                                    int(block.get("tasks_per_scene", 1)))  # fmt: skip
-            except ValueError as exc:
-                raise ValueError(f"{path}: {exc}") from None
+                raise ValueError(f"{path}: pretrain: a mapping of dataset, steps and record, got {pretrain!r}")
+            data["pretrain_dataset"] = pretrain.get("dataset")
+            data["pretrain_steps"] = int(pretrain.get("steps", 0))
+            if pretrain.get("record") is not None:
+                pretrain_record = _record_spec(pretrain["record"], f"{path}: pretrain")
     data.update(overrides)
     missing = [key for key in ("dataset", "model_config", "out") if not data.get(key)]
     if missing:
         flags = {"dataset": "--dataset", "model_config": "--config", "out": "--out"}
         raise ValueError(f"missing {', '.join(flags[k] for k in missing)} (on the command line or in the recipe)")
     try:
-        return TrainConfig.from_dict(data), record
+        return TrainConfig.from_dict(data), record, pretrain_record
     except TypeError as exc:
         raise ValueError(f"training recipe: {exc}") from None
 
@@ -120,3 +146,12 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
     record_episodes(robot, record.episodes, root, seed=record.seed, progress=progress, noise_m=record.noise_m,
                     tasks_per_scene=record.tasks_per_scene)  # fmt: skip
     return root
+
+
+def prepare_datasets(cfg: TrainConfig, record: RecordSpec | None, pretrain_record: RecordSpec | None,
+                     progress: bool = True) -> None:  # fmt: skip
+    """Record what the recipe records (the pretraining dataset first) where it is not there yet."""
+    if pretrain_record is not None and cfg.pretrain_dataset:
+        prepare_dataset(cfg.pretrain_dataset, pretrain_record, progress)
+    if record is not None:
+        prepare_dataset(cfg.dataset, record, progress)

@@ -84,6 +84,11 @@ class TrainConfig:
     lora_alpha: float = 32.0
     variant: Variant = "oasis"  # "no_traj": the w/o Traj. ablation
     shift_pixels: int = 0  # random image translation (augmentation), in model pixels
+    # A curriculum: the first ``pretrain_steps`` steps sample ``pretrain_dataset`` (simpler demonstrations, such as
+    # the mock's one-block scenes), the rest ``dataset``. Normalisation comes from ``dataset``; the word tokenizer
+    # of a model trained from scratch covers the tasks of both.
+    pretrain_dataset: str | None = None
+    pretrain_steps: int = 0
     threads: int | None = None  # torch CPU threads
     resume: bool = False  # continue from the training state beside ``out``
 
@@ -98,6 +103,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.loss not in LOSS_KINDS:
             raise ValueError(f"train config: loss must be one of {LOSS_KINDS}, got {self.loss!r}")
+        if not 0 <= self.pretrain_steps < self.steps:
+            raise ValueError(f"train config: pretrain_steps must be in [0, steps {self.steps}), got {self.pretrain_steps}")
+        if bool(self.pretrain_steps) != bool(self.pretrain_dataset):
+            raise ValueError("train config: pretrain_dataset and pretrain_steps go together (both set or neither)")
 
     @property
     def warmup(self) -> int:
@@ -300,7 +309,8 @@ def load_train_state(cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.
         raise FileNotFoundError(f"--resume: no training state at {tensors_path} (+ {json_path.name})")
     meta = json.loads(json_path.read_text())
     saved = TrainConfig.from_dict(meta["train_config"])
-    for key in ("dataset", "model_config", "batch_size", "variant", "init", "action_frame", "pose_source", "loss"):
+    for key in ("dataset", "model_config", "batch_size", "variant", "init", "action_frame", "pose_source", "loss",
+                "pretrain_dataset", "pretrain_steps"):
         if getattr(saved, key) != getattr(cfg, key):
             was, now = getattr(saved, key), getattr(cfg, key)
             raise ValueError(f"--resume: {key} was {was!r} when the state was saved, now {now!r}")
@@ -401,12 +411,20 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
         lora = None
     model.train().to(device)
     dataset, dataset_cameras = load_dataset(cfg, config)
+    pretrain = None
+    if cfg.pretrain_dataset:
+        pretrain, _ = load_dataset(dataclasses.replace(cfg, dataset=cfg.pretrain_dataset), config)
     if tokenizer_json is None:
-        tokenizer_json = scratch_tokenizer(dataset.tasks.values(), config.llm.vocab_size, config.prompt).to_str()
+        tasks = [*dataset.tasks.values(), *(pretrain.tasks.values() if pretrain is not None else ())]
+        tokenizer_json = scratch_tokenizer(tasks, config.llm.vocab_size, config.prompt).to_str()
     tokenizer = tokenizer_from_json(tokenizer_json)
     stats = dataset.normalization_stats()
     normalization = Normalization.from_stats(stats)
-    make_batch = BatchMaker(dataset, config, tokenizer, normalization, list(config.cameras), device, cfg.shift_pixels)
+
+    def batch_maker(data: DemonstrationDataset) -> BatchMaker:
+        return BatchMaker(data, config, tokenizer, normalization, list(config.cameras), device, cfg.shift_pixels)
+
+    make_batch = batch_maker(dataset)
     traj_weight = 0.0 if cfg.variant == "no_traj" else cfg.traj_weight
     traj_scale = trajectory_scale(dataset.trajectories).to(device) if cfg.loss == "mse" else None
 
@@ -429,8 +447,14 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
         net = nn.parallel.DistributedDataParallel(
             model, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True
         )
-    sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)
-    batches = _batches(sampler, cfg.batch_size, start_step)
+    def index_batches(data: DemonstrationDataset, first: int):  # type: ignore[no-untyped-def]
+        sampler = DistributedSampler(data, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)
+        return _batches(sampler, cfg.batch_size, first)
+
+    batches = index_batches(dataset, max(0, start_step - cfg.pretrain_steps))
+    if pretrain is not None:
+        make_pretrain_batch = batch_maker(pretrain)
+        pretrain_batches = index_batches(pretrain, min(start_step, cfg.pretrain_steps))
     bar = tqdm(total=cfg.steps, initial=start_step, desc="train", unit="step", file=stream, mininterval=2.0,
                disable=not progress or rank != 0, dynamic_ncols=True)  # fmt: skip
     running: list[float] = []
@@ -440,7 +464,10 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
             group["lr"] = lr_at(step, cfg)
         # Augmentation noise is a function of (seed, step, rank) alone, so a resumed run draws the same.
         generator = torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 64 + rank)
-        batch = make_batch(next(batches), generator)
+        if step < cfg.pretrain_steps:
+            batch = make_pretrain_batch(next(pretrain_batches), generator)
+        else:
+            batch = make_batch(next(batches), generator)
         out = net(*batch["inputs"])
         parts = oasis_loss(out, batch["trajectory"], batch["actions"], lam=traj_weight, kind=cfg.loss,
                            traj_scale=traj_scale)
@@ -477,6 +504,8 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
             "dataset_frames": len(dataset),
             "dataset_seeds": dataset.episode_seeds(),
             "tasks": sorted(dataset.tasks.values()),
+            "pretrain_dataset": Path(cfg.pretrain_dataset).name if cfg.pretrain_dataset else None,
+            "pretrain_steps": cfg.pretrain_steps,
             "steps": cfg.steps,
             "batch_size": cfg.batch_size * world,
             "lr": cfg.lr,

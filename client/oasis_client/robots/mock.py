@@ -59,20 +59,28 @@ class MockSettings:
     # Each episode starts at home moved by up to this much per axis (metres, drawn from the episode's seed): from
     # one fixed start, a policy can tell where to go from where the arm already is and never look at the blocks.
     start_jitter_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    # How many differently coloured blocks a scene holds, [min, max] (at least 2, for stack): the colour in the
-    # instruction picks one.
+    # How many differently coloured blocks a scene holds, [min, max]: the colour in the instruction picks one.
     blocks_per_scene: list[int] = field(default_factory=lambda: [3, 4])
+    # The task families this robot poses, recorded and run in turn; stack needs at least two blocks a scene.
+    families: list[str] = field(default_factory=lambda: list(FAMILIES))
     wrist_camera: str | None = "cam_wrist"
     ee_from_wrist_camera: list[list[float]] | None = None
     advance_on_command: bool = True
 
     def __post_init__(self) -> None:
         counts = self.blocks_per_scene
-        if len(counts) != 2 or not 2 <= counts[0] <= counts[1] <= len(BLOCK_COLORS):
+        if len(counts) != 2 or not 1 <= counts[0] <= counts[1] <= len(BLOCK_COLORS):
             raise ValueError(
-                f"mock robot: adapter.blocks_per_scene must be [min, max] with 2 <= min <= max <= "
-                f"{len(BLOCK_COLORS)} (stack needs two blocks; one block per colour), got {counts}"
+                f"mock robot: adapter.blocks_per_scene must be [min, max] with 1 <= min <= max <= "
+                f"{len(BLOCK_COLORS)} (one block per colour), got {counts}"
             )
+        unknown = [f for f in self.families if f not in FAMILIES]
+        if not self.families or unknown or len(set(self.families)) != len(self.families):
+            raise ValueError(f"mock robot: adapter.families must be distinct names from {list(FAMILIES)}, "
+                             f"got {self.families}")  # fmt: skip
+        if "stack" in self.families and counts[0] < 2:
+            raise ValueError(f"mock robot: adapter.families has stack, which needs two blocks in every scene: "
+                             f"raise blocks_per_scene's min to 2 (got {counts}) or drop stack")  # fmt: skip
 
     @classmethod
     def from_adapter(cls, adapter: dict[str, Any]) -> MockSettings:
@@ -99,7 +107,7 @@ class MockRobot:
         self._clock = clock
         self._rng = np.random.default_rng(seed)
         self._cameras = {cam.name: self._mount(cam) for cam in config.cameras}
-        self._suite = MockTaskSuite()
+        self._suite = MockTaskSuite(tuple(self.settings.families))
         self._home = se3.pose_to_matrix(np.asarray(self.settings.home, dtype=np.float64))
         self.connected = False
         self.last_hold_reason: str | None = None
@@ -128,6 +136,9 @@ class MockRobot:
         """
         rng = self._rng if seed is None else np.random.default_rng(seed)
         wanted = MockTask.from_instruction(task) if isinstance(task, str) and task not in FAMILIES else task
+        family = wanted.family if isinstance(wanted, MockTask) else wanted
+        if family is not None and family not in self.settings.families:
+            raise ValueError(f"mock robot: this config poses {self.settings.families}, not {family}")
         for _ in range(MAX_SCENE_DRAWS):
             low, high = self.settings.blocks_per_scene
             scene = sample_scene(rng, blocks=(low, high))

@@ -203,8 +203,8 @@ def sample_scene(rng: np.random.Generator, blocks: tuple[int, int] = (3, 4), max
     """A bowl and ``blocks[0]``..``blocks[1]`` differently coloured blocks, spaced so each can be grasped and
     pushed."""
     low_count, high_count = blocks
-    if not 2 <= low_count <= high_count <= len(BLOCK_COLORS):
-        raise ValueError(f"blocks per scene must be 2 <= min <= max <= {len(BLOCK_COLORS)}, got {list(blocks)}")
+    if not 1 <= low_count <= high_count <= len(BLOCK_COLORS):
+        raise ValueError(f"blocks per scene must be 1 <= min <= max <= {len(BLOCK_COLORS)}, got {list(blocks)}")
     n_blocks = int(rng.integers(low_count, high_count + 1))
     colors = [str(c) for c in rng.choice(list(BLOCK_COLORS), size=n_blocks, replace=False)]
     low, high = np.array(PLACEMENT_MIN), np.array(PLACEMENT_MAX)
