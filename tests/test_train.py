@@ -459,14 +459,12 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
 def test_recipe_pretrain_block_records_its_own_dataset_first(tmp_path: Path) -> None:
     from oasis_server.train.recipe import load_recipe, prepare_datasets
 
-    one_block = yaml.safe_load((REPO / "configs/robot/mock.yaml").read_text())
-    one_block["adapter"].update(blocks_per_scene=[1, 1], families=["put_in_bowl", "push"])
-    (tmp_path / "one.yaml").write_text(yaml.safe_dump(one_block))
     recipe = {"dataset": str(tmp_path / "suite"), "model_config": "c.yaml", "out": "m.safetensors", "steps": 10,
               "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 1, "seed": 5, "image_size": 28},
               "pretrain": {"dataset": str(tmp_path / "one"), "steps": 4,
-                           "record": {"robot": str(tmp_path / "one.yaml"), "episodes": 2, "seed": 9,
-                                      "image_size": 28}}}  # fmt: skip
+                           "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 9,
+                                      "image_size": 28, "adapter": {"blocks_per_scene": [1, 1],
+                                                                    "families": ["put_in_bowl", "push"]}}}}  # fmt: skip
     path = tmp_path / "recipe.yaml"
     path.write_text(yaml.safe_dump(recipe))
     cfg, record, pretrain_record = load_recipe(str(path), {})
@@ -475,6 +473,8 @@ def test_recipe_pretrain_block_records_its_own_dataset_first(tmp_path: Path) -> 
     prepare_datasets(cfg, record, pretrain_record, progress=False)
     pre = DemonstrationDataset(cfg.pretrain_dataset, load_images=False)
     assert sorted(t.split()[0] for t in pre.tasks.values()) == ["push", "put"]
+    assert json.loads((Path(cfg.pretrain_dataset) / "meta/info.json").read_text())["oasis"]["robot_settings"][
+        "blocks_per_scene"] == [1, 1]
     assert DemonstrationDataset(cfg.dataset, load_images=False).episode_seeds() == [5, 5]
     path.write_text(yaml.safe_dump({**recipe, "pretrain": {**recipe["pretrain"], "epochs": 2}}))
     with pytest.raises(ValueError, match="pretrain: a mapping of dataset, steps and record"):

@@ -5,7 +5,8 @@ makes ``oasis-train --recipe`` record N scripted-expert episodes (scene seeds fr
 a dataset is already there. So one command goes from nothing to a trained checkpoint. ``image_size`` (optional)
 renders the cameras at P x P (intrinsics scaled): cheaper to record, and still above the model's input size, which
 training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres while recording (DART-style, see
-:mod:`oasis_client.record`). ``tasks_per_scene`` (optional, default 1) records each scene with K different tasks.
+:mod:`oasis_client.record`). ``tasks_per_scene`` (optional, default 1) records each scene with K different tasks. ``adapter`` (optional)
+overrides settings of the robot config's ``adapter:`` block (``blocks_per_scene: [1, 1]``, say).
 
 ``pretrain: {dataset: DIR, steps: N, record: {...}}`` is a curriculum: the first N steps train on DIR (recorded
 first from its own ``record:`` block, as above), the rest on ``dataset``.
@@ -14,7 +15,7 @@ first from its own ``record:`` block, as above), the rest on ``dataset``.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,7 @@ class RecordSpec:
     image_size: int | None = None  # render the cameras at this square size instead of the config's
     noise_m: float = 0.0  # perturbation bursts of up to this size while recording
     tasks_per_scene: int = 1  # each scene recorded with this many different tasks
+    adapter: dict[str, Any] = field(default_factory=dict)  # overrides of the robot config's adapter: settings
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -42,7 +44,7 @@ class RecordSpec:
             raise ValueError(f"record: tasks_per_scene must be at least 1, got {self.tasks_per_scene}")
 
 
-_RECORD_KEYS = {"robot", "episodes", "seed", "image_size", "noise_m", "tasks_per_scene"}
+_RECORD_KEYS = {"robot", "episodes", "seed", "image_size", "noise_m", "tasks_per_scene", "adapter"}
 
 
 def _record_spec(block: Any, where: str) -> RecordSpec:
@@ -56,10 +58,13 @@ def _record_spec(block: Any, where: str) -> RecordSpec:
     if missing:
         raise ValueError(f"{where}: record: needs {' and '.join(missing)}")
     size = block.get("image_size")
+    adapter = block.get("adapter") or {}
+    if not isinstance(adapter, dict):
+        raise ValueError(f"{where}: record: adapter must be a mapping of the robot's adapter settings")
     try:
         return RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
                           None if size is None else int(size), float(block.get("noise_m", 0.0)),
-                          int(block.get("tasks_per_scene", 1)))  # fmt: skip
+                          int(block.get("tasks_per_scene", 1)), dict(adapter))  # fmt: skip
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
 
@@ -110,6 +115,7 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
     root = Path(dataset)
     info = root / "meta" / "info.json"
     config = RobotConfig.from_yaml(record.robot)
+    config.adapter = {**config.adapter, **record.adapter}
     if info.exists():
         meta = json.loads(info.read_text())
         episodes, fps = meta.get("total_episodes"), meta.get("fps")
