@@ -5,8 +5,8 @@ makes ``oasis-train --recipe`` record N scripted-expert episodes (scene seeds fr
 a dataset is already there. So one command goes from nothing to a trained checkpoint. ``image_size`` (optional)
 renders the cameras at P x P (intrinsics scaled): cheaper to record, and still above the model's input size, which
 training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres while recording (DART-style, see
-:mod:`oasis_client.record`). ``tasks_per_scene`` (optional, default 1) records each scene with K different tasks. ``adapter`` (optional)
-overrides settings of the robot config's ``adapter:`` block (``blocks_per_scene: [1, 1]``, say).
+:mod:`oasis_client.record`). ``tasks_per_scene`` (optional, default 1) records each scene with K different tasks.
+``adapter`` (optional) overrides settings of the robot config's ``adapter:`` block (``blocks_per_scene: [1, 1]``).
 
 ``pretrain: {dataset: DIR, steps: N, record: {...}}`` is a curriculum: the first N steps train on DIR (recorded
 first from its own ``record:`` block, as above), the rest on ``dataset``.

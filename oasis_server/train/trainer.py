@@ -104,7 +104,8 @@ class TrainConfig:
         if self.loss not in LOSS_KINDS:
             raise ValueError(f"train config: loss must be one of {LOSS_KINDS}, got {self.loss!r}")
         if not 0 <= self.pretrain_steps < self.steps:
-            raise ValueError(f"train config: pretrain_steps must be in [0, steps {self.steps}), got {self.pretrain_steps}")
+            raise ValueError(f"train config: pretrain_steps must be in [0, steps {self.steps}), "
+                             f"got {self.pretrain_steps}")
         if bool(self.pretrain_steps) != bool(self.pretrain_dataset):
             raise ValueError("train config: pretrain_dataset and pretrain_steps go together (both set or neither)")
 
@@ -447,6 +448,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
         net = nn.parallel.DistributedDataParallel(
             model, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True
         )
+
     def index_batches(data: DemonstrationDataset, first: int):  # type: ignore[no-untyped-def]
         sampler = DistributedSampler(data, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)
         return _batches(sampler, cfg.batch_size, first)
