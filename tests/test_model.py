@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from oasis_server.model.blocks import apply_rope, rope_tables
+from oasis_server.model.blocks import apply_rope, masked_mean, rope_tables
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.depth import DepthAnything3, interpolate_pos_embed
 from oasis_server.model.losses import oasis_loss
@@ -141,12 +141,8 @@ def test_feature_layer_zero_reads_the_input_embeddings(tiny_cfg: OasisConfig) ->
         torch.testing.assert_close(h_v, model.vlm.patch_embeddings(x["vlm_pixels"]))
 
 
-@pytest.mark.parametrize("instruction_queries", [False, True])
-def test_right_padding_leaves_each_prompt_unchanged(tiny_cfg: OasisConfig, instruction_queries: bool) -> None:
-    cfg = dataclasses.replace(tiny_cfg, heads=dataclasses.replace(tiny_cfg.heads,
-                                                                  instruction_queries=instruction_queries))
-    torch.manual_seed(0)
-    model = OASIS(cfg).eval()
+def _padded_and_alone(model: OASIS, cfg: OasisConfig) -> tuple[OasisOutput, OasisOutput]:
+    """The second sample's outputs in a batch where its prompt is right-padded after 25 tokens, and run alone."""
     x = inputs(cfg)
     short = 25
     mask = torch.ones(B, T, dtype=torch.long)
@@ -154,6 +150,16 @@ def test_right_padding_leaves_each_prompt_unchanged(tiny_cfg: OasisConfig, instr
     with torch.no_grad():
         batched = model(x["vlm_pixels"], x["depth_pixels"], x["input_ids"], mask, x["state"])
         alone = model(x["vlm_pixels"][1:], x["depth_pixels"][1:], x["input_ids"][1:, :short], None, x["state"][1:])
+    return batched, alone
+
+
+@pytest.mark.parametrize("instruction_queries", [False, True])
+def test_right_padding_leaves_each_prompt_unchanged(tiny_cfg: OasisConfig, instruction_queries: bool) -> None:
+    cfg = dataclasses.replace(tiny_cfg, heads=dataclasses.replace(tiny_cfg.heads,
+                                                                  instruction_queries=instruction_queries))
+    torch.manual_seed(0)
+    model = OASIS(cfg).eval()
+    batched, alone = _padded_and_alone(model, cfg)
     torch.testing.assert_close(batched.actions[1:], alone.actions, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(batched.trajectory[1:], alone.trajectory, atol=1e-5, rtol=1e-4)
 
@@ -206,7 +212,7 @@ def test_instruction_film_starts_as_the_plain_model_and_then_conditions_the_patc
         torch.testing.assert_close(h_v[0], h_v[1])  # causal: without FiLM the patches never see the words
         for layer in model.film.maps.values():
             torch.nn.init.normal_(layer.weight, std=0.1)
-        cond = [model.film.condition(model.vlm.llm.embed_tokens(w["input_ids"]), None) for w in (x, other_words)]
+        cond = [masked_mean(model.vlm.llm.embed_tokens(w["input_ids"]), None) for w in (x, other_words)]
         conditioned = [model.vlm(w["vlm_pixels"], w["input_ids"], None, model.film, c)[1]
                        for w, c in zip((x, other_words), cond)]
         assert not torch.allclose(conditioned[0], conditioned[1], atol=1e-3)
@@ -219,13 +225,7 @@ def test_instruction_film_ignores_padding_and_skips_a_frozen_depth_model(tiny_cf
     model = _film_model(tiny_cfg, 6)
     for layer in model.film.maps.values():
         torch.nn.init.normal_(layer.weight, std=0.1)
-    x = inputs(tiny_cfg)
-    short = 25
-    mask = torch.ones(B, T, dtype=torch.long)
-    mask[1, short:] = 0
-    with torch.no_grad():
-        batched = model(x["vlm_pixels"], x["depth_pixels"], x["input_ids"], mask, x["state"])
-        alone = model(x["vlm_pixels"][1:], x["depth_pixels"][1:], x["input_ids"][1:, :short], None, x["state"][1:])
+    batched, alone = _padded_and_alone(model, tiny_cfg)
     torch.testing.assert_close(batched.trajectory[1:], alone.trajectory, atol=1e-5, rtol=1e-4)
     assert set(_film_model(tiny_cfg, 6, frozen_depth=True).film.maps) == {"featurizer", "fused_featurizer"}
 

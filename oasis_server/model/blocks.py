@@ -41,6 +41,14 @@ def sincos_2d(grid_h: int, grid_w: int, dim: int) -> torch.Tensor:
     return F.pad(codes, (0, dim - codes.shape[1]))
 
 
+def masked_mean(x: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+    """(B, T, D) -> (B, D): the mean over the T entries ``keep`` (B, T) marks (all of them when None)."""
+    if keep is None:
+        return x.mean(dim=1)
+    weights = keep.to(x.dtype)[..., None]
+    return (x * weights).sum(dim=1) / weights.sum(dim=1)
+
+
 class Attention(nn.Module):
     """Multi-head attention; self-attention when `context` is None (then RoPE applies)."""
 

@@ -22,16 +22,9 @@ class InstructionFiLM(nn.Module):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    @staticmethod
-    def condition(embeds: torch.Tensor, attention_mask: torch.Tensor | None) -> torch.Tensor:
-        """(B, T, D) prompt token embeddings -> (B, D) their mean over unpadded tokens."""
-        if attention_mask is None:
-            return embeds.mean(dim=1)
-        weights = attention_mask.to(embeds.dtype)[..., None]
-        return (embeds * weights).sum(dim=1) / weights.sum(dim=1)
-
     def modulate(self, name: str, tokens: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """tokens (B * V, N, C), views of one sample adjacent; cond (B, D) -> (1 + gamma) * tokens + beta."""
+        """tokens (B * V, N, C), views of one sample adjacent; cond (B, D), the prompt's mean word embedding over
+        its unpadded tokens -> (1 + gamma) * tokens + beta."""
         gamma, beta = self.maps[name](cond.to(tokens.dtype)).chunk(2, dim=-1)  # (B, C) each
         views = tokens.shape[0] // cond.shape[0]
         gamma, beta = gamma.repeat_interleave(views, dim=0)[:, None], beta.repeat_interleave(views, dim=0)[:, None]

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from .blocks import QueryTransformer
+from .blocks import QueryTransformer, masked_mean
 from .config import OasisConfig
 from .depth import DepthAnything3
 from .film import InstructionFiLM
@@ -90,7 +90,7 @@ class OASIS(nn.Module):
         """-> h3D (B, T + V*N + N_d, D) and its key mask (B, L) bool (None when nothing is padded)."""
         cond = None
         if self.film is not None:  # the prompt's mean word embedding
-            cond = self.film.condition(self.vlm.llm.embed_tokens(input_ids), attention_mask)
+            cond = masked_mean(self.vlm.llm.embed_tokens(input_ids), attention_mask)
         h_l, h_v = self.vlm(vlm_pixels, input_ids, attention_mask, self.film, cond)
         if self.config.depth.frozen:
             with torch.no_grad():
@@ -112,11 +112,7 @@ class OASIS(nn.Module):
         entries of h3D) over the prompt's unpadded tokens, (B, D); None when the option is off."""
         if not self.config.heads.instruction_queries:
             return None
-        h_l = h3d[:, :prompt_len]
-        if keep is None:
-            return h_l.mean(dim=1)
-        weights = keep[:, :prompt_len].to(h_l.dtype)[..., None]
-        return (h_l * weights).sum(dim=1) / weights.sum(dim=1)
+        return masked_mean(h3d[:, :prompt_len], None if keep is None else keep[:, :prompt_len])
 
     def forward(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
                 attention_mask: torch.Tensor | None, state: torch.Tensor) -> OasisOutput:

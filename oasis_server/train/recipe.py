@@ -88,8 +88,7 @@ def load_recipe(path: str | None, overrides: dict[str, Any],
             record = _record_spec(block, str(path))
         pretrain = data.pop("pretrain", None)
         if pretrain is not None:
-            unknown = set(pretrain) - {"dataset", "steps", "record"} if isinstance(pretrain, dict) else {"?"}
-            if unknown:
+            if not isinstance(pretrain, dict) or set(pretrain) - {"dataset", "steps", "record"}:
                 raise ValueError(f"{path}: pretrain: a mapping of dataset, steps and record, got {pretrain!r}")
             data["pretrain_dataset"] = pretrain.get("dataset")
             data["pretrain_steps"] = int(pretrain.get("steps", 0))
