@@ -59,11 +59,15 @@ def _states(length: int, phase: float) -> np.ndarray:
     return np.c_[position, rotvec, gripper]
 
 
+def _cameras() -> list[CameraConfig]:
+    return [CameraConfig("cam_high", 28, 28, [[30, 0, 14], [0, 30, 14], [0, 0, 1]], _extrinsic().tolist()),
+            CameraConfig("cam_wrist", 28, 28, [[20, 0, 14], [0, 20, 14], [0, 0, 1]])]  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def synthetic_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("synthetic") / "ds"
-    cams = [CameraConfig("cam_high", 28, 28, [[30, 0, 14], [0, 30, 14], [0, 0, 1]], _extrinsic().tolist()),
-            CameraConfig("cam_wrist", 28, 28, [[20, 0, 14], [0, 20, 14], [0, 0, 1]])]  # fmt: skip
+    cams = _cameras()
     rng = np.random.default_rng(0)
     with DatasetWriter(root, 20, cams, "test") as writer:
         episodes = [(11, "put the red block in the bowl"), (9, "stack the blue block on the red block")]
@@ -245,13 +249,8 @@ class _Interrupted(Exception):
     pass
 
 
-def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(
-    synthetic_dataset: Path, tiny_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    full = tmp_path / "full" / "model.safetensors"
-    train(_config(synthetic_dataset, tiny_config, full, steps=4, shift_pixels=1), progress=False)
-
-    cut = tmp_path / "cut" / "model.safetensors"
+def _train_until_a_crash_after_step_2(cfg: TrainConfig, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Train ``cfg`` as if the process died right after saving its state at step 2."""
     save = trainer.save_train_state
 
     def save_then_crash(cfg: TrainConfig, step: int, *args: object, **kwargs: object) -> None:
@@ -261,8 +260,19 @@ def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(
 
     monkeypatch.setattr(trainer, "save_train_state", save_then_crash)
     with pytest.raises(_Interrupted):
-        train(_config(synthetic_dataset, tiny_config, cut, steps=4, shift_pixels=1), progress=False)
+        train(cfg, progress=False)
     monkeypatch.undo()
+
+
+def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(
+    synthetic_dataset: Path, tiny_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    full = tmp_path / "full" / "model.safetensors"
+    train(_config(synthetic_dataset, tiny_config, full, steps=4, shift_pixels=1), progress=False)
+
+    cut = tmp_path / "cut" / "model.safetensors"
+    _train_until_a_crash_after_step_2(_config(synthetic_dataset, tiny_config, cut, steps=4, shift_pixels=1),
+                                      monkeypatch)
     assert json.loads(train_state_paths(cut)[1].read_text())["step"] == 2 and not cut.exists()
     resumed = train(_config(synthetic_dataset, tiny_config, cut, steps=4, shift_pixels=1, resume=True), progress=False)
     assert [h[0] for h in resumed.history] == [1, 2, 3, 4]
@@ -276,8 +286,7 @@ def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(
 def pretrain_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One episode of another task, with the same cameras as ``synthetic_dataset``: a curriculum's first stage."""
     root = tmp_path_factory.mktemp("pretrain") / "ds"
-    cams = [CameraConfig("cam_high", 28, 28, [[30, 0, 14], [0, 30, 14], [0, 0, 1]], _extrinsic().tolist()),
-            CameraConfig("cam_wrist", 28, 28, [[20, 0, 14], [0, 20, 14], [0, 0, 1]])]  # fmt: skip
+    cams = _cameras()
     rng = np.random.default_rng(1)
     with DatasetWriter(root, 20, cams, "test") as writer:
         for state in _states(14, 1.5):
@@ -312,17 +321,7 @@ def test_a_curriculum_trains_on_the_pretraining_dataset_first_and_resumes_inside
     assert np.allclose(ckpt.normalization.action_q99, main_stats["action"]["q99"])  # the main dataset's
 
     cut = tmp_path / "cut" / "model.safetensors"
-    save = trainer.save_train_state
-
-    def save_then_crash(cfg: TrainConfig, step: int, *args: object, **kwargs: object) -> None:
-        save(cfg, step, *args, **kwargs)  # type: ignore[arg-type]
-        if step == 2:
-            raise _Interrupted
-
-    monkeypatch.setattr(trainer, "save_train_state", save_then_crash)
-    with pytest.raises(_Interrupted):
-        train(_config(synthetic_dataset, tiny_config, cut, **kw), progress=False)
-    monkeypatch.undo()
+    _train_until_a_crash_after_step_2(_config(synthetic_dataset, tiny_config, cut, **kw), monkeypatch)
     train(_config(synthetic_dataset, tiny_config, cut, resume=True, **kw), progress=False)  # from step 2 of 3
     a, b = safetensors.torch.load_file(full), safetensors.torch.load_file(cut)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
