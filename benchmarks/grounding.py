@@ -24,71 +24,33 @@ import numpy as np
 import torch
 from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
-from oasis_client.robots.mock_scene import BLOCK_COLORS
 
 from oasis_server.checkpoint import build_random_model
 from oasis_server.model.config import OasisConfig
-from oasis_server.policy import resize_image
-from oasis_server.tokenizer import build_word_tokenizer, pad_prompts, prompt_ids
+from oasis_server.tokenizer import build_word_tokenizer
+from oasis_server.train import pointing
+from oasis_server.train.pointing import PointingSamples, model_inputs
 
 REPO = Path(__file__).resolve().parents[1]
-TRAIN_SEEDS, TEST_SEEDS = 5_000_000, 6_000_000  # never recorded by the recipe (1,000,000 and 2,000,000 on)
 
 
-@dataclasses.dataclass
-class Samples:
-    views: torch.Tensor  # (N, V, 3, S, S) uint8
-    prompts: list[list[int]]
-    named: torch.Tensor  # (N, 3) the named block, camera frame
-    middle: torch.Tensor  # (N, 3) the mean of the scene's blocks
-    blocks: list[np.ndarray]  # (n_i, 3) every block of the sample's scene
+def zero_state(state: np.ndarray) -> np.ndarray:
+    return np.zeros_like(state)  # the arm's state is not given: the frame alone decides
 
 
-def render(robot: MockRobot, config: OasisConfig, tokenizer, seeds: range) -> Samples:  # type: ignore[no-untyped-def]
-    """One sample per block of each scene: its first frame, asked for that block."""
-    cams = [c.name for c in robot.config.cameras]
-    views, prompts, named, middle, blocks = [], [], [], [], []
-    for seed in seeds:
-        robot.reset(task="put_in_bowl", seed=seed)
-        frame = torch.stack([resize_image(robot.render(c), config.image_size) for c in cams])
-        camera_from_base = np.linalg.inv(robot.camera_pose(config.trajectory_frame))
-        points = {b.color: (camera_from_base @ np.r_[b.position, 1.0])[:3] for b in robot.scene.blocks}
-        everything = np.stack(list(points.values()))
-        for color, point in points.items():
-            views.append(frame)
-            prompts.append(prompt_ids(tokenizer, f"put the {color} block in the bowl", config.prompt))
-            named.append(point)
-            middle.append(everything.mean(axis=0))
-            blocks.append(everything)
-    as_tensor = lambda a: torch.tensor(np.array(a), dtype=torch.float32)  # noqa: E731
-    return Samples(torch.stack(views), prompts, as_tensor(named), as_tensor(middle), blocks)
-
-
-def model_inputs(config: OasisConfig, samples: Samples, rows: list[int]) -> tuple:  # type: ignore[type-arg]
-    def stats(values: list[float]) -> torch.Tensor:
-        return torch.tensor(values).view(1, 1, 3, 1, 1)
-
-    pixels = samples.views[rows].float() / 255.0
-    dino = (pixels - stats(config.featurizer.mean)) / stats(config.featurizer.std)
-    siglip = (pixels - stats(config.fused_featurizer.mean)) / stats(config.fused_featurizer.std)
-    depth_views = [config.cameras.index(v) for v in config.depth_views]
-    depth = (pixels[:, depth_views] - stats(config.depth.mean)) / stats(config.depth.std)
-    ids, mask = pad_prompts([samples.prompts[i] for i in rows], 0)
-    return torch.cat([dino, siglip], dim=2), depth, ids, mask, torch.zeros(len(rows), 7)
-
-
-def run_variant(config: OasisConfig, train: Samples, test: Samples, steps: int, locate: int, every: int,
-                lr: float) -> None:  # fmt: skip
+def run_variant(config: OasisConfig, train: PointingSamples, test: PointingSamples, steps: int, locate: int,
+                every: int, lr: float) -> None:  # fmt: skip
     torch.manual_seed(0)
     model = build_random_model(config, 0).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
     mean, std = train.named.mean(dim=0), train.named.std(dim=0)
+    middle = torch.tensor(np.array([blocks.mean(axis=0) for blocks in train.blocks]), dtype=torch.float32)
     order = torch.Generator().manual_seed(0)
     started = time.perf_counter()
     for step in range(1, steps + 1):
-        rows = torch.randint(0, len(train.prompts), (32,), generator=order).tolist()
-        target = (train.middle if step <= locate else train.named)[rows]
-        predicted = model(*model_inputs(config, train, rows)).trajectory[..., :3]
+        rows = torch.randint(0, len(train), (32,), generator=order).tolist()
+        target = (middle if step <= locate else train.named)[rows]
+        predicted = model(*model_inputs(config, train, rows, 0)).trajectory[..., :3]
         loss = ((predicted - ((target - mean) / std)[:, None]) ** 2).mean()
         optimizer.zero_grad()
         loss.backward()
@@ -102,19 +64,16 @@ def run_variant(config: OasisConfig, train: Samples, test: Samples, steps: int, 
 
 
 @torch.no_grad()
-def evaluate(model: torch.nn.Module, config: OasisConfig, test: Samples, mean: torch.Tensor,
+def evaluate(model: torch.nn.Module, config: OasisConfig, test: PointingSamples, mean: torch.Tensor,
              std: torch.Tensor) -> tuple[float, float, float]:  # fmt: skip
     model.eval()
-    rows = list(range(len(test.prompts)))
-    predicted = torch.cat([model(*model_inputs(config, test, rows[k : k + 64])).trajectory[:, 0, :3]
+    rows = list(range(len(test)))
+    predicted = torch.cat([model(*model_inputs(config, test, rows[k : k + 64], 0)).trajectory[:, 0, :3]
                            for k in range(0, len(rows), 64)]) * std + mean  # fmt: skip
-    hits = []
-    for p, named, blocks in zip(predicted.numpy(), test.named.numpy(), test.blocks):
-        nearest = np.argmin(np.linalg.norm(blocks - p, axis=1))
-        hits.append(np.allclose(blocks[nearest], named))
-    errors = torch.linalg.norm(predicted - test.named, dim=1).mean()
-    spread = torch.linalg.norm(test.middle - test.named, dim=1).mean()
-    return float(np.mean(hits)), float(errors), float(spread)
+    hits, error = pointing.nearest_is_named(predicted, test)
+    middles = np.array([blocks.mean(axis=0) for blocks in test.blocks])
+    spread = np.linalg.norm(middles - test.named.numpy(), axis=1).mean()
+    return hits, error, float(spread)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -131,10 +90,12 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     base = OasisConfig.from_yaml(args.config)
     robot = MockRobot(RobotConfig.from_yaml(args.robot))
-    tokenizer = build_word_tokenizer([f"put the {c} block in the bowl" for c in BLOCK_COLORS], base.prompt)
-    train = render(robot, base, tokenizer, range(TRAIN_SEEDS, TRAIN_SEEDS + args.scenes))
-    test = render(robot, base, tokenizer, range(TEST_SEEDS, TEST_SEEDS + 200))
-    print(f"{len(train.prompts)} training samples, {len(test.prompts)} held out; {args.steps} steps", flush=True)
+    tokenizer = build_word_tokenizer(pointing.prompts(), base.prompt)
+    seeds = range(pointing.SEED, pointing.SEED + args.scenes)
+    train = pointing.render_samples(robot, base, tokenizer, zero_state, seeds)
+    held_out = range(pointing.HELD_OUT_SEED, pointing.HELD_OUT_SEED + pointing.HELD_OUT)
+    test = pointing.render_samples(robot, base, tokenizer, zero_state, held_out)
+    print(f"{len(train)} training samples, {len(test)} held out; {args.steps} steps", flush=True)
     for variant in args.variants.split(","):
         parts = set(variant.split("+"))
         if not parts <= {"plain", "film", "locate"} or not parts & {"plain", "film"}:

@@ -263,6 +263,10 @@ def _train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, help="optimizer steps in all (default 2000)")
     parser.add_argument("--pretrain-dataset", help="dataset the first --pretrain-steps steps sample (a curriculum)")
     parser.add_argument("--pretrain-steps", type=int, help="steps on --pretrain-dataset before --dataset (default 0)")
+    parser.add_argument("--pointing-robot", help="mock robot config whose scenes a first pointing stage renders")
+    parser.add_argument("--pointing-steps", type=int,
+                        help="steps of that stage, the trajectory put at the named block, before any other (default 0)")
+    parser.add_argument("--pointing-scenes", type=int, help="scenes it renders (default 1500)")
     parser.add_argument("--resume", action="store_true", default=None, help="continue from the saved training state")
     parser.add_argument("--batch-size", type=int, help="samples per step and process (default 32)")
     parser.add_argument("--lr", type=float, help="peak learning rate (default 2e-4)")

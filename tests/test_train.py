@@ -537,3 +537,101 @@ def test_a_model_trained_from_scratch_reads_its_tasks_word_by_word() -> None:
     from oasis_server.tokenizer import PROMPT_TEMPLATES
 
     assert sorted(PROMPT_TEMPLATES) == sorted(PROMPT_STYLES)  # every style the config accepts has a template
+
+
+def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it(tiny_config: Path) -> None:
+    from oasis_server.model.config import OasisConfig
+    from oasis_server.tokenizer import build_word_tokenizer
+    from oasis_server.train import pointing
+
+    config = OasisConfig.from_yaml(tiny_config)
+    robot = _mock_robot()
+    words = build_word_tokenizer(pointing.prompts(), config.prompt)
+    samples = pointing.render_samples(robot, config, words, lambda state: state, range(7, 9))
+    counts = []
+    for seed in (7, 8):
+        robot.reset(task="put_in_bowl", seed=seed)
+        counts.append(len(robot.scene.blocks))
+        base_from_camera = robot.camera_pose("cam_high")
+        first = sum(counts[:-1])
+        for k, block in enumerate(robot.scene.blocks):
+            named = samples.named[first + k].double().numpy()
+            assert np.allclose((base_from_camera @ np.r_[named, 1.0])[:3], block.position, atol=1e-6)
+            assert f"put the {block.color} block in the bowl" in words.decode(samples.prompts[first + k])
+            assert torch.equal(samples.views[first + k], samples.views[first])  # one frame, asked for each block
+        assert np.allclose(samples.states[first].numpy(), robot.get_observation(render=False).state)
+    assert len(samples) == sum(counts) and samples.views.shape[1:] == (2, 3, 28, 28)
+    assert pointing.chance(samples) == pytest.approx(np.mean([1 / n for n in counts for _ in range(n)]))
+
+
+def test_pointing_loss_pulls_the_trajectory_to_the_named_block(tiny_config: Path) -> None:
+    from oasis_server.model.config import OasisConfig
+    from oasis_server.tokenizer import build_word_tokenizer
+    from oasis_server.train import pointing
+
+    config = OasisConfig.from_yaml(tiny_config)
+    words = build_word_tokenizer(pointing.prompts(), config.prompt)
+    samples = pointing.render_samples(_mock_robot(), config, words, lambda state: state, range(3, 4))
+    model = build_model(config, "oasis", 0).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=pointing.LR)
+    rows, scale = list(range(len(samples))), torch.full((3,), 0.1)
+    losses = []
+    for _ in range(30):
+        loss = pointing.pointing_loss(model(*pointing.model_inputs(config, samples, rows, 0)).trajectory,
+                                      samples.named[rows], scale)  # fmt: skip
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.05 * losses[0]
+    hits, error = pointing.accuracy(model, config, samples, 0)
+    assert error < 0.5 * float(torch.linalg.norm(samples.named, dim=1).mean())
+
+
+def test_a_pointing_stage_comes_first_and_a_resume_after_it_does_not_repeat_it(
+    synthetic_dataset: Path, tiny_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import io
+
+    kw = dict(steps=4, pointing_robot=str(REPO / "configs/robot/mock.yaml"), pointing_steps=3, pointing_scenes=2)
+    full = tmp_path / "full" / "model.safetensors"
+    log = io.StringIO()
+    train(_config(synthetic_dataset, tiny_config, full, **kw), stream=log, progress=False)
+    assert "point: on 200 held-out scenes the trajectory lies nearest the named block" in log.getvalue()
+    assert json.loads(train_state_paths(full)[1].read_text())["train_config"]["pointing_steps"] == 3
+    words = tokenizer_from_json(load_checkpoint(full).tokenizer_json)
+    assert 0 not in words.encode("put the purple block in the bowl").ids  # the stage's words, not in the dataset
+
+    cut = tmp_path / "cut" / "model.safetensors"
+    _train_until_a_crash_after_step_2(_config(synthetic_dataset, tiny_config, cut, **kw), monkeypatch)
+    log = io.StringIO()
+    train(_config(synthetic_dataset, tiny_config, cut, resume=True, **kw), stream=log, progress=False)
+    assert "point:" not in log.getvalue()
+    a, b = safetensors.torch.load_file(full), safetensors.torch.load_file(cut)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_train_config_and_recipe_name_a_bad_pointing_stage(synthetic_dataset: Path, tiny_config: Path,
+                                                           tmp_path: Path) -> None:  # fmt: skip
+    from oasis_server.train.recipe import load_recipe
+
+    franka = str(REPO / "configs/robot/franka-fr3.yaml")
+    with pytest.raises(ValueError, match="pointing_robot must be a mock robot config, got robot 'franka'"):
+        train(_config(synthetic_dataset, tiny_config, tmp_path / "m.safetensors", steps=2, pointing_robot=franka,
+                      pointing_steps=1), progress=False)  # fmt: skip
+
+    with pytest.raises(ValueError, match="pointing_robot and pointing_steps go together"):
+        TrainConfig(dataset="d", model_config="c", out="o", steps=5, pointing_steps=2)
+    with pytest.raises(ValueError, match="w/o Traj. ablation has no trajectory to point with"):
+        TrainConfig(dataset="d", model_config="c", out="o", pointing_robot="r", pointing_steps=2, variant="no_traj")
+    with pytest.raises(ValueError, match="pointing_scenes >= 1"):
+        TrainConfig(dataset="d", model_config="c", out="o", pointing_robot="r", pointing_steps=2, pointing_scenes=0)
+    recipe = {"dataset": "d", "model_config": "c", "out": "o", "steps": 10,
+              "pointing": {"robot": "configs/robot/mock.yaml", "steps": 4, "scenes": 30}}  # fmt: skip
+    path = tmp_path / "recipe.yaml"
+    path.write_text(yaml.safe_dump(recipe))
+    cfg = load_recipe(str(path), {})[0]
+    assert (cfg.pointing_robot, cfg.pointing_steps, cfg.pointing_scenes) == ("configs/robot/mock.yaml", 4, 30)
+    path.write_text(yaml.safe_dump({**recipe, "pointing": {"steps": 4}}))
+    with pytest.raises(ValueError, match="pointing: a mapping of robot, steps and scenes"):
+        load_recipe(str(path), {})

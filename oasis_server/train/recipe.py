@@ -10,6 +10,9 @@ training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres w
 
 ``pretrain: {dataset: DIR, steps: N, record: {...}}`` is a curriculum: the first N steps train on DIR (recorded
 first from its own ``record:`` block, as above), the rest on ``dataset``.
+
+``pointing: {robot: CONFIG, steps: N, scenes: K}`` is a stage before either (:mod:`oasis_server.train.pointing`):
+N steps on the first frames of K scenes of that mock robot config, the trajectory put at the named block.
 """
 
 from __future__ import annotations
@@ -94,6 +97,14 @@ def load_recipe(path: str | None, overrides: dict[str, Any],
             data["pretrain_steps"] = int(pretrain.get("steps", 0))
             if pretrain.get("record") is not None:
                 pretrain_record = _record_spec(pretrain["record"], f"{path}: pretrain")
+        stage = data.pop("pointing", None)
+        if stage is not None:
+            if not isinstance(stage, dict) or set(stage) - {"robot", "steps", "scenes"} or "robot" not in stage:
+                raise ValueError(f"{path}: pointing: a mapping of robot, steps and scenes, got {stage!r}")
+            data["pointing_robot"] = stage["robot"]
+            data["pointing_steps"] = int(stage.get("steps", 0))
+            if "scenes" in stage:
+                data["pointing_scenes"] = int(stage["scenes"])
     data.update(overrides)
     missing = [key for key in ("dataset", "model_config", "out") if not data.get(key)]
     if missing:

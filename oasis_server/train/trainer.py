@@ -49,6 +49,7 @@ from oasis_server.tokenizer import (
     prompt_ids,
     tokenizer_from_json,
 )
+from oasis_server.train import pointing
 from oasis_server.train.dataset import DemonstrationDataset, load_extrinsic
 from oasis_server.train.export import camera_record
 from oasis_server.train.lora import apply_lora, merge_lora
@@ -89,6 +90,12 @@ class TrainConfig:
     # of a model trained from scratch covers the tasks of both.
     pretrain_dataset: str | None = None
     pretrain_steps: int = 0
+    # A first stage before any step on the demonstrations (pointing.py): ``pointing_steps`` steps on the first
+    # frames of ``pointing_scenes`` scenes of the mock robot config ``pointing_robot``, the trajectory put at the
+    # block the prompt names; what a pretrained VLM would have brought.
+    pointing_robot: str | None = None
+    pointing_scenes: int = 1500
+    pointing_steps: int = 0
     threads: int | None = None  # torch CPU threads
     resume: bool = False  # continue from the training state beside ``out``
 
@@ -108,6 +115,13 @@ class TrainConfig:
                              f"got {self.pretrain_steps}")
         if bool(self.pretrain_steps) != bool(self.pretrain_dataset):
             raise ValueError("train config: pretrain_dataset and pretrain_steps go together (both set or neither)")
+        if self.pointing_steps < 0 or self.pointing_scenes < 1:
+            raise ValueError(f"train config: pointing_steps must be >= 0 and pointing_scenes >= 1, got "
+                             f"{self.pointing_steps} and {self.pointing_scenes}")  # fmt: skip
+        if bool(self.pointing_steps) != bool(self.pointing_robot):
+            raise ValueError("train config: pointing_robot and pointing_steps go together (both set or neither)")
+        if self.pointing_steps and self.variant == "no_traj":
+            raise ValueError("train config: the w/o Traj. ablation has no trajectory to point with: drop pointing_steps")
 
     @property
     def warmup(self) -> int:
@@ -311,7 +325,7 @@ def load_train_state(cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.
     meta = json.loads(json_path.read_text())
     saved = TrainConfig.from_dict(meta["train_config"])
     for key in ("dataset", "model_config", "batch_size", "variant", "init", "action_frame", "pose_source", "loss",
-                "pretrain_dataset", "pretrain_steps"):
+                "pretrain_dataset", "pretrain_steps", "pointing_robot", "pointing_scenes", "pointing_steps"):
         if getattr(saved, key) != getattr(cfg, key):
             was, now = getattr(saved, key), getattr(cfg, key)
             raise ValueError(f"--resume: {key} was {was!r} when the state was saved, now {now!r}")
@@ -386,6 +400,51 @@ def _batches(sampler: DistributedSampler, batch_size: int, start_step: int):  # 
         skip, epoch = 0, epoch + 1
 
 
+def point(cfg: TrainConfig, net: nn.Module, config: OasisConfig, tokenizer: Any, normalization: Normalization,
+          dataset: DemonstrationDataset, device: torch.device, rank: int, stream: TextIO, progress: bool) -> None:
+    """The pointing stage (``pointing.py``), with its own AdamW; prints held-out accuracy when done."""
+    from oasis_client.robots.base import RobotConfig
+    from oasis_client.robots.mock import MockRobot
+
+    robot_config = RobotConfig.from_yaml(cfg.pointing_robot or "")
+    if robot_config.robot != "mock":
+        raise ValueError(f"train config: pointing_robot must be a mock robot config, got robot {robot_config.robot!r}")
+    robot = MockRobot(robot_config)
+    pad = tokenizer.token_to_id(END_OF_TEXT)
+    pad_id = 0 if pad is None else pad
+    seeds = range(pointing.SEED, pointing.SEED + cfg.pointing_scenes)
+    bar = tqdm(total=len(seeds) + pointing.HELD_OUT, desc="point: render", unit="scene", file=stream,
+               mininterval=2.0, disable=not progress or rank != 0, dynamic_ncols=True)  # fmt: skip
+    samples = pointing.render_samples(robot, config, tokenizer, normalization.normalize_state, seeds, bar.update)
+    held_out = pointing.render_samples(robot, config, tokenizer, normalization.normalize_state,
+                                       range(pointing.HELD_OUT_SEED, pointing.HELD_OUT_SEED + pointing.HELD_OUT),
+                                       bar.update)  # fmt: skip
+    bar.close()
+    scale = trajectory_scale(dataset.trajectories)[:3].to(device)
+    trainable = [p for p in net.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(trainable, lr=pointing.LR, weight_decay=cfg.weight_decay)
+    order = torch.Generator().manual_seed(cfg.seed * 1_000_003 + rank)
+    bar = tqdm(total=cfg.pointing_steps, desc="point", unit="step", file=stream, mininterval=2.0,
+               disable=not progress or rank != 0, dynamic_ncols=True)  # fmt: skip
+    for step in range(cfg.pointing_steps):
+        rows = torch.randint(0, len(samples), (cfg.batch_size,), generator=order).tolist()
+        out = net(*pointing.model_inputs(config, samples, rows, pad_id, device))
+        loss = pointing.pointing_loss(out.trajectory, samples.named[rows].to(device), scale)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(trainable, 1.0)
+        optimizer.step()
+        bar.update(1)
+        if step % 10 == 0:
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", refresh=False)
+    bar.close()
+    if rank == 0:
+        hits, error = pointing.accuracy(getattr(net, "module", net), config, held_out, pad_id, device)  # not DDP's
+        print(f"point: on {pointing.HELD_OUT} held-out scenes the trajectory lies nearest the named block {hits:.2f} "
+              f"of the time (chance {pointing.chance(held_out):.2f}), {100 * error:.1f} cm from it", file=stream,
+              flush=True)  # fmt: skip
+
+
 def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) -> TrainResult:
     """Run (or resume) training and export the final checkpoint to ``cfg.out``."""
     started = time.perf_counter()
@@ -416,7 +475,8 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
     if cfg.pretrain_dataset:
         pretrain, _ = load_dataset(dataclasses.replace(cfg, dataset=cfg.pretrain_dataset), config)
     if tokenizer_json is None:
-        tasks = [*dataset.tasks.values(), *(pretrain.tasks.values() if pretrain is not None else ())]
+        tasks = [*dataset.tasks.values(), *(pretrain.tasks.values() if pretrain is not None else ()),
+                 *(pointing.prompts() if cfg.pointing_steps else ())]
         tokenizer_json = scratch_tokenizer(tasks, config.llm.vocab_size, config.prompt).to_str()
     tokenizer = tokenizer_from_json(tokenizer_json)
     stats = dataset.normalization_stats()
@@ -448,6 +508,11 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
         net = nn.parallel.DistributedDataParallel(
             model, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True
         )
+
+    if cfg.pointing_steps and not cfg.resume:
+        point(cfg, net, config, tokenizer, normalization, dataset, device, rank, stream, progress)
+        if rank == 0:
+            save_train_state(cfg, 0, model, optimizer, {"history": history})
 
     def index_batches(data: DemonstrationDataset, first: int):  # type: ignore[no-untyped-def]
         sampler = DistributedSampler(data, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)

@@ -1,0 +1,120 @@
+"""Pointing: a first stage that teaches a model trained from scratch which block a colour names.
+
+The paper's OASIS starts from a VLM pretrained on images and text, which already grounds "the red block" in the
+pixels. A tiny OASIS trained from scratch does not, and on the mock suite the policy's own loss does not teach it
+in the recipe's budget (only the approach frames need the colour; see the README's Training section). This stage
+stands in for that pretraining: on the first frames of rendered mock scenes (3-4 blocks), the model is trained to
+put every step of its trajectory at the camera-frame position of the block the prompt names. Only the
+trajectory's position is supervised; the action head is left alone.
+
+The prompt is the suite's put instruction ("put the {colour} block in the bowl", its words added to the word
+tokenizer of a model trained from scratch): what differs between the samples of one scene is the colour alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from oasis_server.model.config import OasisConfig
+from oasis_server.policy import resize_image
+from oasis_server.tokenizer import pad_prompts, prompt_ids
+
+PROMPT = "put the {color} block in the bowl"
+SEED, HELD_OUT_SEED, HELD_OUT = 5_000_000, 6_000_000, 200  # scene seeds no recipe records (1,000,000 and 2,000,000 on)
+LR = 1e-3  # constant, AdamW, gradients clipped at 1 (what benchmarks/grounding.py measured)
+
+
+def prompts() -> list[str]:
+    """Every prompt the stage asks (the word tokenizer of a model trained from scratch must know their words)."""
+    from oasis_client.robots.mock_scene import BLOCK_COLORS
+
+    return [PROMPT.format(color=color) for color in BLOCK_COLORS]
+
+
+@dataclass
+class PointingSamples:
+    """One sample per block of each scene: the scene's first frame, asked for that block."""
+
+    views: torch.Tensor  # (N, V, 3, S, S) uint8, the model's cameras at its image size
+    states: torch.Tensor  # (N, 7) the arm's normalised state
+    prompts: list[list[int]]
+    named: torch.Tensor  # (N, 3) the named block's centre, trajectory camera frame, metres
+    blocks: list[np.ndarray]  # (n_i, 3) every block of the sample's scene, same frame
+
+    def __len__(self) -> int:
+        return len(self.prompts)
+
+
+def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds: range,  # type: ignore[no-untyped-def]
+                   progress=None) -> PointingSamples:  # fmt: skip
+    """First frames of the mock ``robot``'s scenes of ``seeds``; ``normalize_state`` maps (7,) state as training does."""
+    views, states, prompts, named, blocks = [], [], [], [], []
+    family = robot.settings.families[0]  # the first frame is the scene's, whatever the task
+    for seed in seeds:
+        robot.reset(task=family, seed=seed)
+        obs = robot.get_observation()
+        frame = torch.stack([resize_image(obs.images[c], config.image_size) for c in config.cameras])
+        state = torch.from_numpy(normalize_state(obs.state[None, :7].astype(np.float32))[0])
+        camera_from_base = np.linalg.inv(robot.camera_pose(config.trajectory_frame))
+        points = {b.color: (camera_from_base @ np.r_[b.position, 1.0])[:3] for b in robot.scene.blocks}
+        everything = np.stack(list(points.values()))
+        for color, point in points.items():
+            views.append(frame)
+            states.append(state)
+            prompts.append(prompt_ids(tokenizer, PROMPT.format(color=color), config.prompt))
+            named.append(point)
+            blocks.append(everything)
+        if progress is not None:
+            progress()
+    named_t = torch.tensor(np.array(named), dtype=torch.float32)
+    return PointingSamples(torch.stack(views), torch.stack(states), prompts, named_t, blocks)
+
+
+def model_inputs(config: OasisConfig, samples: PointingSamples, rows: list[int], pad_id: int,
+                 device: torch.device | str = "cpu") -> tuple:  # type: ignore[type-arg]  # fmt: skip
+    """The model's inputs for ``rows``, normalised per tower as the trainer's batches are."""
+
+    def stats(values: list[float]) -> torch.Tensor:
+        return torch.tensor(values, device=device).view(1, 1, 3, 1, 1)
+
+    pixels = samples.views[rows].to(device).float() / 255.0
+    dino = (pixels - stats(config.featurizer.mean)) / stats(config.featurizer.std)
+    siglip = (pixels - stats(config.fused_featurizer.mean)) / stats(config.fused_featurizer.std)
+    depth_views = [config.cameras.index(v) for v in config.depth_views]
+    depth = (pixels[:, depth_views] - stats(config.depth.mean)) / stats(config.depth.std)
+    ids, mask = pad_prompts([samples.prompts[i] for i in rows], pad_id)
+    return (torch.cat([dino, siglip], dim=2), depth, ids.to(device), None if mask is None else mask.to(device),
+            samples.states[rows].to(device))  # fmt: skip
+
+
+def pointing_loss(trajectory: torch.Tensor, named: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Squared error of every trajectory step's position (B, H, 3+) from the named block (B, 3), per ``scale`` (3,)."""
+    return (((trajectory[..., :3] - named[:, None]) / scale) ** 2).mean()
+
+
+@torch.no_grad()
+def accuracy(model: torch.nn.Module, config: OasisConfig, samples: PointingSamples, pad_id: int,
+             device: torch.device | str = "cpu") -> tuple[float, float]:  # fmt: skip
+    """(how often the first trajectory step lies nearest the named block, its mean distance from it in metres)."""
+    was_training = model.training
+    model.eval()
+    rows = list(range(len(samples)))
+    predicted = torch.cat([model(*model_inputs(config, samples, rows[k : k + 64], pad_id, device)).trajectory[:, 0, :3]
+                           for k in range(0, len(rows), 64)]).cpu()  # fmt: skip
+    model.train(was_training)
+    return nearest_is_named(predicted, samples)
+
+
+def nearest_is_named(predicted: torch.Tensor, samples: PointingSamples) -> tuple[float, float]:
+    """(how often ``predicted`` (N, 3) lies nearest the named block, its mean distance from it in metres)."""
+    hits = [np.allclose(blocks[np.argmin(np.linalg.norm(blocks - p, axis=1))], named)
+            for p, named, blocks in zip(predicted.numpy(), samples.named.numpy(), samples.blocks)]  # fmt: skip
+    return float(np.mean(hits)), float(torch.linalg.norm(predicted - samples.named, dim=1).mean())
+
+
+def chance(samples: PointingSamples) -> float:
+    """Nearest-is-named of a guess at a random block of the scene."""
+    return float(np.mean([1.0 / len(blocks) for blocks in samples.blocks]))
