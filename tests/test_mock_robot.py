@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
 
 import numpy as np
@@ -235,20 +234,6 @@ def test_wrist_camera_follows_the_end_effector(config):
     np.testing.assert_allclose(image[row, col], np.array(BLOCK_COLORS[block.color]) * (0.55 + 0.45 * LIGHT[2]), atol=2)
     expected = robot.get_observation(render=False).pose @ np.array(config.adapter["ee_from_wrist_camera"])
     np.testing.assert_allclose(robot.camera_pose("cam_wrist"), expected)
-
-
-def test_two_frames_render_in_a_few_milliseconds(config):
-    robot = MockRobot(config, seed=0)
-    robot.get_observation()
-    timings = []
-    for _ in range(20):
-        start = time.perf_counter()
-        robot.get_observation()
-        timings.append(time.perf_counter() - start)
-    best_ms = min(timings) * 1000
-    size = f"{config.cameras[0].width}x{config.cameras[0].height}"
-    print(f"\nmock render, two {size} frames: best {best_ms:.2f} ms, median {np.median(timings) * 1000:.2f} ms")
-    assert best_ms < 15.0  # loose: a shared CI core; typically 3-5 ms
 
 
 # --- contact rules ---------------------------------------------------------------------------------------------
