@@ -312,5 +312,6 @@ def train_main(argv: list[str] | None = None) -> int:
         print("oasis-train: interrupted (the last saved training state is beside --out: continue with --resume)",
               file=sys.stderr)  # fmt: skip
         return 130
-    print(f"wrote {result.out} ({result.steps} steps, loss {result.final_loss:.4f}, {result.wall_s:.0f} s)")
+    if result.out is not None:  # rank 0 writes the checkpoint; under torchrun the other ranks stay quiet
+        print(f"wrote {result.out} ({result.steps} steps, loss {result.final_loss:.4f}, {result.wall_s:.0f} s)")
     return 0
