@@ -8,7 +8,9 @@ Prints success per task family side by side (and the training loss / time of eac
                                   [--mode stream|sync]
 
 The recipe's ``record:`` block records the demonstrations first if its dataset does not exist yet. Training
-state goes to --work (default: a temporary directory).
+state goes to --work (default: a temporary directory). A recipe's pointing stage supervises the trajectory, which
+*w/o Traj.* does not have: that variant trains on the demonstrations for as many more steps instead, so both take
+the same number of optimizer steps.
 """
 
 from __future__ import annotations
@@ -55,7 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     policies, notes = {}, []
     for label, variant in VARIANTS.items():
         cfg = dataclasses.replace(base, variant=variant, out=str(work / f"{variant}.safetensors"))
-        print(f"training {label} ({cfg.steps} steps)", file=sys.stderr)
+        if variant == "no_traj" and cfg.pointing_steps:
+            cfg = dataclasses.replace(cfg, steps=cfg.steps + cfg.pointing_steps, pointing_steps=0, pointing_robot=None)
+        print(f"training {label} ({cfg.pointing_steps} pointing steps, then {cfg.steps})", file=sys.stderr)
         result = train(cfg)
         policies[label] = result.policy()
         notes.append(f"{label}: final loss {result.final_loss:.4f}, {result.wall_s:.0f} s")
@@ -63,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     robot = MockRobot(RobotConfig.from_yaml(args.robot), seed=args.seed)
     results = evaluate_with_baselines(robot, policies, args.episodes, args.seed, mode=args.mode)
     print(f"closed-loop success, {args.episodes} unseen episodes from seed {args.seed} ({args.mode} execution), "
-          f"both variants trained {base.steps} steps on {base.dataset}")
+          f"both variants trained {base.pointing_steps + base.steps} steps ({base.pointing_steps} of them "
+          f"OASIS's pointing stage) on {base.dataset}")
     print(format_table(results))
     print("\n".join(notes))
     return 0

@@ -9,11 +9,14 @@
 # The instruction needs three things a pretrained VLM would not (each off in the paper's config): the bare
 # instruction as the prompt, unit-scale word embeddings, and the predictor's queries started from the mean
 # language state. Without them the model ignored the words entirely (see the README's Training section).
+# The words also scale and shift the towers' patch embeddings (instruction_film, off in the paper's config): without
+# it a from-scratch model never learned which block a colour names (benchmarks/grounding.py).
 name: oasis-tiny-mock
 image_size: 56
 cameras: [cam_high, cam_wrist]
 trajectory_frame: cam_high
 prompt: instruction
+instruction_film: true
 
 featurizer:                      # DINO-like: cls + 4 registers, LayerScale
   embed_dim: 32

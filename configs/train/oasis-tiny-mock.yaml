@@ -1,11 +1,13 @@
 # The mock recipe, meant to make the bundled checkpoint (oasis_server/assets/oasis-tiny-mock.safetensors): a tiny
 # OASIS trained from scratch on scripted-expert demonstrations of the mock suite (at 10 Hz). From the repository
-# root, one command records the demonstrations (into out/mock-demos, unless they are already there) and trains.
-# Its policy does not solve the suite yet (see the README's Training section), so no checkpoint ships.
+# root, one command records the demonstrations (into out/mock-demos, unless they are already there), runs the
+# pointing stage and trains. Its policy does not solve the suite yet (see the README's Training section), so no
+# checkpoint ships.
 #
 #   oasis-train --recipe configs/train/oasis-tiny-mock.yaml
 #
-# Demonstration scenes use seeds 1,000,000 .. 1,000,799: any evaluation seed range below that is unseen.
+# Demonstration scenes use seeds 1,000,000 .. 1,000,799 and the pointing stage's 5,000,000 on (held out: 6,000,000 on):
+# any evaluation seed range below 1,000,000 is unseen.
 record:
   robot: configs/robot/mock.yaml
   episodes: 800       # scene variety is what makes the policy generalise to new layouts
@@ -13,7 +15,11 @@ record:
 dataset: out/mock-demos
 model_config: configs/model/oasis-tiny-mock.yaml
 out: oasis_server/assets/oasis-tiny-mock.safetensors
-steps: 3000
+pointing:             # first, what a pretrained VLM would bring: which block a colour names (oasis_server/train/pointing.py).
+  robot: configs/robot/mock.yaml  # 2500 steps on the first frames of 1500 scenes; without it the policy never read
+  steps: 2500                     # the colour (README, Training)
+  scenes: 1500
+steps: 5000
 batch_size: 32
 lr: 2.0e-3            # the paper's 2e-4 suits a pretrained 1.7B model; this tiny one learns from scratch
 warmup_steps: 200
