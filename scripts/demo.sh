@@ -94,7 +94,8 @@ fi
 # One torch thread: the tiny model gains nothing from more, and the robot loop needs the other core.
 serve_args=(--ckpt "$ckpt" --host 127.0.0.1 --port "$PORT" --rerun "$RERUN" --threads 1)
 echo "demo: starting oasis-serve ${serve_args[*]} (log: $SERVER_LOG)" >&2
-"$VENV/bin/oasis-serve" "${serve_args[@]}" >"$SERVER_LOG" 2>&1 </dev/null &
+: >"$SERVER_LOG"  # there before the loop below reads it: the background server opens it only once forked
+"$VENV/bin/oasis-serve" "${serve_args[@]}" >>"$SERVER_LOG" 2>&1 </dev/null &
 server_pid=$!
 
 server_failed() {
