@@ -35,6 +35,27 @@ class Observation:
     instruction: str
 
 
+class TowerInputs:
+    """[0, 1] pixels (B, V, 3, S, S) -> the model's pixel inputs, normalised per tower as each was trained: the VLM's
+    (B, V, 6, S, S) (DINO's then SigLIP's statistics) and the depth model's views (B, V_d, 3, S, S). Serving and
+    training both call this one."""
+
+    def __init__(self, config: OasisConfig, device: torch.device | str = "cpu") -> None:
+        def stats(values: list[float]) -> torch.Tensor:
+            return torch.tensor(values, dtype=torch.float32, device=device).view(1, 1, 3, 1, 1)
+
+        self.dino = (stats(config.featurizer.mean), stats(config.featurizer.std))
+        self.siglip = (stats(config.fused_featurizer.mean), stats(config.fused_featurizer.std))
+        self.da3 = (stats(config.depth.mean), stats(config.depth.std))
+        self.depth_views = [config.cameras.index(v) for v in config.depth_views]
+
+    def __call__(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dino = (pixels - self.dino[0]) / self.dino[1]
+        siglip = (pixels - self.siglip[0]) / self.siglip[1]
+        depth = (pixels[:, self.depth_views] - self.da3[0]) / self.da3[1]
+        return torch.cat([dino, siglip], dim=2), depth
+
+
 @dataclass
 class PolicyOutput:
     """One action chunk."""
@@ -177,14 +198,7 @@ class Policy:
         self._pad_id = 0 if pad is None else pad
         self._prompts: OrderedDict[str, list[int]] = OrderedDict()
         self._prompt_cache_size = prompt_cache_size
-        self._depth_views = [config.cameras.index(v) for v in config.depth_views]
-
-        def channel_stats(values: list[float]) -> torch.Tensor:
-            return torch.tensor(values, dtype=torch.float32, device=self.device).view(1, 1, 3, 1, 1)
-
-        self._dino = (channel_stats(config.featurizer.mean), channel_stats(config.featurizer.std))
-        self._siglip = (channel_stats(config.fused_featurizer.mean), channel_stats(config.fused_featurizer.std))
-        self._da3 = (channel_stats(config.depth.mean), channel_stats(config.depth.std))
+        self._tower_inputs = TowerInputs(config, self.device)
         cams = dict(cameras or {})
         size = config.image_size
         self._metadata = PolicyMetadata(
@@ -294,11 +308,7 @@ class Policy:
             frames.append(torch.stack([resize_image(_check_image(c, obs.images[c], i), size)
                                        for c in self.config.cameras]))
         pixels = torch.stack(frames).to(self.device, non_blocking=True).float().div_(255.0)  # (B, V, 3, S, S)
-        dino = (pixels - self._dino[0]) / self._dino[1]
-        siglip = (pixels - self._siglip[0]) / self._siglip[1]
-        vlm_pixels = torch.cat([dino, siglip], dim=2).to(self.dtype)  # (B, V, 6, S, S)
-        depth = pixels[:, self._depth_views]
-        depth_pixels = ((depth - self._da3[0]) / self._da3[1]).to(self.dtype)  # (B, V_d, 3, S, S)
+        vlm_pixels, depth_pixels = (x.to(self.dtype) for x in self._tower_inputs(pixels))
 
         ids, mask = pad_prompts([self.prompt(obs.instruction) for obs in batch], self._pad_id)
         attention_mask = None if mask is None else mask.to(self.device)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from oasis_server.model.config import OasisConfig
-from oasis_server.policy import resize_image
+from oasis_server.policy import TowerInputs, resize_image
 from oasis_server.tokenizer import pad_prompts, prompt_ids
 
 PROMPT = "put the {color} block in the bowl"
@@ -76,17 +76,10 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
 def model_inputs(config: OasisConfig, samples: PointingSamples, rows: list[int], pad_id: int,
                  device: torch.device | str = "cpu") -> tuple:  # type: ignore[type-arg]  # fmt: skip
     """The model's inputs for ``rows``, normalised per tower as the trainer's batches are."""
-
-    def stats(values: list[float]) -> torch.Tensor:
-        return torch.tensor(values, device=device).view(1, 1, 3, 1, 1)
-
     pixels = samples.views[rows].to(device).float() / 255.0
-    dino = (pixels - stats(config.featurizer.mean)) / stats(config.featurizer.std)
-    siglip = (pixels - stats(config.fused_featurizer.mean)) / stats(config.fused_featurizer.std)
-    depth_views = [config.cameras.index(v) for v in config.depth_views]
-    depth = (pixels[:, depth_views] - stats(config.depth.mean)) / stats(config.depth.std)
+    vlm_pixels, depth = TowerInputs(config, device)(pixels)
     ids, mask = pad_prompts([samples.prompts[i] for i in rows], pad_id)
-    return (torch.cat([dino, siglip], dim=2), depth, ids.to(device), None if mask is None else mask.to(device),
+    return (vlm_pixels, depth, ids.to(device), None if mask is None else mask.to(device),
             samples.states[rows].to(device))  # fmt: skip
 
 

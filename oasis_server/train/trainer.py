@@ -41,7 +41,7 @@ from oasis_server.checkpoint import (
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.losses import LOSS_KINDS, LossKind, oasis_loss
 from oasis_server.model.oasis import OASIS, OasisOutput
-from oasis_server.policy import Policy, resize_image
+from oasis_server.policy import Policy, TowerInputs, resize_image
 from oasis_server.tokenizer import (
     END_OF_TEXT,
     build_word_tokenizer,
@@ -198,14 +198,7 @@ class BatchMaker:
         self.shift_pixels = shift_pixels
         self.normalization = normalization
         self.images = torch.from_numpy(np.stack([dataset.images[c] for c in cameras], axis=1)).permute(0, 1, 4, 2, 3)
-        self.depth_views = [config.cameras.index(v) for v in config.depth_views]
-
-        def stats(values: list[float]) -> tuple[torch.Tensor, ...]:
-            return (torch.tensor(values, dtype=torch.float32, device=device).view(1, 1, 3, 1, 1),)
-
-        self.dino = stats(config.featurizer.mean) + stats(config.featurizer.std)
-        self.siglip = stats(config.fused_featurizer.mean) + stats(config.fused_featurizer.std)
-        self.da3 = stats(config.depth.mean) + stats(config.depth.std)
+        self.tower_inputs = TowerInputs(config, device)
         pad = tokenizer.token_to_id(END_OF_TEXT)
         self.pad_id = 0 if pad is None else pad
         self.prompts = {i: prompt_ids(tokenizer, text, config.prompt) for i, text in dataset.tasks.items()}
@@ -223,13 +216,11 @@ class BatchMaker:
         if self.shift_pixels:
             pixels = _random_shift(pixels, self.shift_pixels, generator)
         pixels = pixels.to(self.device)
-        dino = (pixels - self.dino[0]) / self.dino[1]
-        siglip = (pixels - self.siglip[0]) / self.siglip[1]
-        depth = (pixels[:, self.depth_views] - self.da3[0]) / self.da3[1]
+        vlm_pixels, depth = self.tower_inputs(pixels)
         ids, mask = pad_prompts([self.prompts[int(self.dataset.task_index[i])] for i in indices], self.pad_id)
         return {
             "inputs": (
-                torch.cat([dino, siglip], dim=2),
+                vlm_pixels,
                 depth,
                 ids.to(self.device),
                 None if mask is None else mask.to(self.device),
