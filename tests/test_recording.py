@@ -227,6 +227,34 @@ def test_perturbed_recording_keeps_the_experts_commands_and_shows_the_way_back(t
 def test_record_rejects_negative_noise(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="noise_m"):
         record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "d", seed=0, noise_m=-0.01)
+    with pytest.raises(ValueError, match="hover_noise_m"):
+        record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "d", seed=0, hover_noise_m=-0.01)
+
+
+def test_hover_offsets_show_the_gripper_beside_its_target_and_the_way_onto_it(tmp_path: Path) -> None:
+    config = _small_mock_config()
+    clean = record_episodes(MockRobot(config, seed=3), 6, tmp_path / "clean", seed=500, progress=False)
+    hover = record_episodes(MockRobot(config, seed=3), 6, tmp_path / "hover", seed=500, progress=False,
+                            hover_noise_m=0.04)  # fmt: skip
+    assert hover.episodes == 6 and hover.failed == 0 and hover.frames > clean.frames
+    ds = DemonstrationDataset(tmp_path / "hover", pose_source="action", action_frame="base")
+    clean_ds = DemonstrationDataset(tmp_path / "clean", pose_source="action", action_frame="base")
+    # Only horizontally: the arm stands beside the expert's command at its height, by 30-100% of hover_noise_m ...
+    same_episode = np.diff(ds.episode_index) == 0
+    beside = (ds.states[1:, :3] - ds.commanded[:-1, :3])[same_episode]
+    far = np.linalg.norm(beside[:, :2], axis=1) > 0.01
+    assert far.sum() >= 6 and np.linalg.norm(beside[:, :2], axis=1).max() < 0.041
+    assert np.abs(beside[far, 2]).max() < 0.006
+    # ... at the hover points only: the commands there are the clean expert's (the same set of hover heights).
+    heights = np.round(ds.commanded[:-1][same_episode][far, 2], 3)
+    clean_heights = set(np.round(clean_ds.commanded[:, 2], 3))
+    assert set(heights) <= clean_heights
+    # The commands stay the expert's own pace, and the first action from an offset frame leads back onto the point.
+    steps = np.linalg.norm(np.diff(ds.commanded[:, :3], axis=0), axis=1)[same_episode]
+    assert steps.max() <= config.adapter["expert_speed_m_s"] / config.control_hz + 1e-6
+    offset_frames = np.flatnonzero(same_episode)[far] + 1
+    back = ds.actions[offset_frames, 0, :2]
+    assert np.allclose(back, -beside[far, :2], atol=0.002)
 
 
 def test_tasks_per_scene_records_each_scene_with_different_instructions_from_one_start(tmp_path: Path) -> None:

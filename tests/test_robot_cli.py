@@ -242,5 +242,7 @@ def test_record_writes_a_dataset_and_refuses_to_overwrite_it(tmp_path: Path) -> 
     assert_clean_error(run_cli("record", "--out", str(tmp_path / "other"), "--quiet"), r"record needs --expert")
     negative = run_cli("record", "--expert", "--out", str(tmp_path / "noisy"), "--noise", "-0.01", "--quiet")
     assert_clean_error(negative, r"--noise must be zero or positive")
+    hover = run_cli("record", "--expert", "--out", str(tmp_path / "hover"), "--hover-noise", "-0.01", "--quiet")
+    assert_clean_error(hover, r"--hover-noise must be zero or positive")
     none = run_cli("record", "--expert", "--out", str(tmp_path / "none"), "--tasks-per-scene", "0", "--quiet")
     assert_clean_error(none, r"--tasks-per-scene must be at least 1")

@@ -439,6 +439,9 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
     with pytest.raises(ValueError, match=r"demos was recorded with other settings than .*mock2.yaml has "
                                          r"\(blocks_per_scene\): delete it"):
         prepare_dataset(cfg.dataset, dataclasses.replace(record, robot=str(tmp_path / "mock2.yaml")), progress=False)
+    with pytest.raises(ValueError, match=r"demos was recorded with other record: settings than the recipe's "
+                                         r"\(hover_noise_m\): delete it"):
+        prepare_dataset(cfg.dataset, dataclasses.replace(record, hover_noise_m=0.03), progress=False)
     # oasis-train says so in one line and exits 2, like any other usage error.
     from oasis_server.cli import train_main
 
@@ -449,6 +452,7 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
     assert exit_info.value.code == 2 and "recorded at 10 fps" in capsys.readouterr().err
     for key, value, message in [("tasks_per_scene", 0, "tasks_per_scene must be at least 1, got 0"),
                                 ("noise_m", -0.01, "noise_m must be zero or positive"),
+                                ("hover_noise_m", -0.01, "hover_noise_m must be zero or positive"),
                                 ("episodes", 0, "episodes must be at least 1")]:  # fmt: skip
         path.write_text(yaml.safe_dump({**recipe, "record": {**recipe["record"], key: value}}))
         with pytest.raises(ValueError, match=f"recipe.yaml: record: {message}"):

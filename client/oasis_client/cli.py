@@ -100,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--noise", type=float, default=0.0, metavar="METRES",
                         help="push the arm off the expert's path by up to this much now and then, recording the "
                         "expert's corrections (DART-style; train with --pose-source action; default 0)")  # fmt: skip
+    record.add_argument("--hover-noise", type=float, default=0.0, metavar="METRES",
+                        help="over the points the expert descends to, hold the arm up to this far beside them now "
+                        "and then, recording the way back (train with --pose-source action; default 0)")  # fmt: skip
     record.add_argument("--tasks-per-scene", type=int, default=1, metavar="K",
                         help="record each scene K times with K different tasks of its family, from the same start "
                         "pose, so the instruction is what tells them apart (default 1)")  # fmt: skip
@@ -481,6 +484,8 @@ def record_command(args: argparse.Namespace) -> int:
         raise CliError(f"--episodes must be at least 1, got {args.episodes}")
     if args.noise < 0:
         raise CliError(f"--noise must be zero or positive (metres), got {args.noise}")
+    if args.hover_noise < 0:
+        raise CliError(f"--hover-noise must be zero or positive (metres), got {args.hover_noise}")
     if args.tasks_per_scene < 1:
         raise CliError(f"--tasks-per-scene must be at least 1, got {args.tasks_per_scene}")
     config = load_config("mock", args.config)
@@ -491,7 +496,7 @@ def record_command(args: argparse.Namespace) -> int:
     try:
         summary = record_episodes(
             robot, args.episodes, args.out, args.seed, fps=args.fps, progress=not args.quiet, noise_m=args.noise,
-            tasks_per_scene=args.tasks_per_scene,
+            hover_noise_m=args.hover_noise, tasks_per_scene=args.tasks_per_scene,
         )
     except (FileExistsError, ValueError, ImportError) as e:
         raise CliError(str(e)) from None

@@ -85,12 +85,49 @@ class Perturbation:
         return self.offset
 
 
+class HoverOffset:
+    """Misses at the hover points: when the expert arrives over the spot it will descend to (a block to grasp or
+    push, the bowl, the block to stack on), with probability ``probability`` the arm is held a horizontal offset of
+    ``min_share``..1 x ``max_m`` off it for 1-3 ticks, then eased back. The expert waits there until the arm is back,
+    so the frames show the gripper beside its target, seen from the wrist at close range, and the way onto it: the
+    final alignment that demonstrations from a perfect expert never show."""
+
+    def __init__(self, max_m: float, rng: np.random.Generator, probability: float = 0.75, min_share: float = 0.3,
+                 ease: float = 0.6) -> None:  # fmt: skip
+        self.max_m = max_m
+        self.rng = rng
+        self.probability = probability
+        self.min_share = min_share
+        self.ease = ease
+        self.offset = np.zeros(3)
+        self._goal = np.zeros(3)
+        self._ticks_left = 0
+        self._was_hovering = False
+
+    def step(self, hovering: bool) -> np.ndarray:
+        """The offset (3,) to add to this tick's target position."""
+        arrived = hovering and not self._was_hovering
+        self._was_hovering = hovering
+        if arrived and self.rng.random() < self.probability:
+            angle = self.rng.uniform(0.0, 2.0 * np.pi)
+            radius = self.rng.uniform(self.min_share, 1.0) * self.max_m
+            self._goal = np.array([radius * np.cos(angle), radius * np.sin(angle), 0.0])
+            self._ticks_left = int(self.rng.integers(1, 4))
+        if self._ticks_left > 0:
+            self._ticks_left -= 1
+            self.offset = self._goal.copy()
+        else:
+            self.offset = (1.0 - self.ease) * self.offset
+        return self.offset
+
+
 def run_expert_episode(
-    robot: MockRobot, safety: Safety, perturbation: Perturbation | None = None
+    robot: MockRobot, safety: Safety, perturbation: Perturbation | None = None, hover: HoverOffset | None = None
 ) -> list[tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]]:
     """Drive the expert until success (plus a short settle) or the step limit; returns (images, state, action) ticks.
 
-    With a ``perturbation`` the arm is sent to the expert's target plus its offset; the action stays the expert's.
+    With a ``perturbation`` or ``hover`` the arm is sent to the expert's target plus their offsets; the action stays
+    the expert's.
     """
     ticks = []
     settle = 0
@@ -108,6 +145,9 @@ def run_expert_episode(
             previous = target[:3, 3].copy()
             target = target.copy()
             target[:3, 3] += perturbation.step(travelling)
+        if hover is not None:
+            target = target.copy()
+            target[:3, 3] += hover.step(robot.expert_hovering)
         pose, safe_gripper, _ = safety.clamp(target, gripper, obs.pose, obs.gripper)
         robot.send_target(pose, safe_gripper)
         if robot.success():
@@ -138,6 +178,7 @@ def record_episodes(
     *,
     max_attempts_factor: int = 3,
     noise_m: float = 0.0,
+    hover_noise_m: float = 0.0,
     tasks_per_scene: int = 1,
     stream: TextIO = sys.stderr,
 ) -> RecordSummary:
@@ -152,6 +193,8 @@ def record_episodes(
         raise ValueError(f"episodes must be positive, got {episodes}")
     if noise_m < 0:
         raise ValueError(f"noise_m must be zero or positive, got {noise_m}")
+    if hover_noise_m < 0:
+        raise ValueError(f"hover_noise_m must be zero or positive, got {hover_noise_m}")
     if tasks_per_scene < 1:
         raise ValueError(f"tasks_per_scene must be at least 1, got {tasks_per_scene}")
     fps = int(round(fps if fps is not None else robot.config.control_hz))
@@ -163,8 +206,9 @@ def record_episodes(
                             per_family={family: 0 for family in families})  # fmt: skip
     robot.connect()
     attempt = scenes_tried = 0
+    recording = {"noise_m": noise_m, "hover_noise_m": hover_noise_m, "tasks_per_scene": tasks_per_scene}
     with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot,
-                       robot_settings=robot.config.adapter) as writer:  # fmt: skip
+                       robot_settings=robot.config.adapter, recording=recording) as writer:  # fmt: skip
         while summary.episodes < episodes:
             if attempt >= max_attempts_factor * episodes:
                 raise RuntimeError(
@@ -190,7 +234,9 @@ def record_episodes(
                 safety.reset()
                 noise_seed = [scene_seed, 1] if k == 0 else [scene_seed, 1, k]
                 perturbation = Perturbation(noise_m, np.random.default_rng(noise_seed)) if noise_m > 0 else None
-                ticks = run_expert_episode(robot, safety, perturbation)
+                hover_seed = [scene_seed, 3] if k == 0 else [scene_seed, 3, k]
+                hover = HoverOffset(hover_noise_m, np.random.default_rng(hover_seed)) if hover_noise_m > 0 else None
+                ticks = run_expert_episode(robot, safety, perturbation, hover)
                 if not robot.success():
                     summary.failed += 1
                     continue

@@ -161,6 +161,7 @@ class DatasetWriter:
         video_file_size_mb: int = 200,
         overwrite: bool = False,
         robot_settings: dict[str, Any] | None = None,
+        recording: dict[str, Any] | None = None,
     ) -> None:
         if fps <= 0:
             raise ValueError(f"fps must be a positive integer, got {fps}")
@@ -179,6 +180,7 @@ class DatasetWriter:
         self.cameras = list(cameras)
         self.robot_type = robot_type
         self.robot_settings = robot_settings
+        self.recording = recording
         self.video = video
         self.data_file_size_bytes = data_file_size_mb * 1024 * 1024
         self.video_file_size_bytes = video_file_size_mb * 1024 * 1024
@@ -480,6 +482,7 @@ class DatasetWriter:
                 "state": "measured end-effector pose in the robot base frame [x, y, z, axis-angle, gripper]",
                 "action": "commanded absolute end-effector pose in the base frame + gripper command (0 open, 1 closed)",
                 **({"robot_settings": self.robot_settings} if self.robot_settings is not None else {}),
+                **({"recording": self.recording} if self.recording is not None else {}),
             },
         }
         (self.root / INFO_PATH).write_text(json.dumps(info_json, indent=2))

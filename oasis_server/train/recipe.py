@@ -1,11 +1,14 @@
 """Training recipes: a YAML of TrainConfig fields, plus an optional ``record:`` block for mock demonstrations.
 
-``record: {robot: configs/robot/mock.yaml, episodes: N, seed: S, image_size: P, noise_m: M, tasks_per_scene: K}``
+``record: {robot: configs/robot/mock.yaml, episodes: N, seed: S, image_size: P, noise_m: M, hover_noise_m: H,
+tasks_per_scene: K}``
 makes ``oasis-train --recipe`` record N scripted-expert episodes (scene seeds from S) into ``dataset`` first, unless
 a dataset is already there. So one command goes from nothing to a trained checkpoint. ``image_size`` (optional)
 renders the cameras at P x P (intrinsics scaled): cheaper to record, and still above the model's input size, which
 training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres while recording (DART-style, see
-:mod:`oasis_client.record`). ``tasks_per_scene`` (optional, default 1) records each scene with K different tasks.
+:mod:`oasis_client.record`); ``hover_noise_m`` (optional) holds it up to H metres beside the points the expert
+descends to, now and then (:class:`oasis_client.record.HoverOffset`). ``tasks_per_scene`` (optional, default 1)
+records each scene with K different tasks.
 ``adapter`` (optional) overrides settings of the robot config's ``adapter:`` block (``blocks_per_scene: [1, 1]``).
 
 ``pretrain: {dataset: DIR, steps: N, record: {...}}`` is a curriculum: the first N steps train on DIR (recorded
@@ -35,6 +38,7 @@ class RecordSpec:
     seed: int
     image_size: int | None = None  # render the cameras at this square size instead of the config's
     noise_m: float = 0.0  # perturbation bursts of up to this size while recording
+    hover_noise_m: float = 0.0  # offsets of up to this size at the points the expert descends to
     tasks_per_scene: int = 1  # each scene recorded with this many different tasks
     adapter: dict[str, Any] = field(default_factory=dict)  # overrides of the robot config's adapter: settings
 
@@ -43,11 +47,13 @@ class RecordSpec:
             raise ValueError(f"record: episodes must be at least 1, got {self.episodes}")
         if self.noise_m < 0:
             raise ValueError(f"record: noise_m must be zero or positive (metres), got {self.noise_m}")
+        if self.hover_noise_m < 0:
+            raise ValueError(f"record: hover_noise_m must be zero or positive (metres), got {self.hover_noise_m}")
         if self.tasks_per_scene < 1:
             raise ValueError(f"record: tasks_per_scene must be at least 1, got {self.tasks_per_scene}")
 
 
-_RECORD_KEYS = {"robot", "episodes", "seed", "image_size", "noise_m", "tasks_per_scene", "adapter"}
+_RECORD_KEYS = {"robot", "episodes", "seed", "image_size", "noise_m", "hover_noise_m", "tasks_per_scene", "adapter"}
 
 
 def _record_spec(block: Any, where: str) -> RecordSpec:
@@ -67,7 +73,8 @@ def _record_spec(block: Any, where: str) -> RecordSpec:
     try:
         return RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
                           None if size is None else int(size), float(block.get("noise_m", 0.0)),
-                          int(block.get("tasks_per_scene", 1)), dict(adapter))  # fmt: skip
+                          float(block.get("hover_noise_m", 0.0)), int(block.get("tasks_per_scene", 1)),
+                          dict(adapter))  # fmt: skip
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
 
@@ -149,6 +156,16 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
                 f"{root} was recorded with other settings than {record.robot} has ({', '.join(changed)}): delete it "
                 "or point --dataset elsewhere"
             )
+        made = meta.get("oasis", {}).get("recording")  # absent in datasets from before it was stored
+        asked = {"noise_m": record.noise_m, "hover_noise_m": record.hover_noise_m,
+                 "tasks_per_scene": record.tasks_per_scene}  # fmt: skip
+        defaults = {"noise_m": 0.0, "hover_noise_m": 0.0, "tasks_per_scene": 1}
+        changed = [k for k, v in asked.items() if made is not None and made.get(k, defaults[k]) != v]
+        if changed:
+            raise ValueError(
+                f"{root} was recorded with other record: settings than the recipe's ({', '.join(changed)}): delete "
+                "it or point --dataset elsewhere"
+            )
         return root
     if record.image_size is not None:
         for cam in config.cameras:
@@ -160,7 +177,7 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
         raise ValueError(f"{record.robot}: a recipe can only record the mock robot's expert, not {config.robot!r}")
     robot = MockRobot(config, seed=record.seed)
     record_episodes(robot, record.episodes, root, seed=record.seed, progress=progress, noise_m=record.noise_m,
-                    tasks_per_scene=record.tasks_per_scene)  # fmt: skip
+                    hover_noise_m=record.hover_noise_m, tasks_per_scene=record.tasks_per_scene)  # fmt: skip
     return root
 
 

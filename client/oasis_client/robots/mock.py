@@ -226,6 +226,11 @@ class MockRobot:
         """The expert has reached its last waypoint (its targets no longer change)."""
         return self._expert.done
 
+    @property
+    def expert_hovering(self) -> bool:
+        """The expert commands a point it will next descend straight down from (:attr:`ScriptedExpert.hovering`)."""
+        return self._expert.hovering
+
     # --- Robot protocol --------------------------------------------------------------------------------------
 
     def connect(self) -> None:
