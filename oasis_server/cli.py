@@ -267,6 +267,9 @@ def _train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--pointing-steps", type=int,
                         help="steps of that stage, the trajectory put at the named block, before any other (default 0)")
     parser.add_argument("--pointing-scenes", type=int, help="scenes it renders (default 1500)")
+    parser.add_argument("--pointing-until", type=float, metavar="SHARE",
+                        help="end that stage early once its held-out scenes are pointed at right this often "
+                        "(checked every 250 steps; default 0: all its steps)")  # fmt: skip
     parser.add_argument("--resume", action="store_true", default=None, help="continue from the saved training state")
     parser.add_argument("--batch-size", type=int, help="samples per step and process (default 32)")
     parser.add_argument("--lr", type=float, help="peak learning rate (default 2e-4)")

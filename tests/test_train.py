@@ -601,7 +601,7 @@ def test_a_pointing_stage_comes_first_and_a_resume_after_it_does_not_repeat_it(
     full = tmp_path / "full" / "model.safetensors"
     log = io.StringIO()
     train(_config(synthetic_dataset, tiny_config, full, **kw), stream=log, progress=False)
-    assert "point: on 200 held-out scenes the trajectory lies nearest the named block" in log.getvalue()
+    assert "point: after 3 steps, on 200 held-out scenes the trajectory lies nearest the named block" in log.getvalue()
     assert json.loads(train_state_paths(full)[1].read_text())["train_config"]["pointing_steps"] == 3
     words = tokenizer_from_json(load_checkpoint(full).tokenizer_json)
     assert 0 not in words.encode("put the purple block in the bowl").ids  # the stage's words, not in the dataset
@@ -637,5 +637,33 @@ def test_train_config_and_recipe_name_a_bad_pointing_stage(synthetic_dataset: Pa
     cfg = load_recipe(str(path), {})[0]
     assert (cfg.pointing_robot, cfg.pointing_steps, cfg.pointing_scenes) == ("configs/robot/mock.yaml", 4, 30)
     path.write_text(yaml.safe_dump({**recipe, "pointing": {"steps": 4}}))
-    with pytest.raises(ValueError, match="pointing: a mapping of robot, steps and scenes"):
+    with pytest.raises(ValueError, match="pointing: a mapping of robot, steps, scenes and until"):
         load_recipe(str(path), {})
+    path.write_text(yaml.safe_dump({**recipe, "pointing": {**recipe["pointing"], "until": 0.9}}))
+    assert load_recipe(str(path), {})[0].pointing_until == 0.9
+    with pytest.raises(ValueError, match=r"pointing_until is a share of held-out scenes in \[0, 1\], got 90"):
+        TrainConfig(dataset="d", model_config="c", out="o", pointing_robot="r", pointing_steps=2, pointing_until=90)
+
+
+def test_pointing_until_ends_the_stage_once_held_out_scenes_are_pointed_at_that_often(
+    synthetic_dataset: Path, tiny_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import io
+
+    from oasis_server.train import pointing, trainer
+
+    monkeypatch.setattr(trainer, "POINTING_CHECK_EVERY", 2)
+    checks: list[int] = []
+    real = pointing.accuracy
+
+    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        checks.append(1)
+        return (1.0, 0.01) if len(checks) == 2 else real(*args, **kwargs)  # the second check reaches the bar
+
+    monkeypatch.setattr(pointing, "accuracy", counted)
+    kw = dict(steps=2, pointing_robot=str(REPO / "configs/robot/mock.yaml"), pointing_steps=50, pointing_scenes=2)
+    log = io.StringIO()
+    train(_config(synthetic_dataset, tiny_config, tmp_path / "m.safetensors", pointing_until=0.9, **kw), stream=log,
+          progress=False)  # fmt: skip
+    assert "point: after 4 steps" in log.getvalue()  # checked at steps 2 and 4, stopped at 4, not 50
+    assert len(checks) == 3  # the two checks and the closing report

@@ -14,8 +14,9 @@ records each scene with K different tasks.
 ``pretrain: {dataset: DIR, steps: N, record: {...}}`` is a curriculum: the first N steps train on DIR (recorded
 first from its own ``record:`` block, as above), the rest on ``dataset``.
 
-``pointing: {robot: CONFIG, steps: N, scenes: K}`` is a stage before either (:mod:`oasis_server.train.pointing`):
-N steps on the first frames of K scenes of that mock robot config, the trajectory put at the named block.
+``pointing: {robot: CONFIG, steps: N, scenes: K, until: A}`` is a stage before either
+(:mod:`oasis_server.train.pointing`): up to N steps on the first frames of K scenes of that mock robot config, the
+trajectory put at the named block, ending early once held-out scenes are pointed at right A of the time (optional).
 """
 
 from __future__ import annotations
@@ -106,12 +107,15 @@ def load_recipe(path: str | None, overrides: dict[str, Any],
                 pretrain_record = _record_spec(pretrain["record"], f"{path}: pretrain")
         stage = data.pop("pointing", None)
         if stage is not None:
-            if not isinstance(stage, dict) or set(stage) - {"robot", "steps", "scenes"} or "robot" not in stage:
-                raise ValueError(f"{path}: pointing: a mapping of robot, steps and scenes, got {stage!r}")
+            known = {"robot", "steps", "scenes", "until"}
+            if not isinstance(stage, dict) or set(stage) - known or "robot" not in stage:
+                raise ValueError(f"{path}: pointing: a mapping of robot, steps, scenes and until, got {stage!r}")
             data["pointing_robot"] = stage["robot"]
             data["pointing_steps"] = int(stage.get("steps", 0))
             if "scenes" in stage:
                 data["pointing_scenes"] = int(stage["scenes"])
+            if "until" in stage:
+                data["pointing_until"] = float(stage["until"])
     data.update(overrides)
     missing = [key for key in ("dataset", "model_config", "out") if not data.get(key)]
     if missing:

@@ -55,6 +55,7 @@ from oasis_server.train.export import camera_record
 from oasis_server.train.lora import apply_lora, merge_lora
 
 Variant = Literal["oasis", "no_traj"]
+POINTING_CHECK_EVERY = 250  # steps between the pointing stage's held-out checks under pointing_until
 _NORM_EPS = 1e-8  # the epsilon of the checkpoint's (un)normalisation formulas
 
 
@@ -92,10 +93,13 @@ class TrainConfig:
     pretrain_steps: int = 0
     # A first stage before any step on the demonstrations (pointing.py): ``pointing_steps`` steps on the first
     # frames of ``pointing_scenes`` scenes of the mock robot config ``pointing_robot``, the trajectory put at the
-    # block the prompt names; what a pretrained VLM would have brought.
+    # block the prompt names; what a pretrained VLM would have brought. With ``pointing_until`` > 0 the stage ends
+    # early once its held-out nearest-is-named (checked every POINTING_CHECK_EVERY steps) reaches it: when the colour
+    # look-up appears varies by 1000 steps and more between runs, so a fixed length is either short or wasteful.
     pointing_robot: str | None = None
     pointing_scenes: int = 1500
     pointing_steps: int = 0
+    pointing_until: float = 0.0
     threads: int | None = None  # torch CPU threads
     resume: bool = False  # continue from the training state beside ``out``
 
@@ -120,6 +124,9 @@ class TrainConfig:
                              f"{self.pointing_steps} and {self.pointing_scenes}")  # fmt: skip
         if bool(self.pointing_steps) != bool(self.pointing_robot):
             raise ValueError("train config: pointing_robot and pointing_steps go together (both set or neither)")
+        if not 0.0 <= self.pointing_until <= 1.0:
+            raise ValueError(f"train config: pointing_until is a share of held-out scenes in [0, 1], got "
+                             f"{self.pointing_until}")  # fmt: skip
         if self.pointing_steps and self.variant == "no_traj":
             raise ValueError("train config: the w/o Traj. ablation has no trajectory to point with: drop pointing_steps")
 
@@ -316,7 +323,8 @@ def load_train_state(cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.
     meta = json.loads(json_path.read_text())
     saved = TrainConfig.from_dict(meta["train_config"])
     for key in ("dataset", "model_config", "batch_size", "variant", "init", "action_frame", "pose_source", "loss",
-                "pretrain_dataset", "pretrain_steps", "pointing_robot", "pointing_scenes", "pointing_steps"):
+                "pretrain_dataset", "pretrain_steps", "pointing_robot", "pointing_scenes", "pointing_steps",
+                "pointing_until"):
         if getattr(saved, key) != getattr(cfg, key):
             was, now = getattr(saved, key), getattr(cfg, key)
             raise ValueError(f"--resume: {key} was {was!r} when the state was saved, now {now!r}")
@@ -417,7 +425,9 @@ def point(cfg: TrainConfig, net: nn.Module, config: OasisConfig, tokenizer: Any,
     order = torch.Generator().manual_seed(cfg.seed * 1_000_003 + rank)
     bar = tqdm(total=cfg.pointing_steps, desc="point", unit="step", file=stream, mininterval=2.0,
                disable=not progress or rank != 0, dynamic_ncols=True)  # fmt: skip
-    for step in range(cfg.pointing_steps):
+    plain = getattr(net, "module", net)  # the held-out check runs outside DDP, the same on every rank
+    step = 0
+    while step < cfg.pointing_steps:
         rows = torch.randint(0, len(samples), (cfg.batch_size,), generator=order).tolist()
         out = net(*pointing.model_inputs(config, samples, rows, pad_id, device))
         loss = pointing.pointing_loss(out.trajectory, samples.named[rows].to(device), scale)
@@ -425,15 +435,21 @@ def point(cfg: TrainConfig, net: nn.Module, config: OasisConfig, tokenizer: Any,
         loss.backward()
         torch.nn.utils.clip_grad_norm_(trainable, 1.0)
         optimizer.step()
+        step += 1
         bar.update(1)
         if step % 10 == 0:
             bar.set_postfix(loss=f"{float(loss.detach()):.4f}", refresh=False)
+        if cfg.pointing_until and step % POINTING_CHECK_EVERY == 0 and step < cfg.pointing_steps:
+            hits, _ = pointing.accuracy(plain, config, held_out, pad_id, device)
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", held_out=f"{hits:.2f}", refresh=False)
+            if hits >= cfg.pointing_until:
+                break
     bar.close()
     if rank == 0:
-        hits, error = pointing.accuracy(getattr(net, "module", net), config, held_out, pad_id, device)  # not DDP's
-        print(f"point: on {pointing.HELD_OUT} held-out scenes the trajectory lies nearest the named block {hits:.2f} "
-              f"of the time (chance {pointing.chance(held_out):.2f}), {100 * error:.1f} cm from it", file=stream,
-              flush=True)  # fmt: skip
+        hits, error = pointing.accuracy(plain, config, held_out, pad_id, device)
+        print(f"point: after {step} steps, on {pointing.HELD_OUT} held-out scenes the trajectory lies nearest the named "
+              f"block {hits:.2f} of the time (chance {pointing.chance(held_out):.2f}), {100 * error:.1f} cm from it",
+              file=stream, flush=True)  # fmt: skip
 
 
 def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) -> TrainResult:
