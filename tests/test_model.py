@@ -179,6 +179,20 @@ def test_instruction_queries_start_the_predictor_from_the_mean_language_state(ti
     assert not torch.allclose(out.trajectory, plain, atol=1e-3)  # the offset changes what the queries read
 
 
+def test_state_queries_let_the_predictor_read_the_state(tiny_cfg: OasisConfig) -> None:
+    x = inputs(tiny_cfg)
+    moved = {**x, "state": x["state"] + 0.5}
+    for on in (False, True):
+        cfg = dataclasses.replace(tiny_cfg, heads=dataclasses.replace(tiny_cfg.heads, state_queries=on))
+        torch.manual_seed(2)
+        model = OASIS(cfg).eval()
+        assert (model.predictor_state_proj is not None) == on  # a parameter only where the option is on
+        with torch.no_grad():
+            here, there = model(**x).trajectory, model(**moved).trajectory
+        # The paper's predictor sees images and words only; with the option the state reaches the trajectory.
+        assert torch.allclose(here, there) != on
+
+
 def test_embedding_init_std_sets_the_word_embeddings_scale(tiny_cfg: OasisConfig) -> None:
     torch.manual_seed(0)
     default = OASIS(tiny_cfg).vlm.llm.embed_tokens.weight.detach()

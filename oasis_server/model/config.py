@@ -137,6 +137,10 @@ class HeadsConfig:
     # mean of the prompt's language states h_l, so the instruction reaches every query without competing with
     # ~200 visual tokens for cross-attention (from scratch, 0.3% of it went to the word that names the task).
     instruction_queries: bool = False
+    # Off in the paper. On: the predictor's queries also start from a linear embedding of the state, so the
+    # camera-frame trajectory can be the arm's known pose plus what the wrist view shows of the way to the target;
+    # without it the predictor sees only images and words, and the absolute pose is as coarse as the third-person view.
+    state_queries: bool = False
 
 
 @dataclass

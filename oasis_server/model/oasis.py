@@ -3,7 +3,8 @@
 h3D = [h_l, h_v, h_d] (language, visual, metric-depth hidden states, all projected to the heads' width D).
 The predictor's H queries cross-attend to h3D and a linear head reads a camera-frame trajectory (H x 6:
 position + axis-angle) off their hidden states h_traj (with `heads.instruction_queries`, the queries start from
-the mean of h_l: a from-scratch model's path to the instruction); the decoder's H queries cross-attend to
+the mean of h_l: a from-scratch model's path to the instruction; with `heads.state_queries`, also from a linear
+embedding of the state); the decoder's H queries cross-attend to
 [h_traj, Linear(state)] and output H x 7 actions (6-DoF relative motion + gripper), in normalised units.
 With `instruction_film` the towers' patch embeddings are conditioned on the prompt's words (see `film`).
 """
@@ -83,6 +84,7 @@ class OASIS(nn.Module):
         h = cfg.heads
         self.predictor = QueryTransformer(h.chunk_size, d, h.num_heads, h.predictor_layers, h.mlp_ratio,
                                           TRAJECTORY_DIM, h.rope_theta)
+        self.predictor_state_proj = nn.Linear(h.state_dim, d) if h.state_queries else None
         self.decoder = ActionDecoder(cfg)
 
     def encode(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
@@ -120,6 +122,9 @@ class OASIS(nn.Module):
         (mask None = no padding); state (B, 7) normalised."""
         h3d, keep = self.encode(vlm_pixels, depth_pixels, input_ids, attention_mask)
         offset = self.instruction_offset(h3d, keep, input_ids.shape[1])
+        if self.predictor_state_proj is not None:
+            from_state = self.predictor_state_proj(state.to(h3d.dtype))
+            offset = from_state if offset is None else offset + from_state
         trajectory, traj_hidden = self.predictor(h3d, keep, offset)
         actions = self.decoder.decode(traj_hidden, state)
         return OasisOutput(trajectory, actions, traj_hidden)
