@@ -48,6 +48,7 @@ _JSON_FIELDS = (META_CONFIG, META_NORMALIZATION, META_ACTION_SPACE, META_CAMERAS
 
 # Files this large get progress bars (on a terminal only: tqdm turns itself off otherwise).
 _PROGRESS_MIN_BYTES = 256 << 20
+_CPU_ALIGNMENT = 64  # bytes; what PyTorch's CPU allocator guarantees
 # A real header is a few hundred KiB; anything claiming more is not a safetensors file.
 _MAX_HEADER_BYTES = 100 << 20
 
@@ -719,7 +720,13 @@ def _read_tensors(
         keys = [k for k in f.keys() if names is None or k in names]  # noqa: SIM118 (safe_open is no dict)
         big = path.stat().st_size >= _PROGRESS_MIN_BYTES
         for key in tqdm(keys, desc=f"load {path.name}", unit="tensor", leave=False, disable=None if big else True):
-            tensors[key] = f.get_tensor(key)
+            tensor = f.get_tensor(key)
+            # A tensor read from the file lies wherever its offset puts it, and CPU kernels choose their path by
+            # alignment (AVX-512 ones by 64 bytes): an unaligned weight gives results a rounding off those of the
+            # same weight in fresh memory. Copied into aligned memory, a loaded model computes what the saved one did.
+            if tensor.device.type == "cpu" and tensor.data_ptr() % _CPU_ALIGNMENT:
+                tensor = tensor.clone()
+            tensors[key] = tensor
     return tensors
 
 
