@@ -6,10 +6,12 @@ prompt being "put the {colour} block in the bowl". Printed every --every steps o
 prediction is nearest the named block (chance is about 0.29) and its error beside the scene's mean block.
 
 Variants: the model config as it is, and with ``instruction_film`` on; each also with a first phase (--locate
-steps) whose target is the mean of the scene's blocks, where the image alone decides the answer.
+steps) whose target is the mean of the scene's blocks, where the image alone decides the answer, and with the
+pointing stage's dense term (+patch: a linear score on the trajectory camera's patch tokens picks the named
+block's patch; oasis_server/train/pointing.py).
 
     python benchmarks/grounding.py [--config configs/model/oasis-tiny-mock.yaml] [--steps 1500] [--locate 500]
-                                   [--variants plain,film,plain+locate,film+locate]
+                                   [--variants plain,film,plain+locate,film+locate,film+patch]
 """
 
 from __future__ import annotations
@@ -39,10 +41,12 @@ def zero_state(state: np.ndarray) -> np.ndarray:
 
 
 def run_variant(config: OasisConfig, train: PointingSamples, test: PointingSamples, steps: int, locate: int,
-                every: int, lr: float) -> None:  # fmt: skip
+                every: int, lr: float, patch: bool) -> None:  # fmt: skip
     torch.manual_seed(0)
     model = build_random_model(config, 0).train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
+    scorer = pointing.PatchScorer(config.heads.hidden_dim, len(model.patch_token_starts(0, config.trajectory_frame)))
+    params = [*model.parameters(), *(scorer.parameters() if patch else ())]
+    optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
     mean, std = train.named.mean(dim=0), train.named.std(dim=0)
     middle = torch.tensor(np.array([blocks.mean(axis=0) for blocks in train.blocks]), dtype=torch.float32)
     order = torch.Generator().manual_seed(0)
@@ -50,11 +54,16 @@ def run_variant(config: OasisConfig, train: PointingSamples, test: PointingSampl
     for step in range(1, steps + 1):
         rows = torch.randint(0, len(train), (32,), generator=order).tolist()
         target = (middle if step <= locate else train.named)[rows]
-        predicted = model(*model_inputs(config, train, rows, 0)).trajectory[..., :3]
-        loss = ((predicted - ((target - mean) / std)[:, None]) ** 2).mean()
+        inputs = model_inputs(config, train, rows, 0)
+        out = model(*inputs)
+        loss = ((out.trajectory[..., :3] - ((target - mean) / std)[:, None]) ** 2).mean()
+        if patch:
+            starts = model.patch_token_starts(inputs[2].shape[1], config.trajectory_frame)
+            dense = scorer.loss(out.h3d, starts, config.tokens_per_image, train.named_patch[rows])
+            loss = loss + pointing.PATCH_WEIGHT * dense
         optimizer.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
         optimizer.step()
         if step % every == 0 or step == steps:
             hits, errors, spread = evaluate(model, config, test, mean, std)
@@ -98,11 +107,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(train)} training samples, {len(test)} held out; {args.steps} steps", flush=True)
     for variant in args.variants.split(","):
         parts = set(variant.split("+"))
-        if not parts <= {"plain", "film", "locate"} or not parts & {"plain", "film"}:
-            parser.error(f"--variants: {variant!r} is not plain or film, optionally +locate")
+        if not parts <= {"plain", "film", "locate", "patch"} or len(parts & {"plain", "film"}) != 1:
+            parser.error(f"--variants: {variant!r} is not plain or film, optionally +locate and +patch")
         config = dataclasses.replace(base, instruction_film="film" in parts)
         print(f"{variant} (instruction_film {config.instruction_film}):", flush=True)
-        run_variant(config, train, test, args.steps, args.locate if "locate" in parts else 0, args.every, args.lr)
+        run_variant(config, train, test, args.steps, args.locate if "locate" in parts else 0, args.every, args.lr,
+                    "patch" in parts)  # fmt: skip
     return 0
 
 

@@ -193,6 +193,26 @@ def test_state_queries_let_the_predictor_read_the_state(tiny_cfg: OasisConfig) -
         assert torch.allclose(here, there) != on
 
 
+def test_patch_token_starts_find_each_cameras_patch_tokens_in_h3d(tiny: OASIS, tiny_cfg: OasisConfig) -> None:
+    x = inputs(tiny_cfg)
+    with torch.no_grad():
+        out = tiny(**x)
+        _, h_v = tiny.vlm(x["vlm_pixels"], x["input_ids"])
+        h_v = tiny.vis_proj(h_v)
+        taps = [proj(f) for proj, f in zip(tiny.depth_proj, tiny.depth.features(x["depth_pixels"]))]
+    n = tiny_cfg.tokens_per_image
+    for k, camera in enumerate(tiny_cfg.cameras):
+        starts = tiny.patch_token_starts(T, camera)
+        assert len(starts) == 1 + len(tiny_cfg.depth.out_layers)  # the VLM's patches and every depth tap's
+        assert torch.equal(out.h3d[:, starts[0] : starts[0] + n], h_v[:, k * n : (k + 1) * n])
+        j = tiny_cfg.depth_views.index(camera)
+        for tap, a in zip(taps, starts[1:]):
+            assert torch.equal(out.h3d[:, a : a + n], tap[:, j * n : (j + 1) * n])
+    # Depth on another grid is not on the camera's patches: only the VLM's run is given.
+    coarse = dataclasses.replace(tiny_cfg, depth=dataclasses.replace(tiny_cfg.depth, patch_size=7, pos_grid=32))
+    assert OASIS(coarse).patch_token_starts(T, tiny_cfg.cameras[0]) == [T]
+
+
 def test_embedding_init_std_sets_the_word_embeddings_scale(tiny_cfg: OasisConfig) -> None:
     torch.manual_seed(0)
     default = OASIS(tiny_cfg).vlm.llm.embed_tokens.weight.detach()
@@ -360,7 +380,7 @@ def test_decoder_reads_the_state(tiny: OASIS, tiny_cfg: OasisConfig) -> None:
 def test_loss_is_weighted_l1_per_step(tiny_cfg: OasisConfig) -> None:
     traj = torch.zeros(1, 2, 6)
     actions = torch.zeros(1, 2, 7)
-    out = OasisOutput(traj, actions, torch.zeros(1, 2, 4))
+    out = OasisOutput(traj, actions, torch.zeros(1, 2, 4), torch.zeros(1, 3, 4))
     traj_target = torch.tensor([[[1.0, -1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 2]]])  # L1 per step: 2 and 2
     action_target = torch.tensor([[[0.5] * 7, [0.0] * 6 + [1.0]]])  # 3.5 and 1
     parts = oasis_loss(out, traj_target, action_target)
@@ -373,7 +393,7 @@ def test_loss_is_weighted_l1_per_step(tiny_cfg: OasisConfig) -> None:
 
 
 def test_squared_error_loss_sums_squares_per_step() -> None:
-    out = OasisOutput(torch.zeros(1, 2, 6), torch.zeros(1, 2, 7), torch.zeros(1, 2, 4))
+    out = OasisOutput(torch.zeros(1, 2, 6), torch.zeros(1, 2, 7), torch.zeros(1, 2, 4), torch.zeros(1, 3, 4))
     traj_target = torch.tensor([[[1.0, -1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 2]]])  # squares per step: 2 and 4
     action_target = torch.tensor([[[0.5] * 7, [0.0] * 6 + [1.0]]])  # 1.75 and 1
     parts = oasis_loss(out, traj_target, action_target, lam=0.5, kind="mse")

@@ -564,6 +564,14 @@ def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it
             assert f"put the {block.color} block in the bowl" in words.decode(samples.prompts[first + k])
             assert torch.equal(samples.views[first + k], samples.views[first])  # one frame, asked for each block
         assert np.allclose(samples.states[first].numpy(), robot.get_observation(render=False).state)
+        # The dense term's target: the patch of the model's input where the renderer draws the block's centre.
+        view = robot._cameras["cam_high"].camera
+        for k, block in enumerate(robot.scene.blocks):
+            camera_point = (np.linalg.inv(base_from_camera) @ np.r_[block.position, 1.0])[:3]
+            u, v = view.project(camera_point[None])[0] * config.image_size / np.array([view.width, view.height])
+            grid = config.image_size // config.featurizer.patch_size
+            patch = int(v // config.featurizer.patch_size) * grid + int(u // config.featurizer.patch_size)
+            assert int(samples.named_patch[first + k]) == patch
     assert len(samples) == sum(counts) and samples.views.shape[1:] == (2, 3, 28, 28)
     assert pointing.chance(samples) == pytest.approx(np.mean([1 / n for n in counts for _ in range(n)]))
 
@@ -590,6 +598,41 @@ def test_pointing_loss_pulls_the_trajectory_to_the_named_block(tiny_config: Path
     assert losses[-1] < 0.05 * losses[0]
     hits, error = pointing.accuracy(model, config, samples, 0)
     assert error < 0.5 * float(torch.linalg.norm(samples.named, dim=1).mean())
+
+
+def test_the_dense_term_scores_the_named_blocks_patch_highest(tiny_config: Path) -> None:
+    from oasis_server.model.config import OasisConfig
+    from oasis_server.tokenizer import build_word_tokenizer
+    from oasis_server.train import pointing
+
+    config = OasisConfig.from_yaml(tiny_config)
+    words = build_word_tokenizer(pointing.prompts(), config.prompt)
+    samples = pointing.render_samples(_mock_robot(), config, words, lambda state: state, range(3, 9))
+    # One sample per scene, so each frame has one answer (telling a scene's blocks apart needs FiLM and more steps).
+    rows = [i for i in range(len(samples)) if i == 0 or not np.array_equal(samples.blocks[i], samples.blocks[i - 1])]
+    targets = samples.named_patch[rows]
+    assert len(rows) == 6 and len(set(targets.tolist())) > 2
+    torch.manual_seed(0)
+    model = build_model(config, "oasis", 0).train()
+    starts = model.patch_token_starts(len(samples.prompts[0]), config.trajectory_frame)
+    scorer = pointing.PatchScorer(config.heads.hidden_dim, len(starts))
+    optimizer = torch.optim.AdamW([*model.parameters(), *scorer.parameters()], lr=pointing.LR)
+    n = config.tokens_per_image
+
+    def loss_and_picks() -> tuple[torch.Tensor, torch.Tensor]:
+        h3d = model(*pointing.model_inputs(config, samples, rows, 0)).h3d
+        scores = torch.stack([head(h3d[:, a : a + n]).squeeze(-1) for head, a in zip(scorer.heads, starts)])
+        return scorer.loss(h3d, starts, n, targets), scores.sum(dim=0).argmax(dim=1)
+
+    first = float(loss_and_picks()[0].detach())
+    for _ in range(100):
+        loss, _ = loss_and_picks()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    loss, picks = loss_and_picks()
+    assert float(loss.detach()) < 0.2 * first
+    assert torch.equal(picks, targets)
 
 
 def test_a_pointing_stage_comes_first_and_a_resume_after_it_does_not_repeat_it(

@@ -30,6 +30,7 @@ class OasisOutput(NamedTuple):
     trajectory: torch.Tensor  # (B, H, 6) camera-frame end-effector poses
     actions: torch.Tensor  # (B, H, 7) normalised relative actions + gripper
     traj_hidden: torch.Tensor  # (B, H, D) the pose-supervised hidden states h_traj
+    h3d: torch.Tensor  # (B, T + V*N + N_d, D) what the heads read (see OASIS.patch_tokens)
 
 
 class TokenProjector(nn.Module):
@@ -127,4 +128,17 @@ class OASIS(nn.Module):
             offset = from_state if offset is None else offset + from_state
         trajectory, traj_hidden = self.predictor(h3d, keep, offset)
         actions = self.decoder.decode(traj_hidden, state)
-        return OasisOutput(trajectory, actions, traj_hidden)
+        return OasisOutput(trajectory, actions, traj_hidden, h3d)
+
+    def patch_token_starts(self, prompt_len: int, camera: str) -> list[int]:
+        """Where in h3D the runs of ``camera``'s patch tokens begin, each N long in row-major patch order: its VLM
+        patches, and every depth tap's when the depth model sees that camera on the same grid (T1 taps)."""
+        cfg = self.config
+        n = cfg.tokens_per_image
+        starts = [prompt_len + list(cfg.cameras).index(camera) * n]
+        same_grid = cfg.depth.taps == "T1" and cfg.depth.patch_size == cfg.featurizer.patch_size
+        if same_grid and camera in cfg.depth_views:
+            per_tap = len(cfg.depth_views) * n
+            first = prompt_len + len(cfg.cameras) * n + cfg.depth_views.index(camera) * n
+            starts += [first + k * per_tap for k in range(len(cfg.depth.out_layers))]
+        return starts

@@ -5,7 +5,10 @@ pixels. A tiny OASIS trained from scratch does not, and on the mock suite the po
 in the recipe's budget (only the approach frames need the colour; see the README's Training section). This stage
 stands in for that pretraining: on the first frames of rendered mock scenes (3-4 blocks), the model is trained to
 put every step of its trajectory at the camera-frame position of the block the prompt names. Only the
-trajectory's position is supervised; the action head is left alone.
+trajectory's position is supervised; the action head is left alone. A dense term helps it along: a linear score
+on each of the trajectory camera's patch tokens in h3D, trained to pick the patch that holds the named block (the
+grounding a pretrained VLM brings, spelled out). Without it the trajectory sat at the targets' mean for 1,500 to
+more than 4,000 steps before the look-up appeared; with it, after 500-750 (README, Training).
 
 The prompt is the suite's put instruction ("put the {colour} block in the bowl", its words added to the word
 tokenizer of a model trained from scratch): what differs between the samples of one scene is the colour alone.
@@ -17,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 from oasis_server.model.config import OasisConfig
 from oasis_server.policy import TowerInputs, resize_image
@@ -25,6 +30,7 @@ from oasis_server.tokenizer import pad_prompts, prompt_ids
 PROMPT = "put the {color} block in the bowl"
 SEED, HELD_OUT_SEED, HELD_OUT = 5_000_000, 6_000_000, 200  # scene seeds no recipe records (1,000,000 and 2,000,000 on)
 LR = 1e-3  # constant, AdamW, gradients clipped at 1 (what benchmarks/grounding.py measured)
+PATCH_WEIGHT = 1.0  # the dense term's weight beside the trajectory's
 
 
 def prompts() -> list[str]:
@@ -42,6 +48,7 @@ class PointingSamples:
     states: torch.Tensor  # (N, 7) the arm's normalised state
     prompts: list[list[int]]
     named: torch.Tensor  # (N, 3) the named block's centre, trajectory camera frame, metres
+    named_patch: torch.Tensor  # (N,) int64 the trajectory camera's patch (row-major) that centre projects into
     blocks: list[np.ndarray]  # (n_i, 3) every block of the sample's scene, same frame
 
     def __len__(self) -> int:
@@ -52,6 +59,9 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
                    progress=None) -> PointingSamples:  # fmt: skip
     """First frames of the mock ``robot``'s scenes of ``seeds``; ``normalize_state`` maps (7,) state as training does."""
     views, states, prompts, named, blocks = [], [], [], [], []
+    camera = next(c for c in robot.config.cameras if c.name == config.trajectory_frame)
+    intrinsics = np.diag([config.image_size / camera.width, config.image_size / camera.height, 1.0]) @ np.asarray(
+        camera.intrinsics, dtype=np.float64)  # at the model's input size (resize_image stretches, no crop)
     family = robot.settings.families[0]  # the first frame is the scene's, whatever the task
     for seed in seeds:
         robot.reset(task=family, seed=seed)
@@ -70,7 +80,32 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
         if progress is not None:
             progress()
     named_t = torch.tensor(np.array(named), dtype=torch.float32)
-    return PointingSamples(torch.stack(views), torch.stack(states), prompts, named_t, blocks)
+    patches = patch_index(np.array(named), intrinsics, config.image_size, config.featurizer.patch_size)
+    return PointingSamples(torch.stack(views), torch.stack(states), prompts, named_t, torch.from_numpy(patches), blocks)
+
+
+def patch_index(points: np.ndarray, intrinsics: np.ndarray, image_size: int, patch_size: int) -> np.ndarray:
+    """(N,) row-major patch index of camera-frame ``points`` (N, 3) seen through ``intrinsics`` at ``image_size``
+    (points outside the view go to the nearest edge patch)."""
+    uvw = points @ intrinsics.T
+    grid = image_size // patch_size
+    cell = np.clip(np.floor(uvw[:, :2] / uvw[:, 2:3] / patch_size).astype(np.int64), 0, grid - 1)
+    return cell[:, 1] * grid + cell[:, 0]
+
+
+class PatchScorer(nn.Module):
+    """The dense term: a linear score per token run on the trajectory camera's patch grid (OASIS.patch_token_starts),
+    cross-entropy against the named block's patch. The stage's own; it is not part of the model."""
+
+    def __init__(self, width: int, runs: int) -> None:
+        super().__init__()
+        self.heads = nn.ModuleList(nn.Linear(width, 1) for _ in range(runs))
+
+    def loss(self, h3d: torch.Tensor, starts: list[int], tokens: int, named_patch: torch.Tensor) -> torch.Tensor:
+        """Mean cross-entropy over the runs of h3D (B, L, D) at ``starts`` against ``named_patch`` (B,)."""
+        losses = [F.cross_entropy(head(h3d[:, a : a + tokens]).squeeze(-1), named_patch)
+                  for head, a in zip(self.heads, starts)]  # fmt: skip
+        return torch.stack(losses).mean()
 
 
 def model_inputs(config: OasisConfig, samples: PointingSamples, rows: list[int], pad_id: int,

@@ -163,7 +163,7 @@ class OasisWithoutTrajectory(OASIS):
             keep = torch.cat([keep, keep.new_ones(keep.shape[0], 1)], dim=1)
         actions, hidden = self.decoder(torch.cat([h3d, state_token], dim=1), keep, offset)
         trajectory = actions.new_zeros(actions.shape[0], actions.shape[1], 6)
-        return OasisOutput(trajectory, actions, hidden)
+        return OasisOutput(trajectory, actions, hidden, h3d)
 
 
 def scratch_tokenizer(tasks: Iterable[str], vocab_size: int, prompt: str = "prismatic") -> Tokenizer:
@@ -420,25 +420,36 @@ def point(cfg: TrainConfig, net: nn.Module, config: OasisConfig, tokenizer: Any,
                                        bar.update)  # fmt: skip
     bar.close()
     scale = trajectory_scale(dataset.trajectories)[:3].to(device)
+    plain = getattr(net, "module", net)  # the held-out check runs outside DDP, the same on every rank
+    with torch.random.fork_rng():  # the scorer starts the same on every rank
+        torch.manual_seed(cfg.seed)
+        runs = len(plain.patch_token_starts(0, config.trajectory_frame))
+        scorer = pointing.PatchScorer(config.heads.hidden_dim, runs).to(device)
     trainable = [p for p in net.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(trainable, lr=pointing.LR, weight_decay=cfg.weight_decay)
+    optimizer = torch.optim.AdamW([*trainable, *scorer.parameters()], lr=pointing.LR, weight_decay=cfg.weight_decay)
     order = torch.Generator().manual_seed(cfg.seed * 1_000_003 + rank)
     bar = tqdm(total=cfg.pointing_steps, desc="point", unit="step", file=stream, mininterval=2.0,
                disable=not progress or rank != 0, dynamic_ncols=True)  # fmt: skip
-    plain = getattr(net, "module", net)  # the held-out check runs outside DDP, the same on every rank
     step = 0
     while step < cfg.pointing_steps:
         rows = torch.randint(0, len(samples), (cfg.batch_size,), generator=order).tolist()
-        out = net(*pointing.model_inputs(config, samples, rows, pad_id, device))
+        inputs = pointing.model_inputs(config, samples, rows, pad_id, device)
+        out = net(*inputs)
+        starts = plain.patch_token_starts(inputs[2].shape[1], config.trajectory_frame)
+        dense = scorer.loss(out.h3d, starts, config.tokens_per_image, samples.named_patch[rows].to(device))
         loss = pointing.pointing_loss(out.trajectory, samples.named[rows].to(device), scale)
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(trainable, 1.0)
+        (loss + pointing.PATCH_WEIGHT * dense).backward()
+        if dist.is_initialized():  # the scorer lives outside DDP: average its gradients by hand
+            for p in scorer.parameters():
+                dist.all_reduce(p.grad)
+                p.grad /= dist.get_world_size()
+        torch.nn.utils.clip_grad_norm_([*trainable, *scorer.parameters()], 1.0)
         optimizer.step()
         step += 1
         bar.update(1)
         if step % 10 == 0:
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", refresh=False)
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", patch=f"{float(dense.detach()):.3f}", refresh=False)
         if cfg.pointing_until and step % POINTING_CHECK_EVERY == 0 and step < cfg.pointing_steps:
             hits, _ = pointing.accuracy(plain, config, held_out, pad_id, device)
             bar.set_postfix(loss=f"{float(loss.detach()):.4f}", held_out=f"{hits:.2f}", refresh=False)
