@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from oasis_server.model.blocks import apply_rope, masked_mean, rope_tables
+from oasis_server.model.blocks import apply_rope, rope_tables
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.depth import DepthAnything3, interpolate_pos_embed
 from oasis_server.model.losses import oasis_loss
@@ -246,13 +246,19 @@ def test_instruction_film_starts_as_the_plain_model_and_then_conditions_the_patc
         torch.testing.assert_close(h_v[0], h_v[1])  # causal: without FiLM the patches never see the words
         for layer in model.film.maps.values():
             torch.nn.init.normal_(layer.weight, std=0.1)
-        cond = [masked_mean(model.vlm.llm.embed_tokens(w["input_ids"]), None) for w in (x, other_words)]
+        cond = [model.instruction_condition(w["input_ids"], None) for w in (x, other_words)]
         conditioned = [model.vlm(w["vlm_pixels"], w["input_ids"], None, model.film, c)[1]
                        for w, c in zip((x, other_words), cond)]
         assert not torch.allclose(conditioned[0], conditioned[1], atol=1e-3)
         depth = [model.depth.features(x["depth_pixels"], functools.partial(model.film.modulate, "depth", cond=c))[0]
                  for c in cond]
         assert not torch.allclose(depth[0], depth[1], atol=1e-3)
+        # The same words in another order condition the patches otherwise (a mean word embedding would not).
+        swapped = x["input_ids"].clone()
+        swapped[:, [2, 5]] = swapped[:, [5, 2]]
+        assert not torch.equal(swapped, x["input_ids"])
+        orders = [model.instruction_condition(ids, None) for ids in (x["input_ids"], swapped)]
+        assert not torch.allclose(orders[0], orders[1], atol=1e-3)
 
 
 def test_instruction_film_ignores_padding_and_skips_a_frozen_depth_model(tiny_cfg: OasisConfig) -> None:

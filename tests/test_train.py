@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -544,6 +545,8 @@ def test_a_model_trained_from_scratch_reads_its_tasks_word_by_word() -> None:
 
 
 def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it(tiny_config: Path) -> None:
+    from oasis_client.robots.mock_scene import MockTask
+
     from oasis_server.model.config import OasisConfig
     from oasis_server.tokenizer import build_word_tokenizer
     from oasis_server.train import pointing
@@ -552,7 +555,7 @@ def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it
     robot = _mock_robot()
     words = build_word_tokenizer(pointing.prompts(), config.prompt)
     samples = pointing.render_samples(robot, config, words, lambda state: state, range(7, 9))
-    counts = []
+    counts, families = [], set()
     for seed in (7, 8):
         robot.reset(task="put_in_bowl", seed=seed)
         counts.append(len(robot.scene.blocks))
@@ -561,7 +564,12 @@ def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it
         for k, block in enumerate(robot.scene.blocks):
             named = samples.named[first + k].double().numpy()
             assert np.allclose((base_from_camera @ np.r_[named, 1.0])[:3], block.position, atol=1e-6)
-            assert f"put the {block.color} block in the bowl" in words.decode(samples.prompts[first + k])
+            prompt = words.decode(samples.prompts[first + k])
+            instruction = re.search(r"(put|push|stack) the \w+ block (in the bowl|to the \w+|on the \w+ block)", prompt)
+            assert instruction is not None, prompt
+            asked = MockTask.from_instruction(instruction[0])
+            assert asked.color == block.color  # the block the instruction acts on
+            families.add(asked.family)
             assert torch.equal(samples.views[first + k], samples.views[first])  # one frame, asked for each block
         assert np.allclose(samples.states[first].numpy(), robot.get_observation(render=False).state)
         # The dense term's target: the patch of the model's input where the renderer draws the block's centre.
@@ -572,6 +580,7 @@ def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it
             grid = config.image_size // config.featurizer.patch_size
             patch = int(v // config.featurizer.patch_size) * grid + int(u // config.featurizer.patch_size)
             assert int(samples.named_patch[first + k]) == patch
+    assert families == {"put_in_bowl", "push", "stack"}  # the suite's instructions, not only "put"
     assert len(samples) == sum(counts) and samples.views.shape[1:] == (2, 3, 28, 28)
     assert pointing.chance(samples) == pytest.approx(np.mean([1 / n for n in counts for _ in range(n)]))
 

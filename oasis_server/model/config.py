@@ -155,9 +155,9 @@ class OasisConfig:
     # instruction between <|im_start|> and <|im_end|> (from scratch, the chat template's ~30 constant tokens
     # only dilute the few that differ between tasks).
     prompt: PromptStyle = "prismatic"
-    # Off in the paper. On: the prompt's mean word embedding scales and shifts each trainable tower's patch
-    # embeddings per channel (FiLM, zero-initialised; `model/film.py`). From scratch, attention alone never
-    # learned which of several blocks a colour names (README, Training).
+    # Off in the paper. On: the prompt (the mean of the LLM's states over it, run alone) scales and shifts each
+    # trainable tower's patch embeddings per channel (FiLM, zero-initialised; `model/film.py`). From scratch,
+    # attention alone never learned which of several blocks a colour names (README, Training).
     instruction_film: bool = False
     featurizer: VisionTowerConfig = field(default_factory=_dino_l_reg4)
     fused_featurizer: VisionTowerConfig = field(default_factory=_siglip_so400m)

@@ -13,7 +13,7 @@ from torch import nn
 
 
 class InstructionFiLM(nn.Module):
-    """One linear map per tower: mean word embedding (B, D) -> [gamma, beta] (B, 2 C)."""
+    """One linear map per tower: the prompt's condition (B, D) -> [gamma, beta] (B, 2 C)."""
 
     def __init__(self, cond_dim: int, dims: dict[str, int]) -> None:
         super().__init__()
@@ -23,8 +23,8 @@ class InstructionFiLM(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def modulate(self, name: str, tokens: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """tokens (B * V, N, C), views of one sample adjacent; cond (B, D), the prompt's mean word embedding over
-        its unpadded tokens -> (1 + gamma) * tokens + beta."""
+        """tokens (B * V, N, C), views of one sample adjacent; cond (B, D), the mean of the LLM's states over the
+        prompt's unpadded tokens (OASIS.encode) -> (1 + gamma) * tokens + beta."""
         gamma, beta = self.maps[name](cond.to(tokens.dtype)).chunk(2, dim=-1)  # (B, C) each
         views = tokens.shape[0] // cond.shape[0]
         gamma, beta = gamma.repeat_interleave(views, dim=0)[:, None], beta.repeat_interleave(views, dim=0)[:, None]

@@ -91,9 +91,7 @@ class OASIS(nn.Module):
     def encode(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
                attention_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """-> h3D (B, T + V*N + N_d, D) and its key mask (B, L) bool (None when nothing is padded)."""
-        cond = None
-        if self.film is not None:  # the prompt's mean word embedding
-            cond = masked_mean(self.vlm.llm.embed_tokens(input_ids), attention_mask)
+        cond = None if self.film is None else self.instruction_condition(input_ids, attention_mask)
         h_l, h_v = self.vlm(vlm_pixels, input_ids, attention_mask, self.film, cond)
         if self.config.depth.frozen:
             with torch.no_grad():
@@ -108,6 +106,13 @@ class OASIS(nn.Module):
         keep = torch.ones(h3d.shape[:2], dtype=torch.bool, device=h3d.device)
         keep[:, : attention_mask.shape[1]] = attention_mask.bool()
         return h3d, keep
+
+    def instruction_condition(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None) -> torch.Tensor:
+        """FiLM's condition (B, D_llm): the prompt run through the LLM alone, its states averaged over the unpadded
+        tokens. Unlike the mean word embedding it tells "stack the red block on the blue block" from "stack the blue
+        block on the red block"."""
+        text = self.vlm.llm(input_ids=input_ids, attention_mask=attention_mask, use_cache=False)
+        return masked_mean(text.last_hidden_state, attention_mask)
 
     def instruction_offset(self, h3d: torch.Tensor, keep: torch.Tensor | None,
                            prompt_len: int) -> torch.Tensor | None:  # fmt: skip

@@ -95,7 +95,7 @@ class PrismaticVLM(nn.Module):
                          cond: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
         """(B, V, 6, S, S): per view 3 DINO- then 3 SigLIP-normalised channels -> (B, V * N, D_llm).
 
-        With ``film`` (and ``cond`` (B, D_llm), the prompt's mean word embedding) each tower's patch embeddings
+        With ``film`` (and ``cond`` (B, D_llm), the prompt's condition) each tower's patch embeddings
         are conditioned on the instruction."""
         b, v = pixels.shape[:2]
         flat = pixels.flatten(0, 1)

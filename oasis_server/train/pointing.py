@@ -10,8 +10,9 @@ on each of the trajectory camera's patch tokens in h3D, trained to pick the patc
 grounding a pretrained VLM brings, spelled out). Without it the trajectory sat at the targets' mean for 1,500 to
 more than 4,000 steps before the look-up appeared; with it, after 500-750 (README, Training).
 
-The prompt is the suite's put instruction ("put the {colour} block in the bowl", its words added to the word
-tokenizer of a model trained from scratch): what differs between the samples of one scene is the colour alone.
+The prompts are the suite's instructions (their words added to the word tokenizer of a model trained from scratch),
+one per block, the families in turn: the block is the one the instruction acts on ("stack the {colour} block on the
+{other} block" asks for the first colour, so the order of the words matters, not only which colours appear).
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from oasis_server.model.config import OasisConfig
 from oasis_server.policy import TowerInputs, resize_image
 from oasis_server.tokenizer import pad_prompts, prompt_ids
 
-PROMPT = "put the {color} block in the bowl"
 SEED, HELD_OUT_SEED, HELD_OUT = 5_000_000, 6_000_000, 200  # scene seeds no recipe records (1,000,000 and 2,000,000 on)
 LR = 1e-3  # constant, AdamW, gradients clipped at 1 (what benchmarks/grounding.py measured)
 PATCH_WEIGHT = 1.0  # the dense term's weight beside the trajectory's
@@ -35,9 +35,27 @@ PATCH_WEIGHT = 1.0  # the dense term's weight beside the trajectory's
 
 def prompts() -> list[str]:
     """Every prompt the stage asks (the word tokenizer of a model trained from scratch must know their words)."""
-    from oasis_client.robots.mock_scene import BLOCK_COLORS
+    from oasis_client.robots.mock_scene import BLOCK_COLORS, DIRECTIONS, MockTask
 
-    return [PROMPT.format(color=color) for color in BLOCK_COLORS]
+    asked = []
+    for color in BLOCK_COLORS:
+        asked.append(MockTask("put_in_bowl", color).instruction)
+        asked += [MockTask("push", color, direction=side).instruction for side in DIRECTIONS]
+        asked += [MockTask("stack", color, target_color=other).instruction for other in BLOCK_COLORS if other != color]
+    return asked
+
+
+def prompt_for(colors: list[str], k: int, turn: int, rng: np.random.Generator) -> str:
+    """An instruction that acts on block ``k`` of a scene with blocks ``colors``: put, push and stack by ``turn``."""
+    from oasis_client.robots.mock_scene import DIRECTIONS, MockTask
+
+    family = ("put_in_bowl", "push", "stack")[turn % 3] if len(colors) > 1 else "put_in_bowl"
+    if family == "push":
+        return MockTask("push", colors[k], direction=str(rng.choice(list(DIRECTIONS)))).instruction
+    if family == "stack":
+        others = [c for c in colors if c != colors[k]]
+        return MockTask("stack", colors[k], target_color=str(rng.choice(others))).instruction
+    return MockTask("put_in_bowl", colors[k]).instruction
 
 
 @dataclass
@@ -71,10 +89,12 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
         camera_from_base = np.linalg.inv(robot.camera_pose(config.trajectory_frame))
         points = {b.color: (camera_from_base @ np.r_[b.position, 1.0])[:3] for b in robot.scene.blocks}
         everything = np.stack(list(points.values()))
-        for color, point in points.items():
+        colors = list(points)
+        rng = np.random.default_rng(seed)
+        for k, (color, point) in enumerate(points.items()):
             views.append(frame)
             states.append(state)
-            prompts.append(prompt_ids(tokenizer, PROMPT.format(color=color), config.prompt))
+            prompts.append(prompt_ids(tokenizer, prompt_for(colors, k, seed + k, rng), config.prompt))
             named.append(point)
             blocks.append(everything)
         if progress is not None:
