@@ -10,7 +10,9 @@
 # instruction as the prompt, unit-scale word embeddings, and the predictor's queries started from the mean
 # language state. Without them the model ignored the words entirely (see the README's Training section).
 # The words also scale and shift the towers' patch embeddings (instruction_film, off in the paper's config): without
-# it a from-scratch model never learned which block a colour names (benchmarks/grounding.py).
+# it a from-scratch model never learned which block a colour names (benchmarks/grounding.py). And the predictor's
+# queries start from the state too (heads.state_queries, off in the paper's config): without it the trajectory is as
+# coarse as the third-person view, and grasps landed centimetres off (2 of 24 against 11 of 24 in closed loop).
 name: oasis-tiny-mock
 image_size: 56
 cameras: [cam_high, cam_wrist]
@@ -96,3 +98,4 @@ heads:
   action_dim: 7
   rope_theta: 10000.0
   instruction_queries: true
+  state_queries: true

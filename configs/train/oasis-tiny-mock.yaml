@@ -12,14 +12,17 @@ record:
   robot: configs/robot/mock.yaml
   episodes: 800       # scene variety is what makes the policy generalise to new layouts
   seed: 1000000
+  hover_noise_m: 0.04 # the arm held beside the points the expert descends to, then eased back: the final alignment
+                      # a perfect expert never shows (README, Training)
 dataset: out/mock-demos
 model_config: configs/model/oasis-tiny-mock.yaml
 out: oasis_server/assets/oasis-tiny-mock.safetensors
 pointing:             # first, what a pretrained VLM would bring: which block a colour names (oasis_server/train/pointing.py).
-  robot: configs/robot/mock.yaml  # 2500 steps on the first frames of 1500 scenes; without it the policy never read
-  steps: 2500                     # the colour (README, Training)
+  robot: configs/robot/mock.yaml  # on the first frames of 1500 scenes, until 0.9 of 200 held-out ones are pointed at
+  steps: 2000                     # (750 steps in three runs), at most 2000; without it the policy never read the colour
+  until: 0.9                      # (README, Training)
   scenes: 1500
-steps: 5000
+steps: 4000            # 16 of 24 in closed loop after 4000, 13 of 24 after 5000 (one run each; README, Training)
 batch_size: 32
 lr: 2.0e-3            # the paper's 2e-4 suits a pretrained 1.7B model; this tiny one learns from scratch
 warmup_steps: 200
@@ -31,5 +34,5 @@ loss: mse             # squared errors: under the paper's L1 a from-scratch mode
 seed: 0
 save_every: 1000
 action_frame: base    # motion in the base frame: the same for every gripper yaw, so far easier for a tiny model
-pose_source: state
+pose_source: action  # the commanded poses: with hover offsets the measured ones are not where the expert aimed
 threads: 1            # a second thread buys nothing at these sizes (0.155 vs 0.148 s a step)
