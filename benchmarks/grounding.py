@@ -2,8 +2,9 @@
 
 A diagnostic, not a policy: from the first frame of mock scenes (3-4 blocks), the model (its own classes, its
 trajectory head) is trained to put every step of its trajectory at the named block's camera-frame position, the
-prompt being "put the {colour} block in the bowl". Printed every --every steps on held-out scenes: how often the
-prediction is nearest the named block (chance is about 0.29) and its error beside the scene's mean block.
+prompts being the pointing stage's (put, push and stack in turn; the block is the one acted on). Printed every
+--every steps on held-out scenes: how often the prediction is nearest the named block (chance is about 0.29) and
+its error beside the scene's mean block.
 
 Variants: the model config as it is, and with ``instruction_film`` on; each also with a first phase (--locate
 steps) whose target is the mean of the scene's blocks, where the image alone decides the answer, and with the
