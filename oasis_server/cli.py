@@ -290,8 +290,10 @@ def _train_parser() -> argparse.ArgumentParser:
 
 
 def train_main(argv: list[str] | None = None) -> int:
+    import torch.distributed as dist
+
     from oasis_server.train.recipe import load_recipe, prepare_datasets
-    from oasis_server.train.trainer import train
+    from oasis_server.train.trainer import distributed, train
 
     parser = _train_parser()
     args = parser.parse_args(argv)
@@ -305,10 +307,14 @@ def train_main(argv: list[str] | None = None) -> int:
         cfg, record, pretrain_record = load_recipe(args.recipe, overrides)
     except (OSError, ValueError) as exc:
         parser.error(str(exc))
+    rank, _, world = distributed()  # under torchrun: rank 0 records, the others wait for its dataset
     try:
-        prepare_datasets(cfg, record, pretrain_record, progress=not args.quiet)
+        if rank == 0:
+            prepare_datasets(cfg, record, pretrain_record, progress=not args.quiet)
     except ValueError as exc:  # a dataset already there that the recipe would not have recorded
         parser.error(str(exc))
+    if world > 1:
+        dist.barrier()
     try:
         result = train(cfg, progress=not args.quiet)
     except KeyboardInterrupt:

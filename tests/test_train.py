@@ -488,6 +488,23 @@ def test_recipe_pretrain_block_records_its_own_dataset_first(tmp_path: Path) -> 
         load_recipe(str(path), {})
 
 
+def test_a_recipe_under_torchrun_records_once_and_trains_on_both_ranks(tiny_config: Path, tmp_path: Path) -> None:
+    recipe = {"dataset": str(tmp_path / "demos"), "model_config": str(tiny_config), "out": str(tmp_path / "m.safetensors"),
+              "steps": 3, "batch_size": 2, "threads": 1, "save_every": 0,
+              "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 5, "image_size": 28}}
+    path = tmp_path / "recipe.yaml"
+    path.write_text(yaml.safe_dump(recipe))
+    torchrun = Path(sys.executable).with_name("torchrun")
+    result = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", "--no-python",
+                             str(Path(sys.executable).with_name("oasis-train")), "--recipe", str(path), "--quiet"],
+                            capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.count("wrote ") == 1  # rank 0 writes the checkpoint
+    assert DemonstrationDataset(tmp_path / "demos", load_images=False).episode_seeds() == [5, 6]  # recorded once
+    assert load_checkpoint(tmp_path / "m.safetensors").train["steps"] == 3
+
+
 def test_ctrl_c_stops_oasis_train_with_a_resume_hint(synthetic_dataset: Path, tiny_config: Path, tmp_path: Path) -> None:
     exe = Path(sys.executable).with_name("oasis-train")
     cmd = [str(exe), "--dataset", str(synthetic_dataset), "--config", str(tiny_config), "--out",

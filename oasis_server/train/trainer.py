@@ -375,7 +375,7 @@ class TrainResult:
                       name=self.config.name, device=device, dtype="float32")  # fmt: skip
 
 
-def _distributed() -> tuple[int, int, int]:
+def distributed() -> tuple[int, int, int]:
     """(rank, local rank, world size); initialises the process group under torchrun."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
@@ -466,7 +466,7 @@ def point(cfg: TrainConfig, net: nn.Module, config: OasisConfig, tokenizer: Any,
 def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) -> TrainResult:
     """Run (or resume) training and export the final checkpoint to ``cfg.out``."""
     started = time.perf_counter()
-    rank, local_rank, world = _distributed()
+    rank, local_rank, world = distributed()
     device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
