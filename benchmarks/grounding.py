@@ -45,8 +45,9 @@ def run_variant(config: OasisConfig, train: PointingSamples, test: PointingSampl
                 every: int, lr: float, patch: bool) -> None:  # fmt: skip
     torch.manual_seed(0)
     model = build_random_model(config, 0).train()
-    scorer = pointing.PatchScorer(config.heads.hidden_dim, len(model.patch_token_starts(0, config.trajectory_frame)))
-    params = [*model.parameters(), *(scorer.parameters() if patch else ())]
+    runs = len(model.patch_token_starts(0, config.trajectory_frame))
+    scorer = pointing.PatchScorer(config.heads.hidden_dim, runs) if patch else None
+    params = [*model.parameters(), *(scorer.parameters() if scorer is not None else ())]
     optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
     mean, std = train.named.mean(dim=0), train.named.std(dim=0)
     middle = torch.tensor(np.array([blocks.mean(axis=0) for blocks in train.blocks]), dtype=torch.float32)
@@ -58,7 +59,7 @@ def run_variant(config: OasisConfig, train: PointingSamples, test: PointingSampl
         inputs = model_inputs(config, train, rows, 0)
         out = model(*inputs)
         loss = ((out.trajectory[..., :3] - ((target - mean) / std)[:, None]) ** 2).mean()
-        if patch:
+        if scorer is not None:
             starts = model.patch_token_starts(inputs[2].shape[1], config.trajectory_frame)
             dense = scorer.loss(out.h3d, starts, config.tokens_per_image, train.named_patch[rows])
             loss = loss + pointing.PATCH_WEIGHT * dense

@@ -24,7 +24,7 @@ class InstructionFiLM(nn.Module):
 
     def modulate(self, name: str, tokens: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """tokens (B * V, N, C), views of one sample adjacent; cond (B, D), the mean of the LLM's states over the
-        prompt's unpadded tokens (OASIS.encode) -> (1 + gamma) * tokens + beta."""
+        prompt's unpadded tokens (OASIS.instruction_condition) -> (1 + gamma) * tokens + beta."""
         gamma, beta = self.maps[name](cond.to(tokens.dtype)).chunk(2, dim=-1)  # (B, C) each
         views = tokens.shape[0] // cond.shape[0]
         gamma, beta = gamma.repeat_interleave(views, dim=0)[:, None], beta.repeat_interleave(views, dim=0)[:, None]

@@ -30,7 +30,7 @@ class OasisOutput(NamedTuple):
     trajectory: torch.Tensor  # (B, H, 6) camera-frame end-effector poses
     actions: torch.Tensor  # (B, H, 7) normalised relative actions + gripper
     traj_hidden: torch.Tensor  # (B, H, D) the pose-supervised hidden states h_traj
-    h3d: torch.Tensor  # (B, T + V*N + N_d, D) what the heads read (see OASIS.patch_tokens)
+    h3d: torch.Tensor  # (B, T + V*N + N_d, D) what the heads read (see OASIS.patch_token_starts)
 
 
 class TokenProjector(nn.Module):

@@ -77,7 +77,10 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
                    progress=None) -> PointingSamples:  # fmt: skip
     """First frames of the mock ``robot``'s scenes of ``seeds``; ``normalize_state`` maps (7,) state as training does."""
     views, states, prompts, named, blocks = [], [], [], [], []
-    camera = next(c for c in robot.config.cameras if c.name == config.trajectory_frame)
+    camera = next((c for c in robot.config.cameras if c.name == config.trajectory_frame), None)
+    if camera is None:
+        raise ValueError(f"pointing: the model's trajectory camera {config.trajectory_frame!r} is not one of the mock "
+                         f"robot's cameras {[c.name for c in robot.config.cameras]}")  # fmt: skip
     intrinsics = np.diag([config.image_size / camera.width, config.image_size / camera.height, 1.0]) @ np.asarray(
         camera.intrinsics, dtype=np.float64)  # at the model's input size (resize_image stretches, no crop)
     family = robot.settings.families[0]  # the first frame is the scene's, whatever the task
