@@ -195,6 +195,21 @@ def test_record_episodes_writes_balanced_successful_expert_demonstrations(tmp_pa
     assert np.abs(ds.actions[:, :, :3]).max() <= pace + 1e-4
 
 
+def test_recording_in_two_processes_writes_the_same_dataset(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    kw = dict(seed=500, progress=False, hover_noise_m=0.04, tasks_per_scene=2)
+    one = record_episodes(MockRobot(_small_mock_config(), seed=3), 5, tmp_path / "one", **kw)
+    two = record_episodes(MockRobot(_small_mock_config(), seed=3), 5, tmp_path / "two", workers=2, **kw)
+    assert (two.episodes, two.frames, two.scenes, two.seeds) == (one.episodes, one.frames, one.scenes, one.seeds)
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*.parquet"))
+    assert files and files == sorted(p.relative_to(tmp_path / "two") for p in (tmp_path / "two").rglob("*.parquet"))
+    for name in files:
+        assert pq.read_table(tmp_path / "one" / name).equals(pq.read_table(tmp_path / "two" / name)), name
+    for name in ("info.json", "stats.json"):
+        assert (tmp_path / "one/meta" / name).read_text() == (tmp_path / "two/meta" / name).read_text()
+
+
 def test_record_episodes_takes_the_families_of_the_robots_config(tmp_path: Path) -> None:
     config = _small_mock_config()
     config.adapter = {**config.adapter, "blocks_per_scene": [1, 1], "families": ["put_in_bowl", "push"]}
@@ -231,28 +246,27 @@ def test_record_rejects_negative_noise(tmp_path: Path) -> None:
         record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "d", seed=0, hover_noise_m=-0.01)
 
 
-def test_hover_offsets_show_the_gripper_beside_its_target_and_the_way_onto_it(tmp_path: Path) -> None:
+def test_hover_offsets_show_the_gripper_beside_its_target_on_the_way_down(tmp_path: Path) -> None:
     config = _small_mock_config()
-    clean = record_episodes(MockRobot(config, seed=3), 6, tmp_path / "clean", seed=500, progress=False)
     hover = record_episodes(MockRobot(config, seed=3), 6, tmp_path / "hover", seed=500, progress=False,
                             hover_noise_m=0.04)  # fmt: skip
-    assert hover.episodes == 6 and hover.failed == 0 and hover.frames > clean.frames
+    assert hover.episodes == 6 and hover.failed == 0
     ds = DemonstrationDataset(tmp_path / "hover", pose_source="action", action_frame="base")
-    clean_ds = DemonstrationDataset(tmp_path / "clean", pose_source="action", action_frame="base")
-    # Only horizontally: the arm stands beside the expert's command at its height, by 30-100% of hover_noise_m ...
+    # Only horizontally: the arm stands beside the expert's previous command, by up to hover_noise_m ...
     same_episode = np.diff(ds.episode_index) == 0
     beside = (ds.states[1:, :3] - ds.commanded[:-1, :3])[same_episode]
     far = np.linalg.norm(beside[:, :2], axis=1) > 0.01
     assert far.sum() >= 6 and np.linalg.norm(beside[:, :2], axis=1).max() < 0.041
-    assert np.abs(beside[far, 2]).max() < 0.006
-    # ... at the hover points only: the commands there are the clean expert's (the same set of hover heights).
-    heights = np.round(ds.commanded[:-1][same_episode][far, 2], 3)
-    clean_heights = set(np.round(clean_ds.commanded[:, 2], 3))
-    assert set(heights) <= clean_heights
-    # The commands stay the expert's own pace, and the first action from an offset frame leads back onto the point.
+    assert np.abs(beside[far, 2]).max() < 0.031  # (the command goes on down: 3 cm a tick at most)
+    # ... while the expert goes on down (straight down: its command keeps its place horizontally), never waiting
+    # above the point for the arm to come back.
+    offset_frames = np.flatnonzero(same_episode)[far] + 1
+    assert np.all(ds.commanded[offset_frames, 2] <= ds.commanded[offset_frames - 1, 2])
+    assert np.allclose(ds.commanded[offset_frames, :2], ds.commanded[offset_frames - 1, :2])
+    assert np.any(ds.commanded[offset_frames, 2] < ds.commanded[offset_frames - 1, 2])
+    # The commands stay the expert's own pace, and the first action from an offset frame leads back onto the line.
     steps = np.linalg.norm(np.diff(ds.commanded[:, :3], axis=0), axis=1)[same_episode]
     assert steps.max() <= config.adapter["expert_speed_m_s"] / config.control_hz + 1e-6
-    offset_frames = np.flatnonzero(same_episode)[far] + 1
     back = ds.actions[offset_frames, 0, :2]
     assert np.allclose(back, -beside[far, :2], atol=0.002)
 

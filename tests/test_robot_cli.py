@@ -246,3 +246,5 @@ def test_record_writes_a_dataset_and_refuses_to_overwrite_it(tmp_path: Path) -> 
     assert_clean_error(hover, r"--hover-noise must be zero or positive")
     none = run_cli("record", "--expert", "--out", str(tmp_path / "none"), "--tasks-per-scene", "0", "--quiet")
     assert_clean_error(none, r"--tasks-per-scene must be at least 1")
+    idle = run_cli("record", "--expert", "--out", str(tmp_path / "idle"), "--workers", "0", "--quiet")
+    assert_clean_error(idle, r"--workers must be at least 1")

@@ -21,8 +21,11 @@ would teach the perturbation itself.
 
 from __future__ import annotations
 
+import itertools
 import sys
 import time
+from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -31,6 +34,7 @@ import numpy as np
 
 from oasis_client import se3
 from oasis_client.recording import DatasetWriter
+from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import GRIPPER_HALF_CLOSED, MockRobot
 from oasis_client.robots.mock_scene import BLOCK_SIZE, MockTask, MockTaskSuite
 from oasis_client.safety import Safety
@@ -86,11 +90,15 @@ class Perturbation:
 
 
 class HoverOffset:
-    """Misses at the hover points: when the expert arrives over the spot it will descend to (a block to grasp or
-    push, the bowl, the block to stack on), with probability ``probability`` the arm is held a horizontal offset of
-    ``min_share``..1 x ``max_m`` off it for 1-3 ticks, then eased back. The expert waits there until the arm is back,
-    so the frames show the gripper beside its target, seen from the wrist at close range, and the way onto it: the
-    final alignment that demonstrations from a perfect expert never show."""
+    """Misses on the way down: when the expert leaves a hover point to descend (onto a block to grasp or push, into
+    the bowl, onto the block to stack on), with probability ``probability`` the arm is sent a horizontal offset of
+    ``min_share``..1 x ``max_m`` beside the expert's command, which then eases back (by ``ease`` a tick) while the
+    expert goes on down. The frames show the gripper beside its target, seen from the wrist at close range, and the
+    way onto it while descending: the final alignment that demonstrations from a perfect expert never show.
+
+    Not above the point: an offset there, with the expert waiting until the arm was back before it went down, taught
+    the policy to wait above its target for an alignment finer than it can see (it hovered there, never descending).
+    """
 
     def __init__(self, max_m: float, rng: np.random.Generator, probability: float = 0.75, min_share: float = 0.3,
                  ease: float = 0.6) -> None:  # fmt: skip
@@ -100,22 +108,16 @@ class HoverOffset:
         self.min_share = min_share
         self.ease = ease
         self.offset = np.zeros(3)
-        self._goal = np.zeros(3)
-        self._ticks_left = 0
         self._was_hovering = False
 
     def step(self, hovering: bool) -> np.ndarray:
-        """The offset (3,) to add to this tick's target position."""
-        arrived = hovering and not self._was_hovering
+        """The offset (3,) to add to this tick's target position; ``hovering``: the expert commands a hover point."""
+        leaving = self._was_hovering and not hovering
         self._was_hovering = hovering
-        if arrived and self.rng.random() < self.probability:
+        if leaving and self.rng.random() < self.probability:
             angle = self.rng.uniform(0.0, 2.0 * np.pi)
             radius = self.rng.uniform(self.min_share, 1.0) * self.max_m
-            self._goal = np.array([radius * np.cos(angle), radius * np.sin(angle), 0.0])
-            self._ticks_left = int(self.rng.integers(1, 4))
-        if self._ticks_left > 0:
-            self._ticks_left -= 1
-            self.offset = self._goal.copy()
+            self.offset = np.array([radius * np.cos(angle), radius * np.sin(angle), 0.0])
         else:
             self.offset = (1.0 - self.ease) * self.offset
         return self.offset
@@ -168,6 +170,77 @@ def other_tasks(scene_tasks: list[MockTask], first: MockTask, count: int, rng: n
     return chosen
 
 
+@dataclass(frozen=True)
+class SceneJob:
+    """What one scene's recording depends on (picklable: workers record scenes in other processes)."""
+
+    seed: int
+    family: str
+    tasks_per_scene: int
+    noise_m: float
+    hover_noise_m: float
+
+
+# (instruction, task number in the scene, ticks or None where the expert failed) per task of a scene
+SceneEpisodes = list[tuple[str, int, list | None]]  # type: ignore[type-arg]
+_worker_robot: MockRobot | None = None
+
+
+def _start_worker(config: RobotConfig) -> None:
+    global _worker_robot
+    _worker_robot = MockRobot(config)
+    _worker_robot.connect()
+
+
+def _record_scene_in_worker(job: SceneJob) -> SceneEpisodes:
+    assert _worker_robot is not None, "worker not started"
+    return record_scene(_worker_robot, job)
+
+
+def record_scene(robot: MockRobot, job: SceneJob) -> SceneEpisodes:
+    """The expert's episodes on the scene of ``job.seed``: (instruction, task number in the scene, ticks or None where
+    the expert failed) for each of the scene's tasks. Depends on nothing but ``job`` (and the robot's config)."""
+    robot.reset(task=job.family, seed=job.seed)
+    tasks = [robot.task]
+    if job.tasks_per_scene > 1:
+        scene_tasks = MockTaskSuite(tuple(robot.settings.families)).family_tasks(robot.scene, job.family)
+        order = np.random.default_rng([job.seed, 2])
+        tasks += other_tasks(scene_tasks, robot.task, job.tasks_per_scene - 1, order)
+    safety = Safety(robot.config.safety)
+    episodes = []
+    for k, task in enumerate(tasks):
+        if k:
+            robot.retask(task)
+        safety.reset()
+        noise_seed = [job.seed, 1] if k == 0 else [job.seed, 1, k]
+        perturbation = Perturbation(job.noise_m, np.random.default_rng(noise_seed)) if job.noise_m > 0 else None
+        hover_seed = [job.seed, 3] if k == 0 else [job.seed, 3, k]
+        hover = HoverOffset(job.hover_noise_m, np.random.default_rng(hover_seed)) if job.hover_noise_m > 0 else None
+        ticks = run_expert_episode(robot, safety, perturbation, hover)
+        episodes.append((task.instruction, k, ticks if robot.success() else None))
+    return episodes
+
+
+def _scene_results(robot: MockRobot, jobs: Iterator[SceneJob], workers: int) -> Iterator[SceneEpisodes]:
+    """``record_scene`` of each job, in order; with ``workers`` > 1 in that many processes, a few scenes ahead."""
+    if workers == 1:
+        for job in jobs:
+            yield record_scene(robot, job)
+        return
+    import multiprocessing
+
+    # spawn, not fork: the caller may hold threads (torch's) that a forked child would inherit stuck.
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(workers, initializer=_start_worker, initargs=(robot.config,)) as pool:
+        pending: deque = deque()  # type: ignore[type-arg]
+        for job in jobs:
+            pending.append(pool.apply_async(_record_scene_in_worker, (job,)))
+            if len(pending) >= 2 * workers:
+                yield pending.popleft().get()
+        while pending:
+            yield pending.popleft().get()
+
+
 def record_episodes(
     robot: MockRobot,
     episodes: int,
@@ -180,14 +253,16 @@ def record_episodes(
     noise_m: float = 0.0,
     hover_noise_m: float = 0.0,
     tasks_per_scene: int = 1,
+    workers: int = 1,
     stream: TextIO = sys.stderr,
 ) -> RecordSummary:
     """Record ``episodes`` successful expert episodes from ``robot`` into a new dataset at ``out_dir``.
 
     ``fps`` defaults to the robot's control rate; ``noise_m`` > 0 perturbs the arm (:class:`Perturbation`, drawn
     from the episode's seed); ``tasks_per_scene`` records each scene with that many different tasks (fewer where
-    the scene admits fewer). Gives up (RuntimeError) after ``max_attempts_factor * episodes`` tries, which only
-    happens if the expert itself is broken.
+    the scene admits fewer). ``workers`` > 1 records scenes in that many processes; the dataset is the same.
+    Gives up (RuntimeError) after ``max_attempts_factor * episodes`` tries, which only happens if the expert itself
+    is broken.
     """
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
@@ -197,53 +272,42 @@ def record_episodes(
         raise ValueError(f"hover_noise_m must be zero or positive, got {hover_noise_m}")
     if tasks_per_scene < 1:
         raise ValueError(f"tasks_per_scene must be at least 1, got {tasks_per_scene}")
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
     fps = int(round(fps if fps is not None else robot.config.control_hz))
     started = time.perf_counter()
-    safety = Safety(robot.config.safety)
     families = tuple(robot.settings.families)
-    suite = MockTaskSuite(families)
     summary = RecordSummary(Path(out_dir), episodes=0, frames=0, scenes=0, failed=0,
                             per_family={family: 0 for family in families})  # fmt: skip
     robot.connect()
     attempt = scenes_tried = 0
     recording = {"noise_m": noise_m, "hover_noise_m": hover_noise_m, "tasks_per_scene": tasks_per_scene}
+    jobs = (SceneJob(seed + j, families[j % len(families)], tasks_per_scene, noise_m, hover_noise_m)
+            for j in itertools.count())  # fmt: skip
     with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot,
                        robot_settings=robot.config.adapter, recording=recording) as writer:  # fmt: skip
+        results = _scene_results(robot, jobs, workers)
         while summary.episodes < episodes:
             if attempt >= max_attempts_factor * episodes:
                 raise RuntimeError(
                     f"the scripted expert failed {summary.failed} of {attempt} episodes: "
                     f"stopping before {episodes} successes"
                 )
-            family = families[summary.scenes % len(families)]
             scene_seed = seed + scenes_tried
+            family = families[scenes_tried % len(families)]
             scenes_tried += 1
-            robot.reset(task=family, seed=scene_seed)
-            tasks = [robot.task]
-            if tasks_per_scene > 1:
-                scene_tasks = suite.family_tasks(robot.scene, family)
-                order = np.random.default_rng([scene_seed, 2])
-                tasks += other_tasks(scene_tasks, robot.task, tasks_per_scene - 1, order)
             saved = 0
-            for k, task in enumerate(tasks):
+            for instruction, k, ticks in next(results):
                 if summary.episodes == episodes:
                     break
                 attempt += 1
-                if k:
-                    robot.retask(task)
-                safety.reset()
-                noise_seed = [scene_seed, 1] if k == 0 else [scene_seed, 1, k]
-                perturbation = Perturbation(noise_m, np.random.default_rng(noise_seed)) if noise_m > 0 else None
-                hover_seed = [scene_seed, 3] if k == 0 else [scene_seed, 3, k]
-                hover = HoverOffset(hover_noise_m, np.random.default_rng(hover_seed)) if hover_noise_m > 0 else None
-                ticks = run_expert_episode(robot, safety, perturbation, hover)
-                if not robot.success():
+                if ticks is None:
                     summary.failed += 1
                     continue
                 for images, state, action in ticks:
                     writer.add_frame(images, state, action)
                 meta = {"success": True, "seed": scene_seed, "family": family, "scene_task": k}
-                writer.save_episode(task.instruction, meta)
+                writer.save_episode(instruction, meta)
                 saved += 1
                 summary.episodes += 1
                 summary.frames += len(ticks)
@@ -259,6 +323,7 @@ def record_episodes(
                         flush=True,
                     )
             summary.scenes += saved > 0
+        results.close()  # ends the workers' pool
     summary.seeds = (seed, seed + scenes_tried - 1)
     summary.wall_s = time.perf_counter() - started
     return summary

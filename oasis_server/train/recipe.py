@@ -8,7 +8,8 @@ renders the cameras at P x P (intrinsics scaled): cheaper to record, and still a
 training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres while recording (DART-style, see
 :mod:`oasis_client.record`); ``hover_noise_m`` (optional) holds it up to H metres beside the points the expert
 descends to, now and then (:class:`oasis_client.record.HoverOffset`). ``tasks_per_scene`` (optional, default 1)
-records each scene with K different tasks.
+records each scene with K different tasks. ``workers`` (optional, default one per CPU core) records scenes in that
+many processes; the dataset is the same.
 ``adapter`` (optional) overrides settings of the robot config's ``adapter:`` block (``blocks_per_scene: [1, 1]``).
 
 ``pretrain: {dataset: DIR, steps: N, record: {...}}`` is a curriculum: the first N steps train on DIR (recorded
@@ -22,6 +23,7 @@ trajectory put at the named block, ending early once held-out scenes are pointed
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,6 +44,7 @@ class RecordSpec:
     hover_noise_m: float = 0.0  # offsets of up to this size at the points the expert descends to
     tasks_per_scene: int = 1  # each scene recorded with this many different tasks
     adapter: dict[str, Any] = field(default_factory=dict)  # overrides of the robot config's adapter: settings
+    workers: int | None = None  # recording processes (None: one per CPU core); the dataset is the same
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -52,9 +55,12 @@ class RecordSpec:
             raise ValueError(f"record: hover_noise_m must be zero or positive (metres), got {self.hover_noise_m}")
         if self.tasks_per_scene < 1:
             raise ValueError(f"record: tasks_per_scene must be at least 1, got {self.tasks_per_scene}")
+        if self.workers is not None and self.workers < 1:
+            raise ValueError(f"record: workers must be at least 1, got {self.workers}")
 
 
-_RECORD_KEYS = {"robot", "episodes", "seed", "image_size", "noise_m", "hover_noise_m", "tasks_per_scene", "adapter"}
+_RECORD_KEYS = {"robot", "episodes", "seed", "image_size", "noise_m", "hover_noise_m", "tasks_per_scene", "adapter",
+                "workers"}
 
 
 def _record_spec(block: Any, where: str) -> RecordSpec:
@@ -67,7 +73,7 @@ def _record_spec(block: Any, where: str) -> RecordSpec:
     missing = sorted({"robot", "episodes"} - set(block))
     if missing:
         raise ValueError(f"{where}: record: needs {' and '.join(missing)}")
-    size = block.get("image_size")
+    size, workers = block.get("image_size"), block.get("workers")
     adapter = block.get("adapter") or {}
     if not isinstance(adapter, dict):
         raise ValueError(f"{where}: record: adapter must be a mapping of the robot's adapter settings")
@@ -75,7 +81,7 @@ def _record_spec(block: Any, where: str) -> RecordSpec:
         return RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
                           None if size is None else int(size), float(block.get("noise_m", 0.0)),
                           float(block.get("hover_noise_m", 0.0)), int(block.get("tasks_per_scene", 1)),
-                          dict(adapter))  # fmt: skip
+                          dict(adapter), None if workers is None else int(workers))  # fmt: skip
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
 
@@ -180,8 +186,10 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
     if config.robot != "mock":
         raise ValueError(f"{record.robot}: a recipe can only record the mock robot's expert, not {config.robot!r}")
     robot = MockRobot(config, seed=record.seed)
+    workers = record.workers or len(os.sched_getaffinity(0))
     record_episodes(robot, record.episodes, root, seed=record.seed, progress=progress, noise_m=record.noise_m,
-                    hover_noise_m=record.hover_noise_m, tasks_per_scene=record.tasks_per_scene)  # fmt: skip
+                    hover_noise_m=record.hover_noise_m, tasks_per_scene=record.tasks_per_scene,
+                    workers=workers)  # fmt: skip
     return root
 
 
