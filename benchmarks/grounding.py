@@ -103,9 +103,9 @@ def main(argv: list[str] | None = None) -> int:
     robot = MockRobot(RobotConfig.from_yaml(args.robot))
     tokenizer = build_word_tokenizer(pointing.prompts(), base.prompt)
     seeds = range(pointing.SEED, pointing.SEED + args.scenes)
-    train = pointing.render_samples(robot, base, tokenizer, zero_state, seeds)
+    train = pointing.render_samples(robot, base, tokenizer, zero_state, seeds, carry_frames=False)
     held_out = range(pointing.HELD_OUT_SEED, pointing.HELD_OUT_SEED + pointing.HELD_OUT)
-    test = pointing.render_samples(robot, base, tokenizer, zero_state, held_out)
+    test = pointing.render_samples(robot, base, tokenizer, zero_state, held_out, carry_frames=False)
     print(f"{len(train)} training samples, {len(test)} held out; {args.steps} steps", flush=True)
     for variant in args.variants.split(","):
         parts = set(variant.split("+"))

@@ -271,7 +271,8 @@ def _train_parser() -> argparse.ArgumentParser:
                         help="end that stage early once its held-out scenes are pointed at right this often "
                         "(checked every 250 steps; default 0: all its steps)")  # fmt: skip
     parser.add_argument("--resume", action="store_true", default=None, help="continue from the saved training state")
-    parser.add_argument("--batch-size", type=int, help="samples per step and process (default 32)")
+    parser.add_argument("--batch-size", type=int,
+                        help="samples per optimizer step, split across torchrun's processes (default 32)")
     parser.add_argument("--lr", type=float, help="peak learning rate (default 2e-4)")
     parser.add_argument("--warmup-steps", type=int, help="linear warm-up steps (default 5%% of --steps)")
     parser.add_argument("--seed", type=int, help="weight-init and data-order seed (default 0)")

@@ -571,7 +571,7 @@ def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it
     config = OasisConfig.from_yaml(tiny_config)
     robot = _mock_robot()
     words = build_word_tokenizer(pointing.prompts(), config.prompt)
-    samples = pointing.render_samples(robot, config, words, lambda state: state, range(7, 9))
+    samples = pointing.render_samples(robot, config, words, lambda state: state, range(7, 9), carry_frames=False)
     counts, families = [], set()
     for seed in (7, 8):
         robot.reset(task="put_in_bowl", seed=seed)
@@ -605,6 +605,55 @@ def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it
     assert pointing.chance(samples) == pytest.approx(np.mean([1 / n for n in counts for _ in range(n)]))
 
 
+def test_carry_frames_hold_the_block_to_stack_and_name_the_one_to_stack_it_on(tiny_config: Path) -> None:
+    from oasis_client.robots.mock_expert import CARRY_HEIGHT
+    from oasis_client.robots.mock_scene import MockTask
+
+    from oasis_server.model.config import OasisConfig
+    from oasis_server.tokenizer import build_word_tokenizer
+    from oasis_server.train import pointing
+
+    config = OasisConfig.from_yaml(tiny_config)
+    robot = _mock_robot()
+    words = build_word_tokenizer(pointing.prompts(), config.prompt)
+    seeds = range(7, 10)
+    samples = pointing.render_samples(robot, config, words, lambda state: state, seeds)
+    first_frames = pointing.render_samples(robot, config, words, lambda state: state, seeds, carry_frames=False)
+    carried = torch.nonzero(samples.carrying).flatten().tolist()
+    assert len(carried) == len(seeds) and len(samples) == len(first_frames) + len(seeds)  # one per scene
+    assert torch.equal(samples.subset(torch.nonzero(~samples.carrying).flatten().tolist()).named, first_frames.named)
+    for seed, row in zip(seeds, carried):
+        asked = MockTask.from_instruction(re.search(r"stack the \w+ block on the \w+ block",
+                                                    words.decode(samples.prompts[row]))[0])  # fmt: skip
+        assert asked.family == "stack"
+        robot.reset(task="put_in_bowl", seed=seed)
+        base_from_camera = robot.camera_pose("cam_high")
+        target = robot.scene.blocks[robot.scene.index(asked.target_color or "")].position
+        assert np.allclose((base_from_camera @ np.r_[samples.named[row].double().numpy(), 1.0])[:3], target, atol=1e-6)
+        state = samples.states[row].numpy()
+        assert state[2] == pytest.approx(CARRY_HEIGHT, abs=pointing.POSITION_SLACK) and state[6] == 1.0  # up, closed
+        held = robot.scene.blocks[robot.scene.index(asked.color)].position
+        assert np.allclose(state[:2], held[:2], atol=0.005)  # straight above where the block stood
+        assert not torch.equal(samples.views[row], samples.views[row - 1])
+    hits, _ = pointing.nearest_is_named(samples.named[carried], samples.subset(carried))
+    assert hits == 1.0  # the target is nearest itself, the lifted block (15 cm up) is not
+    # The second dense score's target: the patch of the block to stack on, for every stack prompt (and only those).
+    view, grid = robot._cameras["cam_high"].camera, config.image_size // config.featurizer.patch_size
+    for i, seed in enumerate(seeds):
+        robot.reset(task="put_in_bowl", seed=seed)
+        camera_from_base = np.linalg.inv(robot.camera_pose("cam_high"))
+        for row in range((carried[i - 1] + 1) if i else 0, carried[i] + 1):
+            asked = MockTask.from_instruction(re.search(r"(put|push|stack) the \w+ block (in the bowl|to the \w+|on "
+                                                        r"the \w+ block)", words.decode(samples.prompts[row]))[0])
+            if asked.family != "stack":
+                assert int(samples.target_patch[row]) == -1
+                continue
+            on = robot.scene.blocks[robot.scene.index(asked.target_color or "")].position
+            u, v = view.project((camera_from_base @ np.r_[on, 1.0])[None, :3])[0] * config.image_size / view.width
+            patch_size = config.featurizer.patch_size
+            assert int(samples.target_patch[row]) == int(v // patch_size) * grid + int(u // patch_size)
+
+
 def test_pointing_loss_pulls_the_trajectory_to_the_named_block(tiny_config: Path) -> None:
     from oasis_server.model.config import OasisConfig
     from oasis_server.tokenizer import build_word_tokenizer
@@ -636,7 +685,8 @@ def test_the_dense_term_scores_the_named_blocks_patch_highest(tiny_config: Path)
 
     config = OasisConfig.from_yaml(tiny_config)
     words = build_word_tokenizer(pointing.prompts(), config.prompt)
-    samples = pointing.render_samples(_mock_robot(), config, words, lambda state: state, range(3, 9))
+    samples = pointing.render_samples(_mock_robot(), config, words, lambda state: state, range(3, 9),
+                                      carry_frames=False)  # fmt: skip
     # One sample per scene, so each frame has one answer (telling a scene's blocks apart needs FiLM and more steps).
     rows = [i for i in range(len(samples)) if i == 0 or not np.array_equal(samples.blocks[i], samples.blocks[i - 1])]
     targets = samples.named_patch[rows]
@@ -738,4 +788,15 @@ def test_pointing_until_ends_the_stage_once_held_out_scenes_are_pointed_at_that_
     train(_config(synthetic_dataset, tiny_config, tmp_path / "m.safetensors", pointing_until=0.9, **kw), stream=log,
           progress=False)  # fmt: skip
     assert "point: after 4 steps" in log.getvalue()  # checked at steps 2 and 4, stopped at 4, not 50
-    assert len(checks) == 3  # the two checks and the closing report
+    assert len(checks) == 4  # the two checks and the closing report (all frames, then the carry frames)
+
+
+def test_a_steps_batch_is_split_evenly_across_torchruns_processes(monkeypatch: pytest.MonkeyPatch) -> None:
+    from oasis_server.train import trainer
+
+    assert trainer.process_batch(32) == 32  # outside torchrun
+    monkeypatch.setattr(trainer.dist, "is_initialized", lambda: True)
+    monkeypatch.setattr(trainer.dist, "get_world_size", lambda: 2)
+    assert trainer.process_batch(32) == 16
+    with pytest.raises(ValueError, match="batch_size 33 does not split evenly across 2 processes"):
+        trainer.process_batch(33)

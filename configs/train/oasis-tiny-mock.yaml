@@ -1,10 +1,11 @@
 # The mock recipe, meant to make the bundled checkpoint (oasis_server/assets/oasis-tiny-mock.safetensors): a tiny
 # OASIS trained from scratch on scripted-expert demonstrations of the mock suite (at 10 Hz). From the repository
 # root, one command records the demonstrations (into out/mock-demos, unless they are already there), runs the
-# pointing stage and trains. Its policy does not solve the suite yet (see the README's Training section), so no
-# checkpoint ships.
+# pointing stage and trains; on 2 cores, as two processes (one also trains, more slowly, on the same batches of 32):
 #
-#   oasis-train --recipe configs/train/oasis-tiny-mock.yaml
+#   torchrun --standalone --nproc_per_node 2 --no-python oasis-train --recipe configs/train/oasis-tiny-mock.yaml
+#
+# Its policy does not solve the suite well enough yet (see the README's Training section), so no checkpoint ships.
 #
 # Demonstration scenes use seeds 1,000,000 .. 1,000,799 and the pointing stage's 5,000,000 on (held out: 6,000,000 on):
 # any evaluation seed range below 1,000,000 is unseen.
@@ -12,18 +13,18 @@ record:
   robot: configs/robot/mock.yaml
   episodes: 800       # scene variety is what makes the policy generalise to new layouts
   seed: 1000000
-  hover_noise_m: 0.04 # the arm held beside the points the expert descends to, then eased back: the final alignment
-                      # a perfect expert never shows (README, Training)
+  hover_noise_m: 0.04 # the arm sent beside the points the expert descends onto, eased back on the way down: the
+                      # final alignment a perfect expert never shows (README, Training)
 dataset: out/mock-demos
 model_config: configs/model/oasis-tiny-mock.yaml
 out: oasis_server/assets/oasis-tiny-mock.safetensors
 pointing:             # first, what a pretrained VLM would bring: which block a colour names (oasis_server/train/pointing.py).
-  robot: configs/robot/mock.yaml  # on the first frames of 1500 scenes, until 0.9 of 200 held-out ones are pointed at
-  steps: 2000                     # (750 steps in three runs), at most 2000; without it the policy never read the colour
-  until: 0.9                      # (README, Training)
+  robot: configs/robot/mock.yaml  # on the first frames of 1500 scenes and a carry frame each, until 0.9 of 200 held-out
+  steps: 2000                     # ones are pointed at (1500 steps), at most 2000; without it the policy never read the
+  until: 0.9                      # colour (README, Training)
   scenes: 1500
 steps: 4000            # 16 of 24 in closed loop after 4000, 13 of 24 after 5000 (one run each; README, Training)
-batch_size: 32
+batch_size: 32        # samples a step, split across torchrun's processes
 lr: 2.0e-3            # the paper's 2e-4 suits a pretrained 1.7B model; this tiny one learns from scratch
 warmup_steps: 200
 traj_weight: 1.0      # lambda; the paper's 0.1 is for a pretrained VLM. From scratch, the camera-frame trajectory

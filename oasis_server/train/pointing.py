@@ -13,6 +13,10 @@ more than 4,000 steps before the look-up appeared; with it, after 500-750 (READM
 The prompts are the suite's instructions (their words added to the word tokenizer of a model trained from scratch),
 one per block, the families in turn: the block is the one the instruction acts on ("stack the {colour} block on the
 {other} block" asks for the first colour, so the order of the words matters, not only which colours appear).
+Each scene also gives one carry frame: the scripted expert has just lifted a block to stack, and the stage points at
+the block to stack it on (the second colour); and a second dense score picks that block's patch for every stack
+prompt, so h3D holds where both blocks of a stack are. From carry frames of held-out scenes, a trained policy's
+8-step trajectory then ended nearest the block to stack on 0.74 of the time, against 0.42 without (README, Training).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from oasis_server.tokenizer import pad_prompts, prompt_ids
 SEED, HELD_OUT_SEED, HELD_OUT = 5_000_000, 6_000_000, 200  # scene seeds no recipe records (1,000,000 and 2,000,000 on)
 LR = 1e-3  # constant, AdamW, gradients clipped at 1 (what benchmarks/grounding.py measured)
 PATCH_WEIGHT = 1.0  # the dense term's weight beside the trajectory's
+POSITION_SLACK = 0.002  # a carry frame is taken this close below the expert's carry height
 
 
 def prompts() -> list[str]:
@@ -67,16 +72,26 @@ class PointingSamples:
     prompts: list[list[int]]
     named: torch.Tensor  # (N, 3) the named block's centre, trajectory camera frame, metres
     named_patch: torch.Tensor  # (N,) int64 the trajectory camera's patch (row-major) that centre projects into
+    target_patch: torch.Tensor  # (N,) int64 the patch of the block to stack on (stack prompts; -1 for the others)
     blocks: list[np.ndarray]  # (n_i, 3) every block of the sample's scene, same frame
+    carrying: torch.Tensor  # (N,) bool: a carry frame (the named block is the one to stack on)
 
     def __len__(self) -> int:
         return len(self.prompts)
 
+    def subset(self, rows: list[int]) -> PointingSamples:
+        return PointingSamples(self.views[rows], self.states[rows], [self.prompts[i] for i in rows], self.named[rows],
+                               self.named_patch[rows], self.target_patch[rows], [self.blocks[i] for i in rows],
+                               self.carrying[rows])  # fmt: skip
+
 
 def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds: range,  # type: ignore[no-untyped-def]
-                   progress=None) -> PointingSamples:  # fmt: skip
-    """First frames of the mock ``robot``'s scenes of ``seeds``; ``normalize_state`` maps (7,) state as training does."""
-    views, states, prompts, named, blocks = [], [], [], [], []
+                   progress=None, carry_frames: bool = True) -> PointingSamples:  # fmt: skip
+    """First frames of the mock ``robot``'s scenes of ``seeds`` (and, with ``carry_frames``, one carry frame each);
+    ``normalize_state`` maps (7,) state as training does."""
+    from oasis_client.robots.mock_scene import MockTask
+
+    views, states, prompts, named, targets, blocks, carrying = [], [], [], [], [], [], []
     camera = next((c for c in robot.config.cameras if c.name == config.trajectory_frame), None)
     if camera is None:
         raise ValueError(f"pointing: the model's trajectory camera {config.trajectory_frame!r} is not one of the mock "
@@ -97,14 +112,62 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
         for k, (color, point) in enumerate(points.items()):
             views.append(frame)
             states.append(state)
-            prompts.append(prompt_ids(tokenizer, prompt_for(colors, k, seed + k, rng), config.prompt))
+            instruction = prompt_for(colors, k, seed + k, rng)
+            prompts.append(prompt_ids(tokenizer, instruction, config.prompt))
             named.append(point)
+            targets.append(stack_target(instruction, points))
             blocks.append(everything)
+            carrying.append(False)
+        if carry_frames and len(colors) > 1:
+            k, other = rng.choice(len(colors), size=2, replace=False)
+            instruction = MockTask("stack", colors[k], target_color=colors[other]).instruction
+            obs = carry_frame(robot, instruction)
+            if obs is not None:
+                views.append(torch.stack([resize_image(obs.images[c], config.image_size) for c in config.cameras]))
+                states.append(torch.from_numpy(normalize_state(obs.state[None, :7].astype(np.float32))[0]))
+                prompts.append(prompt_ids(tokenizer, instruction, config.prompt))
+                named.append(points[colors[other]])  # the block to stack on has not moved
+                targets.append(points[colors[other]])
+                blocks.append(np.stack([(camera_from_base @ np.r_[b.position, 1.0])[:3] for b in robot.scene.blocks]))
+                carrying.append(True)
         if progress is not None:
             progress()
     named_t = torch.tensor(np.array(named), dtype=torch.float32)
-    patches = patch_index(np.array(named), intrinsics, config.image_size, config.featurizer.patch_size)
-    return PointingSamples(torch.stack(views), torch.stack(states), prompts, named_t, torch.from_numpy(patches), blocks)
+    patch = config.featurizer.patch_size
+    patches = patch_index(np.array(named), intrinsics, config.image_size, patch)
+    stacked = np.array([t is not None for t in targets])
+    target_patches = np.full(len(targets), -1, dtype=np.int64)
+    if stacked.any():
+        points_on = np.array([t for t in targets if t is not None])
+        target_patches[stacked] = patch_index(points_on, intrinsics, config.image_size, patch)
+    return PointingSamples(torch.stack(views), torch.stack(states), prompts, named_t, torch.from_numpy(patches),
+                           torch.from_numpy(target_patches), blocks, torch.tensor(carrying))  # fmt: skip
+
+
+def stack_target(instruction: str, points: dict[str, np.ndarray]) -> np.ndarray | None:
+    """Where the block a stack ``instruction`` stacks on is (``points`` per colour); None for other instructions."""
+    from oasis_client.robots.mock_scene import MockTask
+
+    task = MockTask.from_instruction(instruction)
+    return points[task.target_color] if task.family == "stack" and task.target_color else None
+
+
+def carry_frame(robot, instruction: str, max_ticks: int = 100):  # type: ignore[no-untyped-def]
+    """The observation (rendered) once the scripted expert, posed ``instruction`` in the current scene from its start,
+    holds the block at carry height; None if it does not get there in ``max_ticks``."""
+    from oasis_client.robots.mock_expert import CARRY_HEIGHT
+    from oasis_client.safety import Safety
+
+    robot.retask(instruction)
+    safety = Safety(robot.config.safety)
+    for _ in range(max_ticks):
+        obs = robot.get_observation(render=False)
+        if robot.scene.held is not None and obs.pose[2, 3] > CARRY_HEIGHT - POSITION_SLACK:
+            return robot.get_observation()
+        target, gripper = robot.expert_target(obs)
+        pose, safe_gripper, _ = safety.clamp(target, gripper, obs.pose, obs.gripper)
+        robot.send_target(pose, safe_gripper)
+    return None
 
 
 def patch_index(points: np.ndarray, intrinsics: np.ndarray, image_size: int, patch_size: int) -> np.ndarray:
@@ -118,17 +181,26 @@ def patch_index(points: np.ndarray, intrinsics: np.ndarray, image_size: int, pat
 
 class PatchScorer(nn.Module):
     """The dense term: a linear score per token run on the trajectory camera's patch grid (OASIS.patch_token_starts),
-    cross-entropy against the named block's patch. The stage's own; it is not part of the model."""
+    cross-entropy against the named block's patch; and a second score per run against the patch of the block to
+    stack on (stack prompts only, in every frame), so h3D holds where both blocks of a stack are whatever the arm
+    does. The stage's own; it is not part of the model."""
 
     def __init__(self, width: int, runs: int) -> None:
         super().__init__()
         self.heads = nn.ModuleList(nn.Linear(width, 1) for _ in range(runs))
+        self.target_heads = nn.ModuleList(nn.Linear(width, 1) for _ in range(runs))
 
-    def loss(self, h3d: torch.Tensor, starts: list[int], tokens: int, named_patch: torch.Tensor) -> torch.Tensor:
-        """Mean cross-entropy over the runs of h3D (B, L, D) at ``starts`` against ``named_patch`` (B,)."""
-        losses = [F.cross_entropy(head(h3d[:, a : a + tokens]).squeeze(-1), named_patch)
-                  for head, a in zip(self.heads, starts)]  # fmt: skip
-        return torch.stack(losses).mean()
+    def loss(self, h3d: torch.Tensor, starts: list[int], tokens: int, named_patch: torch.Tensor,
+             target_patch: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+        """Mean cross-entropy over the runs of h3D (B, L, D) at ``starts`` against ``named_patch`` (B,), plus the
+        second score's mean against ``target_patch`` (B,; -1 where there is none) where given."""
+        loss = torch.stack([F.cross_entropy(head(h3d[:, a : a + tokens]).squeeze(-1), named_patch)
+                            for head, a in zip(self.heads, starts)]).mean()  # fmt: skip
+        if target_patch is not None and bool((target_patch >= 0).any()):
+            loss = loss + torch.stack([F.cross_entropy(head(h3d[:, a : a + tokens]).squeeze(-1), target_patch,
+                                                       ignore_index=-1)
+                                       for head, a in zip(self.target_heads, starts)]).mean()  # fmt: skip
+        return loss
 
 
 def model_inputs(config: OasisConfig, samples: PointingSamples, rows: list[int], pad_id: int,
@@ -157,6 +229,16 @@ def accuracy(model: torch.nn.Module, config: OasisConfig, samples: PointingSampl
                            for k in range(0, len(rows), 64)]).cpu()  # fmt: skip
     model.train(was_training)
     return nearest_is_named(predicted, samples)
+
+
+@torch.no_grad()
+def carry_accuracy(model: torch.nn.Module, config: OasisConfig, samples: PointingSamples, pad_id: int,
+                   device: torch.device | str = "cpu") -> tuple[float, float] | None:  # fmt: skip
+    """:func:`accuracy` on the carry frames alone (None without any)."""
+    rows = torch.nonzero(samples.carrying).flatten().tolist()
+    if not rows:
+        return None
+    return accuracy(model, config, samples.subset(rows), pad_id, device)
 
 
 def nearest_is_named(predicted: torch.Tensor, samples: PointingSamples) -> tuple[float, float]:

@@ -67,7 +67,7 @@ class TrainConfig:
     model_config: str  # YAML path; ignored when ``init`` gives a checkpoint (its config is used)
     out: str
     steps: int = 2000
-    batch_size: int = 32  # per process
+    batch_size: int = 32  # samples per optimizer step, split evenly across the processes under torchrun
     lr: float = 2e-4
     weight_decay: float = 0.01
     warmup_steps: int | None = None  # None = 5% of steps
@@ -385,6 +385,14 @@ def distributed() -> tuple[int, int, int]:
     return dist.get_rank(), int(os.environ.get("LOCAL_RANK", "0")), world
 
 
+def process_batch(batch_size: int) -> int:
+    """This process's share of a step's ``batch_size`` samples (all of them outside torchrun)."""
+    world = dist.get_world_size() if dist.is_initialized() else 1
+    if batch_size % world:
+        raise ValueError(f"batch_size {batch_size} does not split evenly across {world} processes")
+    return batch_size // world
+
+
 def _batches(sampler: DistributedSampler, batch_size: int, start_step: int):  # type: ignore[no-untyped-def]
     """Index batches from ``start_step`` on: epoch e is the sampler's permutation for e, cut into batches."""
     per_epoch = len(sampler) // batch_size
@@ -432,11 +440,12 @@ def point(cfg: TrainConfig, net: nn.Module, config: OasisConfig, tokenizer: Any,
                disable=not progress or rank != 0, dynamic_ncols=True)  # fmt: skip
     step = 0
     while step < cfg.pointing_steps:
-        rows = torch.randint(0, len(samples), (cfg.batch_size,), generator=order).tolist()
+        rows = torch.randint(0, len(samples), (process_batch(cfg.batch_size),), generator=order).tolist()
         inputs = pointing.model_inputs(config, samples, rows, pad_id, device)
         out = net(*inputs)
         starts = plain.patch_token_starts(inputs[2].shape[1], config.trajectory_frame)
-        dense = scorer.loss(out.h3d, starts, config.tokens_per_image, samples.named_patch[rows].to(device))
+        dense = scorer.loss(out.h3d, starts, config.tokens_per_image, samples.named_patch[rows].to(device),
+                            samples.target_patch[rows].to(device))  # fmt: skip
         loss = pointing.pointing_loss(out.trajectory, samples.named[rows].to(device), scale)
         optimizer.zero_grad(set_to_none=True)
         (loss + pointing.PATCH_WEIGHT * dense).backward()
@@ -461,6 +470,10 @@ def point(cfg: TrainConfig, net: nn.Module, config: OasisConfig, tokenizer: Any,
         print(f"point: after {step} steps, on {pointing.HELD_OUT} held-out scenes the trajectory lies nearest the named "
               f"block {hits:.2f} of the time (chance {pointing.chance(held_out):.2f}), {100 * error:.1f} cm from it",
               file=stream, flush=True)  # fmt: skip
+        carry = pointing.carry_accuracy(plain, config, held_out, pad_id, device)
+        if carry is not None:
+            print(f"point: on the {int(held_out.carrying.sum())} carry frames among them (the block to stack on) "
+                  f"{carry[0]:.2f}, {100 * carry[1]:.1f} cm from it", file=stream, flush=True)  # fmt: skip
 
 
 def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) -> TrainResult:
@@ -468,6 +481,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
     started = time.perf_counter()
     rank, local_rank, world = distributed()
     device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    process_batch(cfg.batch_size)  # a batch that does not split fails before any work
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed + rank)
@@ -534,7 +548,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
 
     def index_batches(data: DemonstrationDataset, first: int):  # type: ignore[no-untyped-def]
         sampler = DistributedSampler(data, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)
-        return _batches(sampler, cfg.batch_size, first)
+        return _batches(sampler, process_batch(cfg.batch_size), first)
 
     batches = index_batches(dataset, max(0, start_step - cfg.pretrain_steps))
     if pretrain is not None:
@@ -592,7 +606,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
             "pretrain_dataset": Path(cfg.pretrain_dataset).name if cfg.pretrain_dataset else None,
             "pretrain_steps": cfg.pretrain_steps,
             "steps": cfg.steps,
-            "batch_size": cfg.batch_size * world,
+            "batch_size": cfg.batch_size,
             "lr": cfg.lr,
             "warmup_steps": cfg.warmup,
             "traj_weight": traj_weight,
