@@ -5,12 +5,13 @@ on the same unseen episodes, beside the scripted expert and the zero-action poli
 Prints success per task family side by side (and the training loss / time of each variant).
 
     python benchmarks/ablation.py [--recipe configs/train/oasis-tiny-mock.yaml] [--steps N] [--episodes 30]
-                                  [--mode stream|sync]
+                                  [--mode stream|sync] [--oasis CKPT]
 
 The recipe's ``record:`` block records the demonstrations first if its dataset does not exist yet. Training
 state goes to --work (default: a temporary directory). A recipe's pointing stage supervises the trajectory, which
 *w/o Traj.* does not have: that variant trains on the demonstrations for as many more steps instead, so both take
-the same number of optimizer steps.
+the same number of optimizer steps. ``--oasis CKPT`` takes OASIS as that checkpoint, trained by the same recipe (the
+one ``oasis-train --recipe`` wrote), instead of training it again: half the time.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
 from oasis_client.robots.mock_eval import format_table
 
+from oasis_server.checkpoint import load_checkpoint
+from oasis_server.policy import Policy
 from oasis_server.train.evaluate import evaluate_with_baselines
 from oasis_server.train.recipe import load_recipe, prepare_datasets
 from oasis_server.train.trainer import train
@@ -44,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", choices=["stream", "sync"], default="stream",
                         help="chunk execution: stream (a chunk every tick, like oasis-robot run) or sync (default stream)")
     parser.add_argument("--work", help="directory for the training state (default: a temporary one)")
+    parser.add_argument("--oasis", metavar="CKPT", help="OASIS as this checkpoint of the same recipe, not trained again")
     args = parser.parse_args(argv)
 
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="oasis-ablation-"))
@@ -55,7 +59,16 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(base.threads or torch.get_num_threads())
 
     policies, notes = {}, []
+    if args.oasis:
+        policies["OASIS"] = Policy.from_checkpoint(args.oasis, device="cpu", dtype="float32")
+        train_meta = load_checkpoint(args.oasis).train
+        if train_meta.get("dataset") != Path(base.dataset).name or train_meta.get("steps") != base.steps:
+            parser.error(f"--oasis {args.oasis} was not trained by this recipe (dataset {train_meta.get('dataset')}, "
+                         f"{train_meta.get('steps')} steps)")
+        notes.append(f"OASIS: {args.oasis}, final loss {train_meta.get('final_loss', float('nan')):.4f}")
     for label, variant in VARIANTS.items():
+        if label in policies:
+            continue
         cfg = dataclasses.replace(base, variant=variant, out=str(work / f"{variant}.safetensors"))
         if variant == "no_traj" and cfg.pointing_steps:
             cfg = dataclasses.replace(cfg, steps=cfg.steps + cfg.pointing_steps, pointing_steps=0, pointing_robot=None)

@@ -5,6 +5,8 @@
 #
 #   torchrun --standalone --nproc_per_node 2 --no-python oasis-train --recipe configs/train/oasis-tiny-mock.yaml
 #
+# (26 minutes here from nothing).
+#
 # Its policy does not solve the suite well enough yet (see the README's Training section), so no checkpoint ships.
 #
 # Demonstration scenes use seeds 1,000,000 .. 1,000,799 and the pointing stage's 5,000,000 on (held out: 6,000,000 on):
@@ -23,7 +25,7 @@ pointing:             # first, what a pretrained VLM would bring: which block a 
   steps: 2000                     # ones are pointed at (1500 steps), at most 2000; without it the policy never read the
   until: 0.9                      # colour (README, Training)
   scenes: 1500
-steps: 4000            # 16 of 24 in closed loop after 4000, 13 of 24 after 5000 (one run each; README, Training)
+steps: 4000            # closed loop 28 and 31 of 50 (two runs of this recipe; README, Training)
 batch_size: 32        # samples a step, split across torchrun's processes
 lr: 2.0e-3            # the paper's 2e-4 suits a pretrained 1.7B model; this tiny one learns from scratch
 warmup_steps: 200

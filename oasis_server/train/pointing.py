@@ -16,8 +16,8 @@ one per block, the families in turn: the block is the one the instruction acts o
 Each scene also gives one carry frame: the scripted expert has just lifted a block to stack, and the stage points at
 the block to stack it on (the second colour); and a second dense score picks that block's patch for every stack
 prompt, so h3D holds where both blocks of a stack are. From carry frames of held-out scenes, a trained policy's
-8-step trajectory then ended nearest the block to stack on 0.74 of the time, against 0.42 without (README, Training).
-"""
+8-step trajectory ended nearest the block to stack on 0.74 of the time with carry frames, 0.42 without (README,
+Training)."""
 
 from __future__ import annotations
 
