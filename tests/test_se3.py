@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from oasis_client import se3
@@ -88,6 +88,7 @@ def test_log_near_pi_keeps_the_axis_sign(rotvec: np.ndarray) -> None:
 
 
 @given(unit_axes())
+@example(np.array([0.52615602, 0.60131516, -0.60131516]))  # two components of equal size (a CI run found it)
 def test_log_at_exactly_pi(axis: np.ndarray) -> None:
     rot = se3.so3_exp(math.pi * axis)
     logged = se3.so3_log(rot)
@@ -96,7 +97,8 @@ def test_log_at_exactly_pi(axis: np.ndarray) -> None:
     assert np.allclose(logged, math.pi * axis, atol=1e-7) or np.allclose(logged, -math.pi * axis, atol=1e-7)
     # +pi*a and -pi*a are the same rotation: the result must not depend on which one was given.
     np.testing.assert_allclose(se3.so3_log(se3.so3_exp(-math.pi * axis)), logged, atol=1e-7)
-    assert logged[np.argmax(np.abs(logged))] > 0
+    largest = np.abs(logged) >= np.abs(logged).max() - 1e-9  # components that tie (|a_i| = |a_j|) may be either
+    assert np.any(logged[largest] > 0)
 
 
 def test_log_of_half_turns_about_coordinate_axes() -> None:
