@@ -88,8 +88,8 @@ def test_log_near_pi_keeps_the_axis_sign(rotvec: np.ndarray) -> None:
 
 
 @given(unit_axes())
-@example(np.array([0.52615602, 0.60131516, -0.60131516]))  # two components of equal size (a CI run found it)
-def test_log_at_exactly_pi(axis: np.ndarray) -> None:
+@example(np.array([0.52615602, 0.60131516, -0.60131516]) / np.linalg.norm([0.52615602, 0.60131516, 0.60131516]))
+def test_log_at_exactly_pi(axis: np.ndarray) -> None:  # (the example: two components of equal size, from a CI run)
     rot = se3.so3_exp(math.pi * axis)
     logged = se3.so3_log(rot)
     np.testing.assert_allclose(np.linalg.norm(logged), math.pi, atol=1e-12)
