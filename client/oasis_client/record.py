@@ -230,15 +230,30 @@ def _scene_results(robot: MockRobot, jobs: Iterator[SceneJob], workers: int) -> 
     import multiprocessing
 
     # spawn, not fork: the caller may hold threads (torch's) that a forked child would inherit stuck.
-    context = multiprocessing.get_context("spawn")
-    with context.Pool(workers, initializer=_start_worker, initargs=(robot.config,)) as pool:
-        pending: deque = deque()  # type: ignore[type-arg]
+    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_start_worker, initargs=(robot.config,))
+    pending: deque = deque()  # type: ignore[type-arg]
+    orderly = False
+    try:
         for job in jobs:
             pending.append(pool.apply_async(_record_scene_in_worker, (job,)))
             if len(pending) >= 2 * workers:
                 yield pending.popleft().get()
         while pending:
             yield pending.popleft().get()
+        orderly = True
+    except GeneratorExit:
+        # The caller has what it needs. Terminating busy workers can hang the pool (one killed while it holds the
+        # result queue's lock), so the scenes under way finish first.
+        for task in pending:
+            task.wait()
+        orderly = True
+        raise
+    finally:
+        if orderly:
+            pool.close()
+        else:
+            pool.terminate()  # an error or Ctrl-C: stop at once
+        pool.join()
 
 
 def record_episodes(
