@@ -69,9 +69,11 @@ def main(argv: list[str] | None = None) -> int:
     for label, variant in VARIANTS.items():
         if label in policies:
             continue
-        cfg = dataclasses.replace(base, variant=variant, out=str(work / f"{variant}.safetensors"))
-        if variant == "no_traj" and cfg.pointing_steps:
-            cfg = dataclasses.replace(cfg, steps=cfg.steps + cfg.pointing_steps, pointing_steps=0, pointing_robot=None)
+        changes: dict[str, object] = {"variant": variant, "out": str(work / f"{variant}.safetensors")}
+        if variant == "no_traj" and base.pointing_steps:  # in one replace: TrainConfig refuses no_traj with pointing
+            changes.update(steps=base.steps + base.pointing_steps, pointing_steps=0, pointing_robot=None,
+                           pointing_until=0.0)  # fmt: skip
+        cfg = dataclasses.replace(base, **changes)  # type: ignore[arg-type]
         print(f"training {label} ({cfg.pointing_steps} pointing steps, then {cfg.steps})", file=sys.stderr)
         result = train(cfg)
         policies[label] = result.policy()
