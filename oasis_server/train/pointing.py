@@ -50,17 +50,17 @@ def prompts() -> list[str]:
     return asked
 
 
-def prompt_for(colors: list[str], k: int, turn: int, rng: np.random.Generator) -> str:
-    """An instruction that acts on block ``k`` of a scene with blocks ``colors``: put, push and stack by ``turn``."""
+def prompt_for(colors: list[str], k: int, turn: int, rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    """A task (MockTask) that acts on block ``k`` of a scene with blocks ``colors``: put, push and stack by ``turn``."""
     from oasis_client.robots.mock_scene import DIRECTIONS, MockTask
 
     family = ("put_in_bowl", "push", "stack")[turn % 3] if len(colors) > 1 else "put_in_bowl"
     if family == "push":
-        return MockTask("push", colors[k], direction=str(rng.choice(list(DIRECTIONS)))).instruction
+        return MockTask("push", colors[k], direction=str(rng.choice(list(DIRECTIONS))))
     if family == "stack":
         others = [c for c in colors if c != colors[k]]
-        return MockTask("stack", colors[k], target_color=str(rng.choice(others))).instruction
-    return MockTask("put_in_bowl", colors[k]).instruction
+        return MockTask("stack", colors[k], target_color=str(rng.choice(others)))
+    return MockTask("put_in_bowl", colors[k])
 
 
 @dataclass
@@ -112,10 +112,10 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
         for k, (color, point) in enumerate(points.items()):
             views.append(frame)
             states.append(state)
-            instruction = prompt_for(colors, k, seed + k, rng)
-            prompts.append(prompt_ids(tokenizer, instruction, config.prompt))
+            task = prompt_for(colors, k, seed + k, rng)
+            prompts.append(prompt_ids(tokenizer, task.instruction, config.prompt))
             named.append(point)
-            targets.append(stack_target(instruction, points))
+            targets.append(points[task.target_color] if task.family == "stack" else None)
             blocks.append(everything)
             carrying.append(False)
         if carry_frames and len(colors) > 1:
@@ -142,14 +142,6 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
         target_patches[stacked] = patch_index(points_on, intrinsics, config.image_size, patch)
     return PointingSamples(torch.stack(views), torch.stack(states), prompts, named_t, torch.from_numpy(patches),
                            torch.from_numpy(target_patches), blocks, torch.tensor(carrying))  # fmt: skip
-
-
-def stack_target(instruction: str, points: dict[str, np.ndarray]) -> np.ndarray | None:
-    """Where the block a stack ``instruction`` stacks on is (``points`` per colour); None for other instructions."""
-    from oasis_client.robots.mock_scene import MockTask
-
-    task = MockTask.from_instruction(instruction)
-    return points[task.target_color] if task.family == "stack" and task.target_color else None
 
 
 def carry_frame(robot, instruction: str, max_ticks: int = 100):  # type: ignore[no-untyped-def]
