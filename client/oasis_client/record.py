@@ -221,11 +221,12 @@ def record_scene(robot: MockRobot, job: SceneJob) -> SceneEpisodes:
     return episodes
 
 
-def _scene_results(robot: MockRobot, jobs: Iterator[SceneJob], workers: int) -> Iterator[SceneEpisodes]:
-    """``record_scene`` of each job, in order; with ``workers`` > 1 in that many processes, a few scenes ahead."""
+def _scene_results(robot: MockRobot, jobs: Iterator[SceneJob],
+                   workers: int) -> Iterator[tuple[SceneJob, SceneEpisodes]]:  # fmt: skip
+    """Each job with its ``record_scene``, in order; with ``workers`` > 1 in that many processes, a few scenes ahead."""
     if workers == 1:
         for job in jobs:
-            yield record_scene(robot, job)
+            yield job, record_scene(robot, job)
         return
     import multiprocessing
 
@@ -235,16 +236,18 @@ def _scene_results(robot: MockRobot, jobs: Iterator[SceneJob], workers: int) -> 
     orderly = False
     try:
         for job in jobs:
-            pending.append(pool.apply_async(_record_scene_in_worker, (job,)))
+            pending.append((job, pool.apply_async(_record_scene_in_worker, (job,))))
             if len(pending) >= 2 * workers:
-                yield pending.popleft().get()
+                done, task = pending.popleft()
+                yield done, task.get()
         while pending:
-            yield pending.popleft().get()
+            done, task = pending.popleft()
+            yield done, task.get()
         orderly = True
     except GeneratorExit:
         # The caller has what it needs. Terminating busy workers can hang the pool (one killed while it holds the
         # result queue's lock), so the scenes under way finish first.
-        for task in pending:
+        for _, task in pending:
             task.wait()
         orderly = True
         raise
@@ -308,11 +311,10 @@ def record_episodes(
                     f"the scripted expert failed {summary.failed} of {attempt} episodes: "
                     f"stopping before {episodes} successes"
                 )
-            scene_seed = seed + scenes_tried
-            family = families[scenes_tried % len(families)]
+            job, scene = next(results)
             scenes_tried += 1
             saved = 0
-            for instruction, k, ticks in next(results):
+            for instruction, k, ticks in scene:
                 if summary.episodes == episodes:
                     break
                 attempt += 1
@@ -321,12 +323,12 @@ def record_episodes(
                     continue
                 for images, state, action in ticks:
                     writer.add_frame(images, state, action)
-                meta = {"success": True, "seed": scene_seed, "family": family, "scene_task": k}
+                meta = {"success": True, "seed": job.seed, "family": job.family, "scene_task": k}
                 writer.save_episode(instruction, meta)
                 saved += 1
                 summary.episodes += 1
                 summary.frames += len(ticks)
-                summary.per_family[family] += 1
+                summary.per_family[job.family] += 1
                 if progress:
                     rate = summary.episodes / (time.perf_counter() - started)
                     eta = (episodes - summary.episodes) / rate
