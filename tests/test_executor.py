@@ -336,6 +336,29 @@ def test_gripper_is_debounced_through_the_executor():
     assert grippers == [0.0, 0.0, 1.0, 1.0]
 
 
+def test_stream_gripper_is_the_vote_of_every_live_chunk():
+    """A policy standing at its grasp point that says "close next tick" at every re-plan: the newest chunk's first
+    step never closes, but the chunks before it planned the close for this tick, and their vote makes it."""
+    ex = executor()
+    grippers = []
+    for k in range(6):
+        chunk = make_chunk(k, t=k * DT, velocity=(0, 0, 0))
+        chunk.targets[1:, 6] = 1.0  # step 0 open, then closed
+        assert ex.add_chunk(chunk, now=k * DT + 0.01) is None
+        out = ex.tick((k + 1) * DT, HOME, current_gripper=0.0)
+        assert isinstance(out, Command) and out.contributions[-1].seq == k
+        grippers.append(out.gripper)
+    # Tick k+1 hears chunk k (open) and chunks 0..k-1 (closed): the mean reaches the close threshold (0.5) on the
+    # second tick. Under the newest chunk alone it would stay open for good.
+    assert grippers == [0.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    # A chunk that turns the plan round outvotes nothing on its own: the two before it still plan closed.
+    ex = executor()
+    for k, gripper in enumerate([1.0, 1.0, 0.0]):
+        ex.add_chunk(make_chunk(k, t=k * DT, velocity=(0, 0, 0), gripper=gripper), now=k * DT + 0.01)
+        out = ex.tick((k + 1) * DT, HOME, current_gripper=0.0)
+    assert out.gripper == 1.0
+
+
 def test_chunk_from_message_and_invalid_settings():
     message = {
         "type": "chunk", "seq": 4, "t": 1.5, "epoch": 2, "actions": np.zeros((8, 7), np.float32),

@@ -5,10 +5,10 @@ the ``k+1``-th control tick after ``t`` (tick time ``t + (k+1)/control_hz`` when
 indexed by *measured* consumption: on arrival the executor counts the ticks that already ran since the capture
 and skips that many steps, then every tick consumes exactly one, so loop jitter never skips or repeats a step.
 
-Modes: ``stream`` (newest chunk wins, cross-faded in), ``sync`` (execute a whole chunk, then ask: the paper's
-evaluation mode), ``ensemble`` (ACT temporal ensembling). All blending is on absolute SE(3) targets, each taken
-from its own chunk's anchor (lerp + slerp), never on relative actions. Every command passes
-:meth:`Safety.clamp`; anything doubtful becomes a :class:`Hold` that says why.
+Modes: ``stream`` (newest chunk wins, cross-faded in; the gripper is the vote of every live chunk), ``sync``
+(execute a whole chunk, then ask: the paper's evaluation mode), ``ensemble`` (ACT temporal ensembling). All
+blending is on absolute SE(3) targets, each taken from its own chunk's anchor (lerp + slerp), never on relative
+actions. Every command passes :meth:`Safety.clamp`; anything doubtful becomes a :class:`Hold` that says why.
 
 Runner loop (one tick)::
 
@@ -125,7 +125,7 @@ class _Fade:
         pose = se3.interpolate(src_pose, dst_pose, alpha)
         parts = tuple(Contribution(p.seq, p.step, p.weight * (1 - alpha)) for p in src_parts)
         parts += tuple(Contribution(p.seq, p.step, p.weight * alpha) for p in dst_parts)
-        # The gripper is not blended: it is binary, and the newest chunk knows best when to grasp.
+        # The gripper is not blended here: stream takes it from every live chunk's vote (ChunkExecutor._gripper_vote).
         return pose, dst_gripper, parts
 
 
@@ -183,6 +183,7 @@ class ChunkExecutor:
         self._plan: _Plan | None = None  # stream
         self._newest: _LiveChunk | None = None  # stream: the chunk that wins
         self._ensemble: list[_LiveChunk] = []
+        self._votes: list[_LiveChunk] = []  # stream: every live chunk, for the gripper
         self._sync = _SyncState()
         self._rejected: str | None = None  # a bad chunk arrived: hold until a good one does
         self._stopped: str | None = None  # why the last hold dropped the plans (repeated until a fresh chunk)
@@ -242,6 +243,7 @@ class ChunkExecutor:
             else:
                 self._plan = live
             self._newest = live
+            self._votes.append(self._live(chunk, elapsed))
         else:
             self._ensemble.append(live)
         return None
@@ -279,6 +281,7 @@ class ChunkExecutor:
         self._plan = None
         self._newest = None
         self._ensemble = []
+        self._votes = []
         self._sync.running = None
         self._sync.settle = None
 
@@ -320,10 +323,24 @@ class ChunkExecutor:
             return self._still_holding()
         if self._newest.next_step >= self.chunk_size:
             return self._hold(f"chunk past horizon: seq {self._newest.chunk.seq} has no step left")
-        pose, gripper, parts = self._plan.target()
+        pose, _, parts = self._plan.target()
         note = f"crossfade {self._plan.ticks + 1}/{self._plan.steps}" if isinstance(self._plan, _Fade) else ""
         self._plan = _advance(self._plan)
-        return self._command(pose, gripper, parts, current_pose, current_gripper, note)
+        return self._command(pose, self._gripper_vote(), parts, current_pose, current_gripper, note)
+
+    def _gripper_vote(self) -> float:
+        """This tick's gripper in stream: the mean of what every live chunk planned for it (Safety binarises it).
+
+        Not the newest chunk's alone: a policy that re-plans every tick can stand at its grasp point predicting
+        "close next tick" at every re-plan, and the newest chunk's first step then never closes (seen in closed loop
+        on the mock: the arm stood beside its block until the episode ran out). The chunks before it planned the
+        close for this tick, and their vote makes it.
+        """
+        self._votes = [live for live in self._votes if live.next_step < self.chunk_size]
+        gripper = float(np.mean([live.grippers[live.next_step] for live in self._votes]))
+        for live in self._votes:
+            live.next_step += 1
+        return gripper
 
     def _tick_ensemble(self, current_pose: np.ndarray, current_gripper: float | None) -> Command | Hold:
         self._ensemble = [live for live in self._ensemble if live.next_step < self.chunk_size]
