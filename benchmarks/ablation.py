@@ -5,7 +5,7 @@ on the same unseen episodes, beside the scripted expert and the zero-action poli
 Prints success per task family side by side (and the training loss / time of each variant).
 
     python benchmarks/ablation.py [--recipe configs/train/oasis-tiny-mock.yaml] [--steps N] [--episodes 30]
-                                  [--mode stream|sync] [--oasis CKPT]
+                                  [--mode stream|sync|ensemble] [--oasis CKPT]
 
 The recipe's ``record:`` block records the demonstrations first if its dataset does not exist yet. Training
 state goes to --work (default: a temporary directory). A recipe's pointing stage supervises the trajectory, which
@@ -23,6 +23,7 @@ import tempfile
 from pathlib import Path
 
 import torch
+from oasis_client.executor import MODES
 from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
 from oasis_client.robots.mock_eval import format_table
@@ -44,8 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=30, help="closed-loop episodes per policy")
     parser.add_argument("--seed", type=int, default=900_000, help="first evaluation scene seed (unseen in training)")
     parser.add_argument("--robot", default=str(REPO / "configs/robot/mock.yaml"), help="robot config to evaluate on")
-    parser.add_argument("--mode", choices=["stream", "sync"], default="stream",
-                        help="chunk execution: stream (a chunk every tick, like oasis-robot run) or sync (default stream)")
+    parser.add_argument("--mode", choices=MODES, default="stream",
+                        help="chunk execution: stream (a chunk every tick, like oasis-robot run), sync or ensemble "
+                             "(default stream)")
     parser.add_argument("--work", help="directory for the training state (default: a temporary one)")
     parser.add_argument("--oasis", metavar="CKPT", help="OASIS as this checkpoint of the same recipe, not trained again")
     args = parser.parse_args(argv)

@@ -18,7 +18,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TextIO
 
-from oasis_client.executor import Chunk, ChunkExecutor, Command, Mode
+from oasis_client.executor import MODES, Chunk, ChunkExecutor, Command, Mode
 from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
 from oasis_client.robots.mock_eval import (
@@ -145,7 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = mock_policy_parser("Closed-loop success on the mock suite, beside the baselines.")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0, help="scene seed of the first episode")
-    parser.add_argument("--mode", choices=["sync", "stream"], default="sync", help="chunk execution (default sync)")
+    parser.add_argument("--mode", choices=MODES, default="sync", help="chunk execution (default sync)")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
