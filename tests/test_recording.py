@@ -246,7 +246,7 @@ def test_record_rejects_negative_noise(tmp_path: Path) -> None:
         record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "d", seed=0, hover_noise_m=-0.01)
 
 
-def test_hover_offsets_show_the_gripper_beside_its_target_on_the_way_down(tmp_path: Path) -> None:
+def test_hover_offsets_show_the_gripper_beside_its_target_on_the_way_down_and_at_the_bottom(tmp_path: Path) -> None:
     config = _small_mock_config()
     hover = record_episodes(MockRobot(config, seed=3), 6, tmp_path / "hover", seed=500, progress=False,
                             hover_noise_m=0.04)  # fmt: skip
@@ -264,6 +264,11 @@ def test_hover_offsets_show_the_gripper_beside_its_target_on_the_way_down(tmp_pa
     assert np.all(ds.commanded[offset_frames, 2] <= ds.commanded[offset_frames - 1, 2])
     assert np.allclose(ds.commanded[offset_frames, :2], ds.commanded[offset_frames - 1, :2])
     assert np.any(ds.commanded[offset_frames, 2] < ds.commanded[offset_frames - 1, 2])
+    # At the bottom the offset is still there (the command has stopped, at grasp or release height), and the expert
+    # changes the gripper only once the arm is back on its point.
+    at_bottom = offset_frames[ds.commanded[offset_frames, 2] == ds.commanded[offset_frames - 1, 2]]
+    assert len(at_bottom) >= 3 and np.all(ds.commanded[at_bottom, 2] < 0.12)
+    np.testing.assert_array_equal(ds.actions[at_bottom, 0, 6], ds.actions[at_bottom - 1, 0, 6])
     # The commands stay the expert's own pace, and the first action from an offset frame leads back onto the line.
     steps = np.linalg.norm(np.diff(ds.commanded[:, :3], axis=0), axis=1)[same_episode]
     assert steps.max() <= config.adapter["expert_speed_m_s"] / config.control_hz + 1e-6

@@ -18,6 +18,7 @@ import safetensors.torch
 import torch
 import yaml
 from oasis_client import se3
+from oasis_client.record import RECORDER_VERSION
 from oasis_client.recording import DatasetWriter
 from oasis_client.robots.base import CameraConfig, RobotConfig
 from oasis_client.robots.mock import MockRobot
@@ -443,6 +444,14 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
     with pytest.raises(ValueError, match=r"demos was recorded with other record: settings than the recipe's "
                                          r"\(hover_noise_m\): delete it"):
         prepare_dataset(cfg.dataset, dataclasses.replace(record, hover_noise_m=0.03), progress=False)
+    info = Path(cfg.dataset) / "meta" / "info.json"
+    meta = json.loads(info.read_text())
+    assert meta["oasis"]["recording"]["recorder"] == RECORDER_VERSION
+    meta["oasis"]["recording"].pop("recorder")  # as an older recorder wrote it
+    info.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=rf"demos was recorded by an older recorder \(version 1, this one is "
+                                         rf"{RECORDER_VERSION}\) .*: delete it"):
+        prepare_dataset(cfg.dataset, record, progress=False)
     # oasis-train says so in one line and exits 2, like any other usage error.
     from oasis_server.cli import train_main
 

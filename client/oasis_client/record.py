@@ -41,6 +41,9 @@ from oasis_client.safety import Safety
 
 # Ticks the scene keeps running after success, so the final frames show the task done and the arm at rest.
 SETTLE_TICKS = 4
+# Stored with every dataset and compared by oasis-train's recipe check: raised whenever the same record settings
+# come to give other demonstrations (2: hover offsets kept to the bottom of each descent).
+RECORDER_VERSION = 2
 PUSH_HEIGHT_MAX = 2 * BLOCK_SIZE  # a closing or closed gripper below this is pushing
 
 
@@ -92,12 +95,17 @@ class Perturbation:
 class HoverOffset:
     """Misses on the way down: when the expert leaves a hover point to descend (onto a block to grasp or push, into
     the bowl, onto the block to stack on), with probability ``probability`` the arm is sent a horizontal offset of
-    ``min_share``..1 x ``max_m`` beside the expert's command, which then eases back (by ``ease`` a tick) while the
-    expert goes on down. The frames show the gripper beside its target, seen from the wrist at close range, and the
-    way onto it while descending: the final alignment that demonstrations from a perfect expert never show.
+    ``min_share``..1 x ``max_m`` beside the expert's command. The offset is kept while the expert goes on down and
+    eases back (by ``ease`` a tick) once the command stops descending, so the expert, which waits at the bottom for
+    the arm, grasps, releases or pushes only once it is there. The frames show the gripper beside its target on the
+    way down and at the bottom, seen from the wrist at close range, and the way onto it: the final alignment that
+    demonstrations from a perfect expert never show. The caller says which axes of the offset to keep on each tick
+    (a push keeps only the one across its direction: along it, closed fingers would come down on the block).
 
     Not above the point: an offset there, with the expert waiting until the arm was back before it went down, taught
     the policy to wait above its target for an alignment finer than it can see (it hovered there, never descending).
+    And not only on the way down: offsets eased back before the bottom never showed the arm beside its block at grasp
+    height, and a policy that arrived there 2-4 cm off stayed, its chunks saying "close next tick" at every re-plan.
     """
 
     def __init__(self, max_m: float, rng: np.random.Generator, probability: float = 0.75, min_share: float = 0.3,
@@ -110,8 +118,9 @@ class HoverOffset:
         self.offset = np.zeros(3)
         self._was_hovering = False
 
-    def step(self, hovering: bool) -> np.ndarray:
-        """The offset (3,) to add to this tick's target position; ``hovering``: the expert commands a hover point."""
+    def step(self, hovering: bool, keep: np.ndarray | None = None) -> np.ndarray:
+        """The offset (3,) to add to this tick's target position; ``hovering``: the expert commands a hover point;
+        ``keep``: (3,) bools, the axes of the offset kept this tick (the rest ease back; default: all ease)."""
         leaving = self._was_hovering and not hovering
         self._was_hovering = hovering
         if leaving and self.rng.random() < self.probability:
@@ -119,7 +128,8 @@ class HoverOffset:
             radius = self.rng.uniform(self.min_share, 1.0) * self.max_m
             self.offset = np.array([radius * np.cos(angle), radius * np.sin(angle), 0.0])
         else:
-            self.offset = (1.0 - self.ease) * self.offset
+            kept = np.zeros(3, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+            self.offset = np.where(kept, self.offset, (1.0 - self.ease) * self.offset)
         return self.offset
 
 
@@ -134,6 +144,7 @@ def run_expert_episode(
     ticks = []
     settle = 0
     previous: np.ndarray | None = None
+    hover_previous_z: float | None = None
     while not robot.episode_over and settle < SETTLE_TICKS:
         obs = robot.get_observation()
         target, gripper = robot.expert_target(obs)
@@ -148,8 +159,12 @@ def run_expert_episode(
             target = target.copy()
             target[:3, 3] += perturbation.step(travelling)
         if hover is not None:
+            descending = hover_previous_z is not None and target[2, 3] < hover_previous_z - 1e-6
+            hover_previous_z = float(target[2, 3])
+            pushing = gripper >= GRIPPER_HALF_CLOSED and robot.scene.held is None  # pushes run along y
+            keep = np.array([descending, descending and not pushing, False])
             target = target.copy()
-            target[:3, 3] += hover.step(robot.expert_hovering)
+            target[:3, 3] += hover.step(robot.expert_hovering, keep)
         pose, safe_gripper, _ = safety.clamp(target, gripper, obs.pose, obs.gripper)
         robot.send_target(pose, safe_gripper)
         if robot.success():
@@ -299,7 +314,8 @@ def record_episodes(
                             per_family={family: 0 for family in families})  # fmt: skip
     robot.connect()
     attempt = scenes_tried = 0
-    recording = {"noise_m": noise_m, "hover_noise_m": hover_noise_m, "tasks_per_scene": tasks_per_scene}
+    recording = {"noise_m": noise_m, "hover_noise_m": hover_noise_m, "tasks_per_scene": tasks_per_scene,
+                 "recorder": RECORDER_VERSION}  # fmt: skip
     jobs = (SceneJob(seed + j, families[j % len(families)], tasks_per_scene, noise_m, hover_noise_m)
             for j in itertools.count())  # fmt: skip
     with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot,

@@ -135,7 +135,7 @@ def load_recipe(path: str | None, overrides: dict[str, Any],
 
 def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = True) -> Path:
     """Record the recipe's mock demonstrations into ``dataset`` unless a dataset already exists there."""
-    from oasis_client.record import record_episodes
+    from oasis_client.record import RECORDER_VERSION, record_episodes
     from oasis_client.robots.base import RobotConfig
     from oasis_client.robots.mock import MockRobot
 
@@ -175,6 +175,12 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
             raise ValueError(
                 f"{root} was recorded with other record: settings than the recipe's ({', '.join(changed)}): delete "
                 "it or point --dataset elsewhere"
+            )
+        version = (made or {}).get("recorder", 1)
+        if version != RECORDER_VERSION:
+            raise ValueError(
+                f"{root} was recorded by an older recorder (version {version}, this one is {RECORDER_VERSION}) and "
+                "holds other demonstrations than the recipe's: delete it or point --dataset elsewhere"
             )
         return root
     if record.image_size is not None:
