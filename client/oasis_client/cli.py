@@ -101,8 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="push the arm off the expert's path by up to this much now and then, recording the "
                         "expert's corrections (DART-style; train with --pose-source action; default 0)")  # fmt: skip
     record.add_argument("--hover-noise", type=float, default=0.0, metavar="METRES",
-                        help="over the points the expert descends to, hold the arm up to this far beside them now "
-                        "and then, recording the way back (train with --pose-source action; default 0)")  # fmt: skip
+                        help="send the arm up to this far beside the points the expert descends onto now and "
+                        "then, kept to the bottom, recording the way back (train with --pose-source action; "
+                        "default 0)")  # fmt: skip
     record.add_argument("--tasks-per-scene", type=int, default=1, metavar="K",
                         help="record each scene K times with K different tasks of its family, from the same start "
                         "pose, so the instruction is what tells them apart (default 1)")  # fmt: skip

@@ -15,8 +15,8 @@ record:
   robot: configs/robot/mock.yaml
   episodes: 800       # scene variety is what makes the policy generalise to new layouts
   seed: 1000000
-  hover_noise_m: 0.04 # the arm sent beside the points the expert descends onto, eased back on the way down: the
-                      # final alignment a perfect expert never shows (README, Training)
+  hover_noise_m: 0.04 # the arm sent beside the points the expert descends onto, kept there to the bottom, then
+                      # eased back: the final alignment a perfect expert never shows (README, Training)
 dataset: out/mock-demos
 model_config: configs/model/oasis-tiny-mock.yaml
 out: oasis_server/assets/oasis-tiny-mock.safetensors
@@ -25,7 +25,7 @@ pointing:             # first, what a pretrained VLM would bring: which block a 
   steps: 2000                     # ones are pointed at (1500 steps), at most 2000; without it the policy never read the
   until: 0.9                      # colour (README, Training)
   scenes: 1500
-steps: 4000            # closed loop 28 and 31 of 50 (two runs of this recipe; README, Training)
+steps: 4000            # closed loop 41 of 50 (one run of this recipe, one process; README, Training)
 batch_size: 32        # samples a step, split across torchrun's processes
 lr: 2.0e-3            # the paper's 2e-4 suits a pretrained 1.7B model; this tiny one learns from scratch
 warmup_steps: 200
