@@ -333,8 +333,9 @@ class ChunkExecutor:
 
         Not the newest chunk's alone: a policy that re-plans every tick can stand at its grasp point predicting
         "close next tick" at every re-plan, and the newest chunk's first step then never closes (seen in closed loop
-        on the mock: the arm stood beside its block until the episode ran out). The chunks before it planned the
-        close for this tick, and their vote makes it.
+        on the mock: the arm stood beside its block until the episode ran out; at the release point the same with
+        "open next tick"). The chunks before it planned the change for this tick, and their vote makes it. An equal
+        vote: with each older chunk counting half the next one, the stand-still came back.
         """
         self._votes = [live for live in self._votes if live.next_step < self.chunk_size]
         gripper = float(np.mean([live.grippers[live.next_step] for live in self._votes]))
