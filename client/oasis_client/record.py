@@ -143,27 +143,25 @@ def run_expert_episode(
     """
     ticks = []
     settle = 0
-    previous: np.ndarray | None = None
-    hover_previous_z: float | None = None
+    previous: np.ndarray | None = None  # the expert's previous command position
     while not robot.episode_over and settle < SETTLE_TICKS:
         obs = robot.get_observation()
         target, gripper = robot.expert_target(obs)
         action = np.concatenate([se3.matrix_to_pose(target), [gripper]]).astype(np.float32)
         ticks.append((obs.images, obs.state, action))
+        moved = np.zeros(3) if previous is None else target[:3, 3] - previous
+        previous = target[:3, 3].copy()
+        target = target.copy()
         if perturbation is not None:
-            travelling = previous is not None and float(np.linalg.norm(target[:3, 3] - previous)) > 1e-3
             # Not while pushing (closed fingers at block height): the expert never re-aims a push, so an
             # offset there only spoils the episode.
+            travelling = float(np.linalg.norm(moved)) > 1e-3
             travelling = travelling and not (gripper >= GRIPPER_HALF_CLOSED and target[2, 3] < PUSH_HEIGHT_MAX)
-            previous = target[:3, 3].copy()
-            target = target.copy()
             target[:3, 3] += perturbation.step(travelling)
         if hover is not None:
-            descending = hover_previous_z is not None and target[2, 3] < hover_previous_z - 1e-6
-            hover_previous_z = float(target[2, 3])
+            descending = moved[2] < -1e-6
             pushing = gripper >= GRIPPER_HALF_CLOSED and robot.scene.held is None  # pushes run along y
             keep = np.array([descending, descending and not pushing, False])
-            target = target.copy()
             target[:3, 3] += hover.step(robot.expert_hovering, keep)
         pose, safe_gripper, _ = safety.clamp(target, gripper, obs.pose, obs.gripper)
         robot.send_target(pose, safe_gripper)
