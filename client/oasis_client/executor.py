@@ -182,8 +182,7 @@ class ChunkExecutor:
         self._newest_t = -math.inf
         self._plan: _Plan | None = None  # stream
         self._newest: _LiveChunk | None = None  # stream: the chunk that wins
-        self._ensemble: list[_LiveChunk] = []
-        self._votes: list[_LiveChunk] = []  # stream: every live chunk, for the gripper
+        self._ensemble: list[_LiveChunk] = []  # every live chunk (stream: for the gripper vote)
         self._sync = _SyncState()
         self._rejected: str | None = None  # a bad chunk arrived: hold until a good one does
         self._stopped: str | None = None  # why the last hold dropped the plans (repeated until a fresh chunk)
@@ -243,7 +242,7 @@ class ChunkExecutor:
             else:
                 self._plan = live
             self._newest = live
-            self._votes.append(self._live(chunk, elapsed))
+            self._ensemble.append(self._live(chunk, elapsed))  # the vote's own copy: the plan's steps with the plan
         else:
             self._ensemble.append(live)
         return None
@@ -281,7 +280,6 @@ class ChunkExecutor:
         self._plan = None
         self._newest = None
         self._ensemble = []
-        self._votes = []
         self._sync.running = None
         self._sync.settle = None
 
@@ -337,9 +335,9 @@ class ChunkExecutor:
         "open next tick"). The chunks before it planned the change for this tick, and their vote makes it. An equal
         vote: with each older chunk counting half the next one, the stand-still came back.
         """
-        self._votes = [live for live in self._votes if live.next_step < self.chunk_size]
-        gripper = float(np.mean([live.grippers[live.next_step] for live in self._votes]))
-        for live in self._votes:
+        self._ensemble = [live for live in self._ensemble if live.next_step < self.chunk_size]
+        gripper = float(np.mean([live.grippers[live.next_step] for live in self._ensemble]))
+        for live in self._ensemble:
             live.next_step += 1
         return gripper
 
