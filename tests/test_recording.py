@@ -219,6 +219,22 @@ def test_record_episodes_takes_the_families_of_the_robots_config(tmp_path: Path)
     assert info["oasis"]["robot_settings"]["families"] == ["put_in_bowl", "push"]
 
 
+def test_family_weights_record_more_scenes_of_one_family_and_name_a_bad_weight(tmp_path: Path) -> None:
+    robot = MockRobot(_small_mock_config(), seed=3)
+    summary = record_episodes(robot, 5, tmp_path / "demos", seed=500, progress=False, family_weights={"stack": 2})
+    assert summary.per_family == {"put_in_bowl": 2, "push": 1, "stack": 2}
+    ds = DemonstrationDataset(tmp_path / "demos", load_images=False)
+    assert [e["family"] for e in ds.episodes] == ["put_in_bowl", "push", "stack", "stack", "put_in_bowl"]
+    assert [e["seed"] for e in ds.episodes] == [500, 501, 502, 503, 504]  # one scene each, as without weights
+    info = json.loads((tmp_path / "demos/meta/info.json").read_text())
+    assert info["oasis"]["recording"]["family_weights"] == {"stack": 2}
+    for weights, message in [({"stak": 2}, r"name \['stak'\], which this robot does not pose"),
+                             ({"stack": 0}, r"whole numbers of at least 1, got \{'stack': 0\}")]:  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            record_episodes(robot, 1, tmp_path / "bad", seed=0, progress=False, family_weights=weights)
+    assert not (tmp_path / "bad").exists()
+
+
 def test_perturbed_recording_keeps_the_experts_commands_and_shows_the_way_back(tmp_path: Path) -> None:
     clean = record_episodes(MockRobot(_small_mock_config(), seed=3), 3, tmp_path / "clean", seed=500, progress=False)
     noisy = record_episodes(MockRobot(_small_mock_config(), seed=3), 3, tmp_path / "noisy", seed=500, progress=False,

@@ -248,3 +248,7 @@ def test_record_writes_a_dataset_and_refuses_to_overwrite_it(tmp_path: Path) -> 
     assert_clean_error(none, r"--tasks-per-scene must be at least 1")
     idle = run_cli("record", "--expert", "--out", str(tmp_path / "idle"), "--workers", "0", "--quiet")
     assert_clean_error(idle, r"--workers must be at least 1")
+    unweighed = run_cli("record", "--expert", "--out", str(tmp_path / "w"), "--family-weight", "stack", "--quiet")
+    assert_clean_error(unweighed, r"--family-weight takes FAMILY=N with N a whole number, got 'stack'")
+    unknown = run_cli("record", "--expert", "--out", str(tmp_path / "w"), "--family-weight", "stak=2", "--quiet")
+    assert_clean_error(unknown, r"family weights name \['stak'\], which this robot does not pose")

@@ -444,6 +444,8 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
     with pytest.raises(ValueError, match=r"demos was recorded with other record: settings than the recipe's "
                                          r"\(hover_noise_m\): delete it"):
         prepare_dataset(cfg.dataset, dataclasses.replace(record, hover_noise_m=0.03), progress=False)
+    with pytest.raises(ValueError, match=r"other record: settings than the recipe's \(family_weights\)"):
+        prepare_dataset(cfg.dataset, dataclasses.replace(record, family_weights={"stack": 2}), progress=False)
     info = Path(cfg.dataset) / "meta" / "info.json"
     meta = json.loads(info.read_text())
     assert meta["oasis"]["recording"]["recorder"] == RECORDER_VERSION
@@ -463,7 +465,8 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
     for key, value, message in [("tasks_per_scene", 0, "tasks_per_scene must be at least 1, got 0"),
                                 ("noise_m", -0.01, "noise_m must be zero or positive"),
                                 ("hover_noise_m", -0.01, "hover_noise_m must be zero or positive"),
-                                ("episodes", 0, "episodes must be at least 1")]:  # fmt: skip
+                                ("episodes", 0, "episodes must be at least 1"),
+                                ("family_weights", [2], "family_weights must be a mapping")]:  # fmt: skip
         path.write_text(yaml.safe_dump({**recipe, "record": {**recipe["record"], key: value}}))
         with pytest.raises(ValueError, match=f"recipe.yaml: record: {message}"):
             load_recipe(str(path), {})

@@ -107,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--tasks-per-scene", type=int, default=1, metavar="K",
                         help="record each scene K times with K different tasks of its family, from the same start "
                         "pose, so the instruction is what tells them apart (default 1)")  # fmt: skip
+    record.add_argument("--family-weight", action="append", default=[], metavar="FAMILY=N",
+                        help="record N scenes of FAMILY per scene of each other family (repeatable; default 1 each)")
     record.add_argument("--workers", type=int, default=1,
                         help="record scenes in this many processes; the dataset is the same (default 1)")
     record.set_defaults(func=record_command)
@@ -493,6 +495,12 @@ def record_command(args: argparse.Namespace) -> int:
         raise CliError(f"--tasks-per-scene must be at least 1, got {args.tasks_per_scene}")
     if args.workers < 1:
         raise CliError(f"--workers must be at least 1, got {args.workers}")
+    weights = {}
+    for item in args.family_weight:
+        family, _, count = item.partition("=")
+        if not count.strip().isdigit():
+            raise CliError(f"--family-weight takes FAMILY=N with N a whole number, got {item!r}")
+        weights[family.strip()] = int(count)
     config = load_config("mock", args.config)
     try:
         robot = MockRobot(config, seed=args.seed)
@@ -501,7 +509,8 @@ def record_command(args: argparse.Namespace) -> int:
     try:
         summary = record_episodes(
             robot, args.episodes, args.out, args.seed, fps=args.fps, progress=not args.quiet, noise_m=args.noise,
-            hover_noise_m=args.hover_noise, tasks_per_scene=args.tasks_per_scene, workers=args.workers,
+            hover_noise_m=args.hover_noise, tasks_per_scene=args.tasks_per_scene, family_weights=weights,
+            workers=args.workers,
         )
     except (FileExistsError, ValueError, ImportError) as e:
         raise CliError(str(e)) from None

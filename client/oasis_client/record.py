@@ -1,7 +1,9 @@
 """Record scripted-expert demonstrations on the mock robot as a LeRobot v3 dataset (``oasis-robot record``).
 
 Episode ``i`` is task family ``F[i % len(F)]`` of the robot's families F (``adapter.families``, all of
-``mock_scene.FAMILIES`` by default; so the families stay balanced) on the scene drawn from seed ``seed + i``. With
+``mock_scene.FAMILIES`` by default; so the families stay balanced) on the scene drawn from seed ``seed + i``.
+``family_weights`` repeats a family in F (``{"stack": 2}``: put, push, stack, stack, put, ...), for a task that
+needs more demonstrations than the others. With
 ``tasks_per_scene`` K > 1, each scene is recorded K times with K different tasks of its family (other blocks
 first), from the same start pose: scene ``j`` (seed ``seed + j``) is family ``F[j % len(F)]`` and
 episodes ``jK .. jK + K - 1``. Then the first frames of those episodes are identical and only the instruction tells
@@ -25,7 +27,7 @@ import itertools
 import sys
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -272,6 +274,17 @@ def _scene_results(robot: MockRobot, jobs: Iterator[SceneJob],
         pool.join()
 
 
+def family_cycle(families: Sequence[str], weights: Mapping[str, int]) -> tuple[str, ...]:
+    """The families of consecutive scenes, one turn: each of ``families`` in order, ``weights[f]`` times (default 1)."""
+    unknown = sorted(set(weights) - set(families))
+    if unknown:
+        raise ValueError(f"family weights name {unknown}, which this robot does not pose (it poses {list(families)})")
+    bad = {f: w for f, w in weights.items() if not isinstance(w, int) or isinstance(w, bool) or w < 1}
+    if bad:
+        raise ValueError(f"family weights must be whole numbers of at least 1, got {bad}")
+    return tuple(f for f in families for _ in range(weights.get(f, 1)))
+
+
 def record_episodes(
     robot: MockRobot,
     episodes: int,
@@ -284,6 +297,7 @@ def record_episodes(
     noise_m: float = 0.0,
     hover_noise_m: float = 0.0,
     tasks_per_scene: int = 1,
+    family_weights: Mapping[str, int] | None = None,
     workers: int = 1,
     stream: TextIO = sys.stderr,
 ) -> RecordSummary:
@@ -291,7 +305,8 @@ def record_episodes(
 
     ``fps`` defaults to the robot's control rate; ``noise_m`` > 0 perturbs the arm (:class:`Perturbation`, drawn
     from the episode's seed); ``tasks_per_scene`` records each scene with that many different tasks (fewer where
-    the scene admits fewer). ``workers`` > 1 records scenes in that many processes; the dataset is the same.
+    the scene admits fewer); ``family_weights`` records that many scenes of a family per turn of the others' one.
+    ``workers`` > 1 records scenes in that many processes; the dataset is the same.
     Gives up (RuntimeError) after ``max_attempts_factor * episodes`` tries, which only happens if the expert itself
     is broken.
     """
@@ -307,13 +322,13 @@ def record_episodes(
         raise ValueError(f"workers must be at least 1, got {workers}")
     fps = int(round(fps if fps is not None else robot.config.control_hz))
     started = time.perf_counter()
-    families = tuple(robot.settings.families)
+    families = family_cycle(robot.settings.families, family_weights or {})
     summary = RecordSummary(Path(out_dir), episodes=0, frames=0, scenes=0, failed=0,
-                            per_family={family: 0 for family in families})  # fmt: skip
+                            per_family={family: 0 for family in robot.settings.families})  # fmt: skip
     robot.connect()
     attempt = scenes_tried = 0
     recording = {"noise_m": noise_m, "hover_noise_m": hover_noise_m, "tasks_per_scene": tasks_per_scene,
-                 "recorder": RECORDER_VERSION}  # fmt: skip
+                 "family_weights": dict(family_weights or {}), "recorder": RECORDER_VERSION}  # fmt: skip
     jobs = (SceneJob(seed + j, families[j % len(families)], tasks_per_scene, noise_m, hover_noise_m)
             for j in itertools.count())  # fmt: skip
     with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot,

@@ -9,12 +9,14 @@
 #
 # Its policy does not solve the suite well enough yet (see the README's Training section), so no checkpoint ships.
 #
-# Demonstration scenes use seeds 1,000,000 .. 1,000,799 and the pointing stage's 5,000,000 on (held out: 6,000,000 on):
+# Demonstration scenes use seeds 1,000,000 .. 1,000,999 and the pointing stage's 5,000,000 on (held out: 6,000,000 on):
 # any evaluation seed range below 1,000,000 is unseen.
 record:
   robot: configs/robot/mock.yaml
-  episodes: 800       # scene variety is what makes the policy generalise to new layouts
+  episodes: 1000      # scene variety is what makes the policy generalise to new layouts
   seed: 1000000
+  family_weights: {stack: 2}  # 500 stack scenes, 250 each of put and push: stack needs both blocks found to 2-3 cm
+                              # (at 267 each, 41 of 50 and stack 8 of 16; README, Training)
   hover_noise_m: 0.04 # the arm sent beside the points the expert descends onto, kept there to the bottom, then
                       # eased back: the final alignment a perfect expert never shows (README, Training)
 dataset: out/mock-demos

@@ -1,14 +1,15 @@
 """Training recipes: a YAML of TrainConfig fields, plus an optional ``record:`` block for mock demonstrations.
 
 ``record: {robot: configs/robot/mock.yaml, episodes: N, seed: S, image_size: P, noise_m: M, hover_noise_m: H,
-tasks_per_scene: K}``
+tasks_per_scene: K, family_weights: W}``
 makes ``oasis-train --recipe`` record N scripted-expert episodes (scene seeds from S) into ``dataset`` first, unless
 a dataset is already there. So one command goes from nothing to a trained checkpoint. ``image_size`` (optional)
 renders the cameras at P x P (intrinsics scaled): cheaper to record, and still above the model's input size, which
 training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres while recording (DART-style, see
 :mod:`oasis_client.record`); ``hover_noise_m`` (optional) holds it up to H metres beside the points the expert
 descends to, now and then (:class:`oasis_client.record.HoverOffset`). ``tasks_per_scene`` (optional, default 1)
-records each scene with K different tasks. ``workers`` (optional, default one per CPU core) records scenes in that
+records each scene with K different tasks; ``family_weights`` (optional, ``{stack: 2}``) records that many scenes of
+a family per scene of each other family. ``workers`` (optional, default one per CPU core) records scenes in that
 many processes; the dataset is the same.
 ``adapter`` (optional) overrides settings of the robot config's ``adapter:`` block (``blocks_per_scene: [1, 1]``).
 
@@ -43,6 +44,7 @@ class RecordSpec:
     noise_m: float = 0.0  # perturbation bursts of up to this size while recording
     hover_noise_m: float = 0.0  # offsets of up to this size at the points the expert descends to
     tasks_per_scene: int = 1  # each scene recorded with this many different tasks
+    family_weights: dict[str, int] = field(default_factory=dict)  # scenes of a family per scene of each other one
     adapter: dict[str, Any] = field(default_factory=dict)  # overrides of the robot config's adapter: settings
     workers: int | None = None  # recording processes (None: one per CPU core); the dataset is the same
 
@@ -59,8 +61,8 @@ class RecordSpec:
             raise ValueError(f"record: workers must be at least 1, got {self.workers}")
 
 
-_RECORD_KEYS = {"robot", "episodes", "seed", "image_size", "noise_m", "hover_noise_m", "tasks_per_scene", "adapter",
-                "workers"}
+_RECORD_KEYS = {"robot", "episodes", "seed", "image_size", "noise_m", "hover_noise_m", "tasks_per_scene",
+                "family_weights", "adapter", "workers"}
 
 
 def _record_spec(block: Any, where: str) -> RecordSpec:
@@ -77,11 +79,14 @@ def _record_spec(block: Any, where: str) -> RecordSpec:
     adapter = block.get("adapter") or {}
     if not isinstance(adapter, dict):
         raise ValueError(f"{where}: record: adapter must be a mapping of the robot's adapter settings")
+    weights = block.get("family_weights") or {}
+    if not isinstance(weights, dict):
+        raise ValueError(f"{where}: record: family_weights must be a mapping of task family to a whole number")
     try:
         return RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
                           None if size is None else int(size), float(block.get("noise_m", 0.0)),
                           float(block.get("hover_noise_m", 0.0)), int(block.get("tasks_per_scene", 1)),
-                          dict(adapter), None if workers is None else int(workers))  # fmt: skip
+                          dict(weights), dict(adapter), None if workers is None else int(workers))  # fmt: skip
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
 
@@ -168,8 +173,8 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
             )
         made = meta.get("oasis", {}).get("recording")  # absent in datasets from before it was stored
         asked = {"noise_m": record.noise_m, "hover_noise_m": record.hover_noise_m,
-                 "tasks_per_scene": record.tasks_per_scene}  # fmt: skip
-        defaults = {"noise_m": 0.0, "hover_noise_m": 0.0, "tasks_per_scene": 1}
+                 "tasks_per_scene": record.tasks_per_scene, "family_weights": record.family_weights}  # fmt: skip
+        defaults = {"noise_m": 0.0, "hover_noise_m": 0.0, "tasks_per_scene": 1, "family_weights": {}}
         changed = [k for k, v in asked.items() if made is not None and made.get(k, defaults[k]) != v]
         if changed:
             raise ValueError(
@@ -195,7 +200,7 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
     workers = record.workers or len(os.sched_getaffinity(0))
     record_episodes(robot, record.episodes, root, seed=record.seed, progress=progress, noise_m=record.noise_m,
                     hover_noise_m=record.hover_noise_m, tasks_per_scene=record.tasks_per_scene,
-                    workers=workers)  # fmt: skip
+                    family_weights=record.family_weights, workers=workers)  # fmt: skip
     return root
 
 
