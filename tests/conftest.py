@@ -1,7 +1,8 @@
 """Shared fixtures: a tiny random checkpoint, a real ``oasis-serve`` subprocess, an in-process stand-in server.
 
 - ``tiny_checkpoint``: path of a random-weight ``oasis-tiny`` checkpoint (built once per test session).
-- ``served(ckpt, *cli_args, env=None)``: context manager running ``oasis-serve`` on a free loopback port;
+- ``served(ckpt, *cli_args, env=None)``: context manager running ``oasis-serve`` on a free loopback port
+  (``ckpt`` None: no --ckpt, the bundled checkpoint);
   yields a ``ServedProcess`` (``stream_url``, ``ws_url``, ``get(path)``, ``log()``, ``stop(sig)``) once
   ``/readyz`` says ready (bounded deadline), stops it with SIGTERM on exit. ``OASIS_TOKEN`` is only set
   when ``env`` sets it.
@@ -140,8 +141,9 @@ def start_oasis_serve(*args: str, env: dict[str, str] | None = None) -> ServedPr
 
 
 @contextlib.contextmanager
-def serve_checkpoint(ckpt: Path | str, *args: str, env: dict[str, str] | None = None) -> Iterator[ServedProcess]:
-    served = start_oasis_serve("--ckpt", str(ckpt), *args, env=env)
+def serve_checkpoint(ckpt: Path | str | None, *args: str, env: dict[str, str] | None = None) -> Iterator[ServedProcess]:
+    """``oasis-serve --ckpt ckpt`` (no --ckpt where ``ckpt`` is None: the bundled checkpoint), once ready."""
+    served = start_oasis_serve(*(() if ckpt is None else ("--ckpt", str(ckpt))), *args, env=env)
     try:
         listening = served.wait_for_log(r"listening on http://([\d.]+):(\d+)", STARTUP_TIMEOUT_S)
         served.host, served.port = listening.group(1), int(listening.group(2))

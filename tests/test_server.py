@@ -319,7 +319,6 @@ def test_busy_when_no_slot_is_free_and_a_vanished_client_frees_its_slot(secured,
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
-        ([], "no --ckpt given, and this install has no bundled checkpoint"),
         (["--ckpt", "missing.safetensors"], "no such file"),
         (["--ckpt", __file__, "--host", "0.0.0.0"], "refusing to bind 0.0.0.0 without a token"),
         (["--ckpt", __file__, "--rerun", "save", "x.txt"], "--rerun save: 'x.txt' must end in .rrd"),

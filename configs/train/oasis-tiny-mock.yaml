@@ -1,13 +1,13 @@
-# The mock recipe, meant to make the bundled checkpoint (oasis_server/assets/oasis-tiny-mock.safetensors): a tiny
-# OASIS trained from scratch on scripted-expert demonstrations of the mock suite (at 10 Hz). From the repository
-# root, one command records the demonstrations (into out/mock-demos, unless they are already there), runs the
-# pointing stage and trains; on 2 cores, as two processes (one also trains, more slowly, on the same batches of 32):
+# The mock recipe of the bundled checkpoint (oasis_server/assets/oasis-tiny-mock.safetensors): a tiny OASIS trained
+# from scratch on scripted-expert demonstrations of the mock suite (at 10 Hz). From the repository root, one command
+# records the demonstrations (into out/mock-demos, unless they are already there), runs the pointing stage and trains:
 #
+#   oasis-train --recipe configs/train/oasis-tiny-mock.yaml          # one process: the bundled checkpoint's run
 #   torchrun --standalone --nproc_per_node 2 --no-python oasis-train --recipe configs/train/oasis-tiny-mock.yaml
 #
-# (26 minutes here from nothing).
-#
-# Its policy does not solve the suite well enough yet (see the README's Training section), so no checkpoint ships.
+# The bundled checkpoint is a one-process run (44 of 50 in closed loop, stack 15 of 16). The torchrun command, on 2
+# cores as two processes splitting the same batches of 32, took 30 minutes here from nothing, but its run did 40 of
+# 50 (stack 9 of 16); see the README's Training section.
 #
 # Demonstration scenes use seeds 1,000,000 .. 1,000,999 and the pointing stage's 5,000,000 on (held out: 6,000,000 on):
 # any evaluation seed range below 1,000,000 is unseen.
@@ -27,7 +27,7 @@ pointing:             # first, what a pretrained VLM would bring: which block a 
   steps: 2000                     # ones are pointed at (1500 steps), at most 2000; without it the policy never read the
   until: 0.9                      # colour (README, Training)
   scenes: 1500
-steps: 4000            # closed loop 41 of 50 (one run of this recipe, one process; README, Training)
+steps: 4000           # closed loop 44 of 50 (the bundled checkpoint; README, Training)
 batch_size: 32        # samples a step, split across torchrun's processes
 lr: 2.0e-3            # the paper's 2e-4 suits a pretrained 1.7B model; this tiny one learns from scratch
 warmup_steps: 200

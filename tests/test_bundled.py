@@ -1,0 +1,52 @@
+"""The bundled checkpoint: what `oasis-serve` serves without --ckpt, and a policy that does the mock's tasks.
+
+The closed-loop run is the README's own: the real server (no --ckpt) on loopback and `oasis-robot run --robot mock`
+in real time, on scene seeds the recipe never recorded (it records from 1,000,000 on).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+from oasis_server import BUNDLED_CHECKPOINT
+from oasis_server.checkpoint import load_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+ROBOT_CLI = Path(sys.executable).with_name("oasis-robot")
+EPISODES = 12  # four of each task family
+UNSEEN_SEED = 7_000
+MAX_MB = 20.0
+
+
+def test_the_bundled_checkpoint_is_the_trained_tiny_mock_model() -> None:
+    assert BUNDLED_CHECKPOINT.stat().st_size <= MAX_MB * 2**20
+    ckpt = load_checkpoint(BUNDLED_CHECKPOINT)
+    assert ckpt.config.name == "oasis-tiny-mock" and ckpt.cameras["names"] == ["cam_high", "cam_wrist"]
+    train = ckpt.train
+    assert train["kind"] == "trained" and train["variant"] == "oasis"
+    # The evaluation seeds below must be unseen: the demonstrations' scene seeds are recorded in the file.
+    assert min(train["dataset_seeds"]) > UNSEEN_SEED + EPISODES
+
+
+def test_served_without_ckpt_it_does_the_mock_tasks(served: Callable[..., Any]) -> None:
+    with served(None, "--threads", "1") as server:
+        name = re.search(r"ready at ws://\S+ .*model (\S+)", server.log())
+        assert name is not None and name.group(1) == "oasis-tiny-mock", server.log()
+        result = subprocess.run(
+            [str(ROBOT_CLI), "run", "--robot", "mock", "--server", server.ws_url, "--episodes", str(EPISODES),
+             "--seed", str(UNSEEN_SEED), "--quiet"],
+            capture_output=True, text=True, timeout=600, cwd=REPO, stdin=subprocess.DEVNULL,
+            env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"},
+        )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    print("\n" + result.stdout)
+    overall = re.search(r"^overall +(\d+)/(\d+) \d+% +(\d+)/\d+ \d+% +(\d+)/\d+ \d+%$", result.stdout, re.M)
+    assert overall is not None, result.stdout
+    wins, total, expert, zero = (int(g) for g in overall.groups())
+    assert total == EPISODES and expert == EPISODES and zero == 0
+    assert wins >= 0.7 * EPISODES, f"the bundled policy solved {wins}/{EPISODES}:\n{result.stdout}"
