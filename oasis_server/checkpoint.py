@@ -629,13 +629,25 @@ def _write_checkpoint(path: str | os.PathLike[str], tensors: dict[str, torch.Ten
     _empty_model_matching(meta, found, "the checkpoint being saved")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomically(lambda partial: safetensors.torch.save_file(tensors, partial, metadata=metadata), path)
+    return path
+
+
+def write_atomically(write: Callable[[Path], object], path: Path) -> None:
+    """``write`` a file beside ``path``, then rename it there: a reader never sees half a file.
+
+    The file gets the permissions the umask gives a new file: safetensors creates its files owner-only, and a
+    checkpoint a server running as another user (a container) cannot read is no use.
+    """
     partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
     try:
-        safetensors.torch.save_file(tensors, partial, metadata=metadata)
+        write(partial)
+        mask = os.umask(0o022)  # os.umask is the only portable way to read it
+        os.umask(mask)
+        os.chmod(partial, 0o666 & ~mask)
         os.replace(partial, path)
     finally:
         partial.unlink(missing_ok=True)
-    return path
 
 
 _SAFETENSORS_DTYPES = {

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -171,6 +173,17 @@ def test_init_is_deterministic_per_seed(tiny_ckpt: Path, tmp_path: Path) -> None
     different, _ = read_raw(other)
     assert not torch.equal(different["predictor.head.weight"], tensors["predictor.head.weight"])
     assert not list(tmp_path.glob(".*partial*"))  # the atomic write left nothing behind
+
+
+def test_a_saved_checkpoint_is_as_readable_as_any_new_file(tmp_path: Path) -> None:
+    # safetensors creates its files owner-only; a server in a container running as another user could not read them.
+    previous = os.umask(0o027)
+    try:
+        path = ckpt.init_checkpoint(TINY_CONFIG, tmp_path / "model.safetensors", seed=3)
+    finally:
+        os.umask(previous)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o640
+    assert ckpt.load_checkpoint(path).config.cameras
 
 
 def test_default_cameras_are_rigid_and_look_at_the_workspace() -> None:

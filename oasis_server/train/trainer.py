@@ -37,6 +37,7 @@ from oasis_server.checkpoint import (
     default_action_space,
     load_checkpoint,
     save_checkpoint,
+    write_atomically,
 )
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.losses import LOSS_KINDS, LossKind, oasis_loss
@@ -273,15 +274,6 @@ def trajectory_scale(trajectories: np.ndarray) -> torch.Tensor:
 # --- training state ----------------------------------------------------------------------------------------
 
 
-def _save_atomic(write: Any, path: Path) -> None:
-    partial = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    try:
-        write(partial)
-        os.replace(partial, path)
-    finally:
-        partial.unlink(missing_ok=True)
-
-
 def save_train_state(cfg: TrainConfig, step: int, model: nn.Module, optimizer: torch.optim.Optimizer,
                      extra: dict[str, Any]) -> None:  # fmt: skip
     """Weights, AdamW state and RNG as safetensors; step, config and scalars as JSON."""
@@ -299,8 +291,8 @@ def save_train_state(cfg: TrainConfig, step: int, model: nn.Module, optimizer: t
         "param_groups": [{k: v for k, v in g.items() if k != "params"} for g in optimizer.param_groups],
         **extra,
     }
-    _save_atomic(lambda p: safetensors.torch.save_file(tensors, p), tensors_path)
-    _save_atomic(lambda p: p.write_text(json.dumps(meta, indent=1)), json_path)
+    write_atomically(lambda p: safetensors.torch.save_file(tensors, p), tensors_path)
+    write_atomically(lambda p: p.write_text(json.dumps(meta, indent=1)), json_path)
 
 
 def _unique_state(model: nn.Module) -> dict[str, torch.Tensor]:
