@@ -2,12 +2,11 @@
 # from scratch on scripted-expert demonstrations of the mock suite (at 10 Hz). From the repository root, one command
 # records the demonstrations (into out/mock-demos, unless they are already there), runs the pointing stage and trains:
 #
-#   oasis-train --recipe configs/train/oasis-tiny-mock.yaml          # one process: the bundled checkpoint's run
-#   torchrun --standalone --nproc_per_node 2 --no-python oasis-train --recipe configs/train/oasis-tiny-mock.yaml
+#   oasis-train --recipe configs/train/oasis-tiny-mock.yaml          # 28 minutes on 2 cores: the bundled checkpoint
 #
-# The bundled checkpoint is a one-process run (44 of 50 in closed loop, stack 15 of 16). The torchrun command, on 2
-# cores as two processes splitting the same batches of 32, took 30 minutes here from nothing, but its run did 40 of
-# 50 (stack 9 of 16); see the README's Training section.
+# From a fresh clone that one command wrote the bundled checkpoint's weights exactly, every tensor equal (44 of 50 in
+# closed loop, stack 15 of 16). A run that rounds differently is another draw: under torchrun on 2 cores (two
+# processes splitting each batch) it did 40 of 50, stack 9 of 16; see the README's Training section.
 #
 # Demonstration scenes use seeds 1,000,000 .. 1,000,999 and the pointing stage's 5,000,000 on (held out: 6,000,000 on):
 # any evaluation seed range below 1,000,000 is unseen.
@@ -40,4 +39,4 @@ seed: 0
 save_every: 1000
 action_frame: base    # motion in the base frame: the same for every gripper yaw, so far easier for a tiny model
 pose_source: action  # the commanded poses: with hover offsets the measured ones are not where the expert aimed
-threads: 1            # a second thread buys nothing at these sizes (0.155 vs 0.148 s a step)
+threads: 1            # a second thread is ~15% faster a step but rounds differently: another model
