@@ -5,8 +5,8 @@
 #   oasis-train --recipe configs/train/oasis-tiny-mock.yaml          # 28 minutes on 2 cores: the bundled checkpoint
 #
 # From a fresh clone that one command wrote the bundled checkpoint's weights exactly, every tensor equal (44 of 50 in
-# closed loop, stack 15 of 16). A run that rounds differently is another draw: under torchrun on 2 cores (two
-# processes splitting each batch) it did 40 of 50, stack 9 of 16; see the README's Training section.
+# closed loop, stack 15 of 16). Another draw lands elsewhere: --seed 1 did 24 of 50, --seed 2 41 of 50 (36 on other
+# episodes), torchrun on 2 cores 40 of 50 (stack 9 of 16); see the README's Training section.
 #
 # Demonstration scenes use seeds 1,000,000 .. 1,000,999 and the pointing stage's 5,000,000 on (held out: 6,000,000 on):
 # any evaluation seed range below 1,000,000 is unseen.
