@@ -8,7 +8,7 @@ import sys
 from typing import TYPE_CHECKING, Any
 
 from oasis_client.viz import RerunSink, add_rerun_argument, parse_rerun_spec
-from oasis_server import BUNDLED_CHECKPOINT
+from oasis_server import checkpoint_to_load
 
 if TYPE_CHECKING:
     from oasis_server.viz import InferenceViz
@@ -171,13 +171,10 @@ def serve_main(argv: list[str] | None = None) -> int:
 
     parser = _serve_parser()
     args = parser.parse_args(argv)
-    if args.ckpt is None:
-        if not BUNDLED_CHECKPOINT.is_file():
-            parser.error(f"no --ckpt given, and this install has no bundled checkpoint ({BUNDLED_CHECKPOINT.name}): "
-                         "pass --ckpt FILE")
-        args.ckpt = str(BUNDLED_CHECKPOINT)
-    if not os.path.isfile(args.ckpt):
-        parser.error(f"--ckpt {args.ckpt}: no such file")
+    try:
+        args.ckpt = checkpoint_to_load(args.ckpt)
+    except ValueError as exc:
+        parser.error(str(exc))
     try:
         sink = parse_rerun_spec(args.rerun)
     except ValueError as exc:

@@ -13,7 +13,9 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
-from oasis_server import BUNDLED_CHECKPOINT
+import pytest
+
+from oasis_server import BUNDLED_CHECKPOINT, checkpoint_to_load
 from oasis_server.checkpoint import load_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
@@ -31,6 +33,15 @@ def test_the_bundled_checkpoint_is_the_trained_tiny_mock_model() -> None:
     assert train["kind"] == "trained" and train["variant"] == "oasis"
     # The evaluation seeds below must be unseen: the demonstrations' scene seeds are recorded in the file.
     assert min(train["dataset_seeds"]) > UNSEEN_SEED + EPISODES
+
+
+def test_without_ckpt_the_bundled_checkpoint_is_loaded_and_its_absence_named(tmp_path: Path) -> None:
+    assert checkpoint_to_load(None) == str(BUNDLED_CHECKPOINT)
+    gone = r"no --ckpt given, and this install has no bundled checkpoint \(gone\.safetensors\): pass --ckpt FILE"
+    with pytest.raises(ValueError, match=gone):
+        checkpoint_to_load(None, bundled=tmp_path / "gone.safetensors")
+    with pytest.raises(ValueError, match="--ckpt missing.safetensors: no such file"):
+        checkpoint_to_load("missing.safetensors")
 
 
 def test_served_without_ckpt_it_does_the_mock_tasks(served: Callable[..., Any]) -> None:

@@ -33,7 +33,7 @@ from oasis_client.robots.mock_eval import (
 )
 from oasis_client.safety import Safety
 
-from oasis_server import BUNDLED_CHECKPOINT
+from oasis_server import checkpoint_to_load
 from oasis_server.checkpoint import CheckpointError
 from oasis_server.policy import Observation, Policy, PolicyLike
 
@@ -121,14 +121,10 @@ def mock_policy_parser(description: str) -> argparse.ArgumentParser:
 
 def load_policy_and_robot(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[Policy, RobotConfig]:
     """The policy of ``--ckpt`` on the CPU and the ``--robot`` config; a bad path or file is a usage error."""
-    ckpt = args.ckpt
-    if ckpt is None:
-        if not BUNDLED_CHECKPOINT.is_file():
-            parser.error(f"no --ckpt given, and this install has no bundled checkpoint ({BUNDLED_CHECKPOINT.name}): "
-                         "pass --ckpt FILE")
-        ckpt = str(BUNDLED_CHECKPOINT)
-    if not Path(ckpt).is_file():
-        parser.error(f"--ckpt {ckpt}: no such file")
+    try:
+        ckpt = checkpoint_to_load(args.ckpt)
+    except ValueError as exc:
+        parser.error(str(exc))
     try:
         policy = Policy.from_checkpoint(ckpt, device="cpu", dtype="float32")
     except (CheckpointError, ValueError) as e:
