@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from oasis_client import se3
-from oasis_client.executor import Chunk, ChunkExecutor, Command, Hold
+from oasis_client.executor import Chunk, ChunkExecutor, Command, Contribution, Hold
 from oasis_client.robots.base import RobotConfig, SafetyConfig
 from oasis_client.robots.mock import MockRobot
 from oasis_client.safety import Safety
@@ -155,6 +155,110 @@ def test_crossfade_keeps_every_step_under_the_limit_where_a_hard_switch_does_not
     hard_jump, hard_clamps = drive(crossfade_steps=0)
     assert faded_jump < CONFIG.max_step_translation_m and faded_clamps == 0
     assert hard_clamps > 0 and hard_jump == pytest.approx(CONFIG.max_step_translation_m)
+
+
+@pytest.mark.parametrize("stalled", [False, True], ids=["steps-run-out", "time-runs-out"])
+def test_a_fade_whose_source_is_past_its_horizon_goes_straight_to_the_new_chunk(stalled):
+    ex = executor(crossfade_steps=2)
+    if stalled:  # the old chunk has steps left, but the loop stalled past its time
+        old = make_chunk(1, t=0.0)
+        ex.add_chunk(old, now=0.01)
+        run(ex, [DT])
+        new = make_chunk(2, t=DT, origin=START + [0.0, 0.005, 0.0])
+        ex.add_chunk(new, now=DT + 0.01)
+        assert [p.seq for p in ex.tick(2 * DT, HOME).contributions] == [1, 2]  # fading: old step 1, new step 0
+        now, step = 9.5 * DT, 1  # past the old chunk's horizon (9 ticks after its capture), not the new one's
+    else:  # the old chunk arrived with 6 of its 8 steps elapsed and serves its last step just before the new one
+        run(ex, [k * DT for k in range(7)])
+        old = make_chunk(1, t=0.0, velocity=(0.001, 0.0, 0.0))
+        ex.add_chunk(old, now=6 * DT + 0.01)
+        assert [out.contributions[-1].step for out in run(ex, [7 * DT, 8 * DT])] == [6, 7]
+        new = make_chunk(2, t=5 * DT, origin=START + [0.004, 0.0, 0.0], velocity=(0.001, 0.0, 0.0))
+        ex.add_chunk(new, now=8 * DT + 0.01)
+        now, step = 9 * DT, 3
+    out = ex.tick(now, HOME)
+    assert isinstance(out, Command), out
+    # Not the old chunk's last target at 2/3: only the new chunk, at the step its capture time schedules.
+    assert out.contributions == (Contribution(2, step, 1.0),) and out.note == ""
+    np.testing.assert_allclose(out.pose, target_pose(new, step), atol=1e-6)
+
+
+def arrival_schedule(seed: int, ticks: int = 400) -> tuple[list[float], list[tuple[float, Chunk]]]:
+    """Tick times (jittered, now and then a stall of several periods) and chunks (arrival time, chunk) answering
+    frames captured at some ticks after 0.2-12 periods: some late, some past their horizon, some overtaken."""
+    rng = np.random.default_rng(seed)
+    times = np.cumsum(rng.choice([1.0, 0.6, 1.4, 2.5, 6.0], size=ticks, p=[0.55, 0.15, 0.15, 0.1, 0.05]) * DT)
+    arrivals = []
+    for i, t in enumerate(times):
+        if rng.random() < 0.6:
+            origin = START + [0.0, 0.05 * math.sin(t), 0.0]
+            arrivals.append((t + rng.uniform(0.2, 12.0) * DT, make_chunk(i, t=float(t), origin=origin)))
+    return times.tolist(), sorted(arrivals, key=lambda a: a[0])
+
+
+def drive_schedule(ex: ChunkExecutor, times, arrivals) -> list[tuple[float, Command | Hold, int]]:
+    """Feeds each chunk at the first tick after its arrival, as the runner does: (tick time, outcome, index)."""
+    outputs, pending = [], list(arrivals)
+    for index, now in enumerate(times):
+        while pending and pending[0][0] <= now:
+            ex.add_chunk(pending.pop(0)[1], now)
+        outputs.append((now, ex.tick(now, HOME), index))
+    return outputs
+
+
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("mode,crossfade_steps", [("stream", 2), ("stream", 3), ("stream", 0), ("ensemble", 2)])
+def test_no_command_takes_a_step_from_a_chunk_past_its_horizon(mode, crossfade_steps, seed):
+    times, arrivals = arrival_schedule(seed)
+    chunks = {chunk.seq: chunk for _, chunk in arrivals}
+    served = set()
+    outputs = drive_schedule(executor(mode, crossfade_steps=crossfade_steps), times, arrivals)
+    commands = [(now, out, index) for now, out, index in outputs if isinstance(out, Command)]
+    blends = sum(len(out.contributions) > 1 for _, out, _ in commands)
+    assert len(commands) > 100 and (blends > 10 or crossfade_steps == 0)  # it exercised fades or the ensemble
+    for now, out, index in commands:
+        assert sum(p.weight for p in out.contributions) == pytest.approx(1.0)
+        for part in out.contributions:
+            chunk = chunks[part.seq]
+            assert part.weight > 0 and part.step < 8, (now, out.contributions)
+            assert now <= chunk.t + 9 * DT, f"seq {part.seq} used {now - chunk.t:.3f} s after its capture"
+            # Exactly the step its capture schedules for this tick: one per tick run since, none served twice.
+            assert part.step == sum(1 for tick in times[:index] if tick > chunk.t + 0.5 * DT)
+            assert (part.seq, part.step) not in served
+            served.add((part.seq, part.step))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sync_serves_each_step_once_and_only_settles_on_the_last(seed):
+    rng = np.random.default_rng(seed)
+    ex = executor("sync")
+    in_flight: list[tuple[float, Chunk]] = []
+    served: dict[int, list[int]] = {}
+    settled_since: float | None = None
+    now, seq = 0.0, 0
+    for _ in range(400):
+        now += DT * float(rng.choice([1.0, 0.6, 1.4, 3.0], p=[0.6, 0.15, 0.15, 0.1]))
+        for arrival in [a for a in in_flight if a[0] <= now]:
+            in_flight.remove(arrival)
+            ex.add_chunk(arrival[1], now)
+        out = ex.tick(now, HOME)
+        if isinstance(out, Command):
+            (part,) = out.contributions
+            steps = served.setdefault(part.seq, [])
+            if out.note == "settling":
+                assert steps == list(range(8)) and part.step == 7  # the finished chunk's final target, no more
+                settled_since = now if settled_since is None else settled_since
+                assert now - settled_since <= CONFIG.watchdog_s
+            else:
+                assert part.step == len(steps) < 8
+                steps.append(part.step)
+                settled_since = None
+        if ex.wants_observation(now):
+            seq += 1
+            ex.observation_sent(seq, now)
+            if rng.random() < 0.9:  # else unanswered: asked again after the watchdog window
+                in_flight.append((now + rng.uniform(0.2, 14.0) * DT, make_chunk(seq, t=now)))
+    assert sum(len(steps) == 8 for steps in served.values()) > 10
 
 
 def test_stream_chunk_arriving_mid_fade_fades_from_the_current_blend():

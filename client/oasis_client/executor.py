@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -104,8 +104,14 @@ class _LiveChunk:
     next_step: int  # the step the next tick serves
 
     def target(self) -> tuple[np.ndarray, float, tuple[Contribution, ...]]:
-        """The next tick's target; a source past its end keeps its final target (only while fading out)."""
-        step = min(self.next_step, len(self.poses) - 1)
+        """The next tick's target (the executor drops a chunk past its horizon before asking)."""
+        step = self.next_step
+        return self.poses[step], float(self.grippers[step]), (Contribution(self.chunk.seq, step, 1.0),)
+
+    def final_target(self) -> tuple[np.ndarray, float, tuple[Contribution, ...]]:
+        """The last step's target: sync keeps it while the next chunk is inferred (the arm was sent there already,
+        so it goes nowhere new; the watchdog bounds the wait)."""
+        step = len(self.poses) - 1
         return self.poses[step], float(self.grippers[step]), (Contribution(self.chunk.seq, step, 1.0),)
 
 
@@ -130,6 +136,20 @@ class _Fade:
 
 
 _Plan = _LiveChunk | _Fade
+
+
+def _unexpired(plan: _Plan, expired: Callable[[_LiveChunk], bool]) -> _Plan | None:
+    """The plan without its chunks past their horizon: a fade whose source ran out goes straight to its chunk
+    (blending in a chunk's last target once its time is up would steer the arm by a plan that has ended)."""
+    if isinstance(plan, _LiveChunk):
+        return None if expired(plan) else plan
+    source = _unexpired(plan.source, expired)
+    if expired(plan.chunk):
+        return source  # None in practice: a fade's source is older than its chunk, so it ran out first
+    if source is None:
+        return plan.chunk
+    plan.source = source
+    return plan
 
 
 def _advance(plan: _Plan) -> _Plan:
@@ -235,7 +255,7 @@ class ChunkExecutor:
         if elapsed >= self.chunk_size:
             return f"chunk seq {chunk.seq} arrived past its horizon ({elapsed} ticks since capture)"
         live = self._live(chunk, elapsed)
-        self._accept(chunk, now, horizon_end=chunk.t + (self.chunk_size + 1) / self.control_hz)
+        self._accept(chunk, now, horizon_end=self._horizon_end(chunk))
         if self.mode == "stream":
             if self._plan is not None and self.crossfade_steps > 0:
                 self._plan = _Fade(self._plan, live, self.crossfade_steps)
@@ -269,6 +289,15 @@ class ChunkExecutor:
     def _live(self, chunk: Chunk, next_step: int) -> _LiveChunk:
         targets = np.asarray(chunk.targets, dtype=np.float64)
         return _LiveChunk(chunk, se3.pose_to_matrix(targets[:, :6]), targets[:, 6].copy(), next_step)
+
+    def _horizon_end(self, chunk: Chunk) -> float:
+        """When a chunk's plan ends: a tick after its last step's (slack for a late tick)."""
+        return chunk.t + (self.chunk_size + 1) / self.control_hz
+
+    def _expired(self, live: _LiveChunk) -> bool:
+        """Past its horizon at the tick being served (tick() records its time first): no step left, or its time
+        is up (a loop that stalled consumed fewer steps than time passed)."""
+        return live.next_step >= self.chunk_size or self._tick_times[-1] > self._horizon_end(live.chunk)
 
     def _ticks_since(self, t: float) -> int:
         # Half a period of slack: a frame captured in the same loop iteration as a tick (either order) must not
@@ -319,11 +348,12 @@ class ChunkExecutor:
     def _tick_stream(self, current_pose: np.ndarray, current_gripper: float | None) -> Command | Hold:
         if self._plan is None or self._newest is None:
             return self._still_holding()
-        if self._newest.next_step >= self.chunk_size:
+        plan = _unexpired(self._plan, self._expired)
+        if plan is None:  # the newest chunk ran out (its time is the watchdog's): so did every older one
             return self._hold(f"chunk past horizon: seq {self._newest.chunk.seq} has no step left")
-        pose, _, parts = self._plan.target()
-        note = f"crossfade {self._plan.ticks + 1}/{self._plan.steps}" if isinstance(self._plan, _Fade) else ""
-        self._plan = _advance(self._plan)
+        pose, _, parts = plan.target()
+        note = f"crossfade {plan.ticks + 1}/{plan.steps}" if isinstance(plan, _Fade) else ""
+        self._plan = _advance(plan)
         return self._command(pose, self._gripper_vote(), parts, current_pose, current_gripper, note)
 
     def _gripper_vote(self) -> float:
@@ -335,14 +365,14 @@ class ChunkExecutor:
         "open next tick"). The chunks before it planned the change for this tick, and their vote makes it. An equal
         vote: with each older chunk counting half the next one, the stand-still came back.
         """
-        self._ensemble = [live for live in self._ensemble if live.next_step < self.chunk_size]
+        self._ensemble = [live for live in self._ensemble if not self._expired(live)]
         gripper = float(np.mean([live.grippers[live.next_step] for live in self._ensemble]))
         for live in self._ensemble:
             live.next_step += 1
         return gripper
 
     def _tick_ensemble(self, current_pose: np.ndarray, current_gripper: float | None) -> Command | Hold:
-        self._ensemble = [live for live in self._ensemble if live.next_step < self.chunk_size]
+        self._ensemble = [live for live in self._ensemble if not self._expired(live)]
         if not self._ensemble:
             return self._still_holding()
         # ACT: w_i = exp(-m i), i = 0 the oldest prediction; the running pairwise interpolation with share
@@ -381,7 +411,7 @@ class ChunkExecutor:
             return self._hold(reason)
         if sync.settle is None:
             return self._still_holding()
-        pose, gripper, parts = sync.settle.target()
+        pose, gripper, parts = sync.settle.final_target()
         return self._command(pose, gripper, parts, current_pose, current_gripper, "settling")
 
     def _command(
