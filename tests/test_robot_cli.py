@@ -189,6 +189,113 @@ def test_token_from_the_environment_is_sent_and_a_wrong_one_is_a_clean_error(sta
     assert int(fields(summary_lines(accepted.stdout)[0])["chunks"]) >= 1
 
 
+# --- a server outage at the episode boundary -------------------------------------------------------------------
+
+
+class LiveCli:
+    """``oasis-robot`` running as a subprocess; its stderr collected line by line for bounded waits."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen(
+            [str(ROBOT_CLI), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+            text=True, env=cli_env(), cwd=REPO,
+        )  # fmt: skip
+        self.lines: list[str] = []
+        self.cond = threading.Condition()
+        self._collector = threading.Thread(target=self._collect, daemon=True)
+        self._collector.start()
+
+    def _collect(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            with self.cond:
+                self.lines.append(line)
+                self.cond.notify_all()
+        with self.cond:
+            self.cond.notify_all()
+
+    def stderr(self) -> str:
+        with self.cond:
+            return "".join(self.lines)
+
+    def wait_for_line(self, pattern: str, timeout_s: float = TIMEOUT_S) -> None:
+        regex = re.compile(pattern)
+        with self.cond:
+            self.cond.wait_for(lambda: any(map(regex.search, self.lines)) or self.proc.poll() is not None, timeout_s)
+        assert any(map(regex.search, self.lines)), f"oasis-robot never logged {pattern!r}:\n{self.stderr()}"
+
+    def exits_within(self, timeout_s: float) -> bool:
+        with self.cond:  # the collector notifies at EOF, when the process ends
+            return self.cond.wait_for(lambda: self.proc.poll() is not None, timeout_s)
+
+    def finish(self, timeout_s: float = TIMEOUT_S) -> tuple[int, str, str]:
+        """(exit status, stdout, stderr) once it has exited."""
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"oasis-robot still running after {timeout_s} s:\n{self.stderr()}")
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait(10)
+        assert self.proc.stdout is not None
+        stdout = self.proc.stdout.read()  # a few lines: the pipe never filled
+        self._collector.join(10)
+        return self.proc.returncode, stdout, self.stderr()
+
+
+def test_a_server_down_at_the_episode_boundary_is_waited_for_and_the_next_episode_runs(
+    served: Any, tiny_checkpoint: Path
+) -> None:
+    with served(tiny_checkpoint, "--rate-hz", "10") as first:
+        port = first.port
+        cli = LiveCli(
+            "run", "--server", f"ws://127.0.0.1:{port}", "--robot", "mock", "--episodes", "2", "--max-steps", "30",
+            "--connect-timeout", "240",
+        )  # fmt: skip
+        cli.wait_for_line(r"episode 1: first command")
+        first.stop(signal.SIGKILL)  # mid-episode 1: the outage runs past its end
+    cli.wait_for_line(r"episode 2: the server is down: the arm holds while the client reconnects \(waiting up to 240 s\)")
+    # Longer than the 10 s that used to end the run here (exit 2, "reset not acknowledged within 10.0 s").
+    assert not cli.exits_within(12.0), cli.stderr()
+    with served(tiny_checkpoint, "--rate-hz", "10", "--port", str(port)) as second:
+        assert second.port == port
+        status, stdout, stderr = cli.finish()
+    assert status == 0, stderr
+    assert "Traceback" not in stderr
+    lines = summary_lines(stdout)
+    assert [line.split(":")[0] for line in lines] == ["episode 1/2", "episode 2/2"], stdout
+    episode_2 = fields(lines[1])
+    assert int(episode_2["steps"]) == 30 and int(episode_2["commands"]) >= 20 and int(episode_2["chunks"]) >= 5
+    back = re.search(r"episode 2: the server is back after ([\d.]+) s", stderr)
+    assert back and float(back.group(1)) > 12.0, stderr
+    # In order: the wait, the server back, then the first command of episode 2 (nothing moved the arm before).
+    order = [stderr.index(text) for text in ("episode 2: the server is down", back.group(0), "episode 2: first command")]
+    assert order == sorted(order), stderr
+
+
+def test_a_server_down_past_connect_timeout_ends_the_run_saying_so(standin_server: Any) -> None:
+    with standin_server() as server:
+        cli = LiveCli(
+            "run", "--server", address(server), "--robot", "mock", "--episodes", "2", "--max-steps", "50",
+            "--connect-timeout", "3",
+        )  # fmt: skip
+        cli.wait_for_line(r"episode 1: first command")
+        server.stop()
+        cli.wait_for_line(r"link lost")  # episode 1 holds: the outage began before its end
+    status, stdout, stderr = cli.finish()
+    assert status == 2, stderr
+    assert [line.split(":")[0] for line in summary_lines(stdout)] == ["episode 1/2"], stdout
+    errors = error_lines(stderr)
+    assert len(errors) == 1 and re.fullmatch(
+        rf"oasis-robot: error: episode 2: reset not acknowledged within 3\.0 s: not connected to "
+        rf"ws://127\.0\.0\.1:{server.port}/v1/stream \(last attempt: .+\); --connect-timeout 3 s ran out \(give a "
+        r"longer one to wait for a server that restarts\)",
+        errors[0],
+    ), stderr
+    assert "Traceback" not in stderr
+
+
 # --- refusals -------------------------------------------------------------------------------------------------
 
 

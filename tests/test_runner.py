@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import re
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -20,7 +22,7 @@ from oasis_client.connection import ChunkArrival, StreamClient
 from oasis_client.executor import ChunkExecutor, Command, Hold
 from oasis_client.robots.base import RobotConfig, RobotObservation
 from oasis_client.robots.mock import MockRobot
-from oasis_client.runner import EpisodeRunner, Pacer, StatusLine, TickRecord, hold_kind
+from oasis_client.runner import EpisodeRunner, Pacer, ServerUnavailable, StatusLine, TickRecord, hold_kind
 from oasis_client.safety import Safety
 from oasis_client.se3 import matrix_to_pose
 
@@ -28,6 +30,12 @@ REPO = Path(__file__).resolve().parents[1]
 MOCK_CONFIG = REPO / "configs" / "robot" / "mock.yaml"
 SERVER_CAMERAS = {"third_person": "cam_high", "wrist": "cam_wrist"}  # the tiny checkpoint's names <- the mock's
 DEADLINE_S = 30.0
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def mock_config(**adapter: Any) -> RobotConfig:
@@ -297,6 +305,37 @@ def test_link_loss_holds_once_sends_no_command_and_resumes_on_restore() -> None:
     assert runner.summary.holds == 1 and runner.summary.hold_reasons == {"link lost": 1}
 
 
+def test_a_link_lost_in_one_episode_does_not_hold_the_next_once_its_reset_is_acked() -> None:
+    robot = RecordingMock(mock_config(), seed=4)
+    stream = ScriptedStream(drift_x(0.001))
+    cut = make_runner(robot, stream, max_steps=20, on_tick=lambda r: setattr(stream, "connected", r.index < 10))
+    first = cut.run()
+    assert first.holds == 1 and first.hold_reasons == {"link lost": 1}  # the episode ended with the link down
+    stream.connected = True  # back before the next episode's reset (the CLI shares one executor across episodes)
+    after = EpisodeRunner(
+        robot, stream, cut.executor, robot.instruction, simulated=True, cameras=SERVER_CAMERAS, max_steps=20, episode=2
+    ).run()
+    assert after.commands == 19 and after.holds == 0  # only the first tick waits for its chunk
+
+
+def test_a_server_that_stays_down_as_the_episode_starts_ends_it_saying_so() -> None:
+    port = free_port()  # nothing listens there
+    robot = RecordingMock(mock_config(), seed=5)
+    stream = StreamClient(f"ws://127.0.0.1:{port}", backoff_initial_s=0.05, backoff_max_s=0.25).start()
+    ticks = TickLog()
+    try:
+        with pytest.raises(ServerUnavailable) as raised:
+            make_runner(robot, stream, max_steps=20, on_tick=ticks, server_wait_s=1.0).run()
+    finally:
+        stream.close()
+    assert re.fullmatch(
+        rf"episode 1: reset not acknowledged within 1\.0 s: not connected to ws://127\.0\.0\.1:{port}/v1/stream "
+        r"\(last attempt: ConnectionRefusedError: .*\)",
+        str(raised.value),
+    ), raised.value
+    assert robot.calls == [] and ticks.snapshot() == []  # the arm was never commanded, the loop never ticked
+
+
 def test_a_nan_chunk_holds_the_arm_and_says_why() -> None:
     robot = RecordingMock(mock_config(), seed=7)
     good = drift_x(0.001)
@@ -349,6 +388,68 @@ def test_mock_success_ends_the_episode_and_is_reported() -> None:
     assert summary.success is True and summary.stopped == "success"
     assert summary.steps < 200
     assert "success=yes" in summary.line(episodes=1)
+
+
+# --- a real server, down as an episode starts, then up on its port -------------------------------------------
+
+
+class LogWatch(logging.Handler):
+    """The messages of a logger, for waiting on with a bounded deadline."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.INFO)
+        self.messages: list[str] = []
+        self.cond = threading.Condition()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        with self.cond:
+            self.messages.append(record.getMessage())
+            self.cond.notify_all()
+
+    def wait_for(self, pattern: str, timeout_s: float = DEADLINE_S) -> str:
+        with self.cond:
+            assert self.cond.wait_for(lambda: any(re.search(pattern, m) for m in self.messages), timeout_s), (
+                f"never logged {pattern!r}: {self.messages}"
+            )
+            return next(m for m in self.messages if re.search(pattern, m))
+
+
+@contextlib.contextmanager
+def watching(logger_name: str) -> Iterator[LogWatch]:
+    logger, watch = logging.getLogger(logger_name), LogWatch()
+    level = logger.level
+    logger.setLevel(logging.INFO)
+    logger.addHandler(watch)
+    try:
+        yield watch
+    finally:
+        logger.removeHandler(watch)
+        logger.setLevel(level)
+
+
+def test_a_server_down_as_the_episode_starts_is_waited_for_with_the_arm_still(served: Any, tiny_checkpoint: Path) -> None:
+    port = free_port()  # the server is not up yet: the client keeps trying its port
+    robot = RecordingMock(mock_config(), seed=6)
+    ticks = TickLog()
+    stream = StreamClient(f"ws://127.0.0.1:{port}", backoff_initial_s=0.05, backoff_max_s=0.25).start()
+    try:
+        # Starting oasis-serve takes long on a busy machine (up to the fixture's 120 s): the wait outlasts it.
+        runner = make_runner(robot, stream, max_steps=30, on_tick=ticks, server_wait_s=300.0)
+        with watching("oasis_client.runner") as log, running(runner) as result:
+            log.wait_for(r"^episode 1: the server is down: the arm holds while the client reconnects")
+            assert robot.calls == [] and ticks.snapshot() == []
+            started_at = time.monotonic()
+            with served(tiny_checkpoint, "--port", str(port)):
+                ticks.wait_for(lambda rs: len(rs) >= 30, "the whole episode")
+                log.wait_for(r"^episode 1: the server is back after [\d.]+ s")
+                summary = runner.summary
+    finally:
+        stream.close()
+    assert "error" not in result
+    # Nothing reached the arm while the server was down; the episode ran once it was up.
+    assert all(t > started_at for t, _, _ in robot.calls)
+    assert summary.commands >= 20 and summary.chunks >= 5
+    assert stream.stats().connects == 1
 
 
 # --- a real server, killed mid-episode and brought back on the same port ---------------------------------------

@@ -27,7 +27,7 @@ from oasis_client.connection import AuthenticationError, PolicyClient, ServerErr
 from oasis_client.executor import MODES, ChunkExecutor
 from oasis_client.robots.base import Robot, RobotConfig
 from oasis_client.robots.mock_scene import FAMILIES
-from oasis_client.runner import EpisodeRunner, EpisodeSummary, StatusLine
+from oasis_client.runner import EpisodeRunner, EpisodeSummary, ServerUnavailable, StatusLine
 from oasis_client.safety import Safety
 from oasis_client.viz import ExecutionViz, add_rerun_argument, new_recording_id, parse_rerun_spec
 
@@ -79,7 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--camera-map", nargs="+", default=[], metavar="SERVER=ROBOT",
         help="feed the model's camera SERVER from the robot's camera ROBOT (default: same names, else in order)",
     )  # fmt: skip
-    run.add_argument("--connect-timeout", type=float, default=10.0, help="seconds to reach the server (default 10)")
+    run.add_argument(
+        "--connect-timeout", type=float, default=300.0, metavar="SECONDS",
+        help="how long to wait for the server: at start-up for its hello (it may still be loading), and when it is "
+        "down as an episode starts, for it to come back (the arm holds and the client reconnects with capped "
+        "backoff; a real checkpoint takes minutes to load); then the run ends, saying so (default 300)",
+    )  # fmt: skip
     add_rerun_argument(run)
     run.set_defaults(func=run_command)
 
@@ -416,12 +421,15 @@ def run_episodes(
         runner = EpisodeRunner(
             robot, stream, executor, instruction, viz, status, cameras=cameras,
             jpeg_quality=JPEG_QUALITY if args.jpeg else None, simulated=simulated, max_steps=args.max_steps,
-            episode=index + 1, episodes=args.episodes, first_tick=first_tick,
+            episode=index + 1, episodes=args.episodes, first_tick=first_tick, server_wait_s=args.connect_timeout,
         )  # fmt: skip
         try:
             summary = runner.run()
-        except TimeoutError as e:
-            raise CliError(f"episode {index + 1}: {e} (is the server still up?)") from None
+        except ServerUnavailable as e:
+            raise CliError(
+                f"{e}; --connect-timeout {args.connect_timeout:g} s ran out (give a longer one to wait for a server "
+                "that restarts)"
+            ) from None
         first_tick += summary.steps
         summaries.append(summary)
         print(summary.line(args.episodes), flush=True)

@@ -321,6 +321,7 @@ class StreamClient:
         self._hello: wire.ServerHello | None = None
         self._connected = False
         self._fatal: BaseException | None = None
+        self._connect_error = ""  # why the last connection attempt failed (for error messages)
         self._instruction: tuple[str, str | None] | None = None
         self._episode = 0
         self._acked_episode = 0
@@ -393,7 +394,10 @@ class StreamClient:
         self._call_soon(self._send_reset)
         with self._cond:
             if not self._cond.wait_for(lambda: self._acked_episode >= number or self._fatal is not None, timeout_s):
-                raise TimeoutError(f"reset not acknowledged within {timeout_s:.1f} s")
+                link = "connected" if self._connected else f"not connected to {self.url}"
+                if not self._connected and self._connect_error:
+                    link += f" (last attempt: {self._connect_error})"
+                raise TimeoutError(f"reset not acknowledged within {timeout_s:.1f} s: {link}")
             if self._fatal is not None:
                 raise self._fatal
         return number
@@ -505,14 +509,20 @@ class StreamClient:
                     self._fail(AuthenticationError(f"{self.url} refused the connection: HTTP {e.response.status_code}"))
                     return
                 log.warning("connect to %s: %s", self.url, e)
+                self._note_connect_error(e)
             except wire.ProtocolError as e:  # e.g. another protocol version: retrying will not help
                 self._fail(ConnectionError(f"{self.url}: {e}"))
                 return
             except (OSError, asyncio.TimeoutError, InvalidHandshake, ConnectionClosed) as e:
                 log.info("connection to %s: %s: %s", self.url, type(e).__name__, e)
+                self._note_connect_error(e)
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(self._closing.wait(), delay)
             delay = min(delay * 2, self.backoff_max_s)
+
+    def _note_connect_error(self, error: BaseException) -> None:
+        with self._cond:
+            self._connect_error = f"{type(error).__name__}: {error}" if str(error) else type(error).__name__
 
     def _fail(self, error: BaseException) -> None:
         log.error("%s", error)

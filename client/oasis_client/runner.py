@@ -33,7 +33,10 @@ from oasis_client.viz import ExecutionViz
 log = logging.getLogger("oasis_client.runner")
 
 SPIN_S = 0.001  # the last stretch before a deadline is spun, not slept: sleep overshoots by up to a millisecond
-RESET_TIMEOUT_S = 10.0
+
+
+class ServerUnavailable(TimeoutError):
+    """The episode could not start: the server did not acknowledge its reset within ``server_wait_s``."""
 
 
 class PolicyStream(Protocol):
@@ -199,9 +202,10 @@ class EpisodeRunner:
     ``jpeg_quality`` sends JPEG images instead of raw ones. ``simulated``: the runner advances the robot's world
     by the real elapsed time each tick and reports ``robot.success()`` (the mock; its ``advance_on_command``
     must be off). ``max_steps`` bounds the ticks (a simulated robot also ends at its own episode length or on
-    success). :meth:`stop` ends the episode from another thread; Ctrl-C holds the arm and ends it as
-    ``"interrupted"``. Every time is ``time.monotonic()``: the robot's observation timestamps must be too, since
-    chunks are anchored to them.
+    success). ``server_wait_s`` bounds the wait for a server that is down as the episode starts (the arm holds;
+    the client reconnects meanwhile). :meth:`stop` ends the episode from another thread; Ctrl-C holds the arm and
+    ends it as ``"interrupted"``. Every time is ``time.monotonic()``: the robot's observation timestamps must be
+    too, since chunks are anchored to them.
     """
 
     def __init__(
@@ -221,6 +225,7 @@ class EpisodeRunner:
         episodes: int | None = None,
         first_tick: int = 0,
         on_tick: Callable[[TickRecord], None] | None = None,
+        server_wait_s: float = 10.0,
     ) -> None:
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"runner: max_steps must be at least 1, got {max_steps}")
@@ -240,6 +245,7 @@ class EpisodeRunner:
         self.episodes = episodes
         self.first_tick = first_tick
         self.on_tick = on_tick
+        self.server_wait_s = server_wait_s
         self._stop = threading.Event()
         self.summary = EpisodeSummary(episode, instruction)
         # the loop's own state
@@ -256,10 +262,9 @@ class EpisodeRunner:
     def run(self) -> EpisodeSummary:
         """Run the episode to its end; the arm is left holding."""
         summary = self.summary
-        number = self.client.reset(self.instruction, episode=f"episode-{self.episode}", timeout_s=RESET_TIMEOUT_S)
         # StreamClient's episode numbers keep counting across reconnects (the server's epochs restart per
         # connection), so they are the epochs the executor compares chunks against.
-        self.executor.start_episode(number)
+        self.executor.start_episode(self._reset_server())
         pacer = Pacer(self.executor.control_hz)
         self._started = time.monotonic()
         first_tick_at = previous = None
@@ -292,6 +297,29 @@ class EpisodeRunner:
         if self._sim is not None:
             summary.success = bool(self._sim.success())
         return summary
+
+    def _reset_server(self) -> int:
+        """The server's reset for this episode; a server that is down is waited for, up to ``server_wait_s``.
+
+        Nothing is commanded meanwhile (the arm holds from the last episode's end, or has not moved yet) while the
+        client reconnects with its capped backoff; the reset goes out on the link that comes back.
+        """
+        down = not self.client.connected
+        if down:
+            log.warning(
+                "episode %d: the server is down: the arm holds while the client reconnects (waiting up to %.0f s)",
+                self.episode, self.server_wait_s,
+            )  # fmt: skip
+        started = time.monotonic()
+        try:
+            number = self.client.reset(self.instruction, f"episode-{self.episode}", timeout_s=self.server_wait_s)
+        except TimeoutError as e:
+            raise ServerUnavailable(f"episode {self.episode}: {e}") from None
+        if down:
+            log.info("episode %d: the server is back after %.1f s", self.episode, time.monotonic() - started)
+        # The ack came over a live link: a link loss the last episode saw is over.
+        self.executor.link_restored()
+        return number
 
     # --- one tick ---------------------------------------------------------------------------------------------
 
