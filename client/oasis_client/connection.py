@@ -543,7 +543,7 @@ class StreamClient:
         self._link = link
         await self._reset_on(link)
         with self._cond:
-            self._hello, self._connected = first, True
+            self._hello, self._connected, self._connect_error = first, True, ""
             self._counts["connects"] += 1
             self._cond.notify_all()
         tasks = [asyncio.ensure_future(c) for c in (self._receive(link), self._send_frames(link), self._ping(link))]
