@@ -134,7 +134,7 @@ class _SilentCamera(cameras._ThreadedCamera):
     def _open(self) -> None:
         pass
 
-    def _read(self) -> np.ndarray | None:
+    def _read(self) -> cameras.Frame | None:
         self.released.wait(timeout=5.0)
         return None
 

@@ -3,24 +3,28 @@
 from __future__ import annotations
 
 import contextlib
+import io
+import logging
 import re
 import signal
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from camera_faults import FAULTS, NO_FAULT, FaultyCamera
 
-from oasis_client import wire
+from oasis_client import cameras, wire
 from oasis_client.cameras import decode_jpeg
 from oasis_client.connection import ChunkArrival, StreamClient
 from oasis_client.executor import ChunkExecutor, Command, Hold
-from oasis_client.robots.base import RobotConfig, RobotObservation
+from oasis_client.robots.base import FrameSource, RobotConfig, RobotObservation
 from oasis_client.robots.mock import MockRobot
-from oasis_client.runner import EpisodeRunner, Pacer, StatusLine, TickRecord, hold_kind
+from oasis_client.runner import EpisodeRunner, EpisodeSummary, Pacer, StatusLine, TickRecord, hold_kind
 from oasis_client.safety import Safety
 from oasis_client.se3 import matrix_to_pose
 
@@ -39,9 +43,9 @@ def mock_config(**adapter: Any) -> RobotConfig:
 class RecordingMock(MockRobot):
     """The mock robot, noting every command and hold it receives (client monotonic time)."""
 
-    def __init__(self, config: RobotConfig, seed: int = 0) -> None:
+    def __init__(self, config: RobotConfig, seed: int = 0, cameras: Mapping[str, FrameSource] | None = None) -> None:
         self.calls: list[tuple[float, str, str]] = []  # (time, "target" | "hold", reason)
-        super().__init__(config, seed)
+        super().__init__(config, seed, cameras=cameras)
 
     def send_target(self, pose: np.ndarray, gripper: float) -> None:
         self.calls.append((time.monotonic(), "target", ""))
@@ -407,3 +411,110 @@ def test_server_killed_mid_episode_holds_within_the_watchdog_and_resumes_when_it
         f"\nkill test: hold {held_after_s * 1000:.0f} ms after the last chunk ({hold.outcome.reason!r}); "
         f"held {len(between)} ticks; resumed {first_new.time - back_at:.2f} s after the server was ready"
     )
+
+
+# --- a camera that stops delivering (the Franka run of issue 22: 149 commands from frames up to 7.9 s old) -------
+
+
+@dataclass
+class CameraFaultRun:
+    """An episode whose camera failed once the arm moved, and came back."""
+
+    records: list[TickRecord]
+    poses: list[np.ndarray]  # the measured pose after each record's tick
+    hold: int  # records[hold]: the first camera hold
+    cleared: int  # records[cleared:] ticked after the fault was cleared
+    fresh_at: float  # capture time of the camera's last frame before the fault
+    summary: EpisodeSummary
+    status: str  # every status line of the run
+
+
+def is_camera_hold(record: TickRecord, camera: str = "cam_high") -> bool:
+    return isinstance(record.outcome, Hold) and record.outcome.reason.startswith(f"camera {camera}: no frame for")
+
+
+def run_camera_fault(
+    make: Callable[[Callable[[TickRecord], None], StatusLine], EpisodeRunner],
+    camera: FaultyCamera,
+    fault: str,
+    measure: Callable[[], np.ndarray],
+    held_ticks: int = 10,
+) -> CameraFaultRun:
+    """Run ``make(on_tick, status)``'s episode: 10 commands, then ``fault`` on ``camera`` until the arm has held
+    ``held_ticks`` ticks, then the camera delivers again until 3 more commands went out."""
+    ticks = TickLog()
+    poses: list[np.ndarray] = []
+    lines = io.StringIO()
+
+    def on_tick(record: TickRecord) -> None:
+        poses.append(measure())  # on the runner's thread, between ticks
+        ticks(record)
+
+    runner = make(on_tick, StatusLine(lines, interactive=False, interval_s=0.0))
+    with running(runner):
+        ticks.wait_for(lambda rs: len(commands(rs)) >= 10, "10 commands")
+        camera.set_fault(**FAULTS[fault])
+        seen = ticks.wait_for(lambda rs: any(map(is_camera_hold, rs)), "a camera hold")
+        hold = next(i for i, r in enumerate(seen) if is_camera_hold(r))
+        ticks.wait_for(lambda rs: len(rs) > hold + held_ticks, f"{held_ticks} ticks after the hold")
+        fresh_at = camera.fresh_at
+        camera.set_fault(**NO_FAULT)
+        cleared = len(ticks.snapshot())
+        ticks.wait_for(lambda rs: len(commands(rs[cleared:])) >= 3, "3 commands after the camera came back")
+    assert fresh_at is not None
+    return CameraFaultRun(ticks.snapshot(), list(poses), hold, cleared, fresh_at, runner.summary, lines.getvalue())
+
+
+def check_camera_fault(run: CameraFaultRun, max_frame_age_s: float, hz: float) -> float:
+    """The arm held within the limit plus a tick of the last fresh frame, sent no command and no frame while the
+    camera was out, and resumed only on a chunk of a frame seen after it came back. Returns the largest distance
+    the measured pose went from where it was at the hold, while held (m)."""
+    hold = run.records[run.hold]
+    assert isinstance(hold.outcome, Hold)
+    held_after_s = hold.time - run.fresh_at
+    assert held_after_s <= max_frame_age_s + 1.0 / hz, f"held {held_after_s * 1e3:.0f} ms after the last fresh frame"
+    before = run.records[: run.hold]
+    assert len(commands(before)) >= 10 and isinstance(before[-1].outcome, Command)  # it was moving until then
+    held = run.records[run.hold : run.cleared]
+    assert len(held) > 10 and all(map(is_camera_hold, held)), [r.outcome for r in held if not is_camera_hold(r)]
+    assert all(r.sent_seq is None for r in held), "a frame past the age limit was sent to the policy"
+    last_stale = max(r.time for r in run.records if is_camera_hold(r))
+    # (A chunk taken in the hold's own tick was dropped by that hold.)
+    after = [chunk for r in run.records[run.hold + 1 :] for chunk in r.accepted]
+    assert after and all(chunk.t > last_stale for chunk in after), "a chunk of a frame from before the hold ran"
+    assert run.summary.holds == 1 and run.summary.hold_reasons == {"camera cam_high": 1}
+    assert "HOLD (camera cam_high)" in run.status and "frame age" in run.status
+    return max(float(np.linalg.norm(p[:3, 3] - run.poses[run.hold][:3, 3])) for p in run.poses[run.hold : run.cleared])
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_a_camera_that_stops_delivering_holds_the_mock_still_until_it_is_back(
+    fault: str, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(cameras, "REOPEN_BACKOFF_S", 0.05)  # the dead camera comes back within the test
+    config = mock_config(episode_steps=100_000)
+    camera = FaultyCamera(112, 112, reconnect=True)
+    robot = RecordingMock(config, seed=8, cameras={"cam_high": camera})
+    with camera:
+        camera.wait_for_frame(DEADLINE_S)
+        run = run_camera_fault(
+            lambda on_tick, status: make_runner(
+                robot, ScriptedStream(drift_x(0.002)), max_steps=100_000, on_tick=on_tick, status=status
+            ),
+            camera,
+            fault,
+            measure=lambda: robot.get_observation(render=False).pose,
+        )
+    moved = check_camera_fault(run, config.safety.max_frame_age_s, config.control_hz)
+    assert moved == 0.0  # the mock holds exactly
+    held_from = run.records[run.hold].time
+    held_to = run.records[run.cleared - 1].time
+    assert [kind for t, kind, _ in robot.calls if held_from - 1e-3 <= t <= held_to] == ["hold"]  # once, no target
+    holds_logged = [r for r in caplog.records if r.name == "oasis_client.runner" and "camera cam_high" in r.message]
+    assert len(holds_logged) == 1, [r.message for r in holds_logged]
+    lost = [r for r in caplog.records if r.name == "oasis_client.cameras" and r.levelno >= logging.ERROR]
+    if fault == "die":  # reported once, reopened while the arm held
+        assert len(lost) == 1 and "stopped delivering frames" in lost[0].message and "reopening" in lost[0].message
+        assert camera.opens >= 2
+    else:
+        assert lost == []  # a hung or late driver reports nothing itself: the frame age is what tells

@@ -1,13 +1,16 @@
 """Camera sources that keep only the newest frame, plus the JPEG and resize helpers the client sends images with.
 
 Each source runs one reader thread that overwrites a single slot, so a slow consumer always gets the freshest
-image and memory stays flat. Frames are HxWx3 uint8 RGB, read-only, stamped with ``time.monotonic()`` when the
-read returned. OpenCV (the ``cameras`` extra) and ``pyrealsense2`` are imported only when used, so the client
-package imports without them.
+image and memory stays flat. Frames are HxWx3 uint8 RGB, read-only, stamped with their capture time in
+``time.monotonic()`` as the source knows it (OpenCV and RealSense: when the read returned). A source that stops
+delivering keeps its last frame, whose stamp then tells its consumer how old it is; the stop is logged once, and a
+source opened with ``reconnect=True`` keeps reopening the device (bounded backoff) until frames come again. OpenCV
+(the ``cameras`` extra) and ``pyrealsense2`` are imported only when used, so the client package imports without them.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -17,6 +20,13 @@ from typing import Any, Protocol
 import numpy as np
 
 Frame = tuple[np.ndarray, float]  # (HxWx3 uint8 RGB, time.monotonic() at capture)
+
+log = logging.getLogger(__name__)
+
+# Reopening a lost device: the first try after this long, doubling up to the cap (a replugged USB camera
+# enumerates within a second or two; a camera that is gone for good costs one open attempt per cap).
+REOPEN_BACKOFF_S = 0.5
+REOPEN_BACKOFF_MAX_S = 5.0
 
 
 class CameraError(RuntimeError):
@@ -50,8 +60,9 @@ class _ThreadedCamera(ABC):
     # A live device that fails this many reads in a row is treated as lost (a file: as ended).
     max_consecutive_failures = 10
 
-    def __init__(self, description: str) -> None:
+    def __init__(self, description: str, reconnect: bool = False) -> None:
         self._description = description
+        self.reconnect = reconnect  # reopen the device when it stops delivering, instead of ending the stream
         self._slot: Frame | None = None
         self._frame_count = 0
         self._error: str | None = None
@@ -64,8 +75,8 @@ class _ThreadedCamera(ABC):
         """Open the device or raise CameraError."""
 
     @abstractmethod
-    def _read(self) -> np.ndarray | None:
-        """One RGB frame, or None when this read failed."""
+    def _read(self) -> Frame | None:
+        """One RGB frame and its capture time (``time.monotonic()``), or None when this read failed."""
 
     @abstractmethod
     def _close(self) -> None:
@@ -83,19 +94,30 @@ class _ThreadedCamera(ABC):
         self._thread.start()
 
     def latest(self) -> Frame | None:
-        """The newest frame and its capture time, or None before the first frame arrives."""
+        """The newest frame and its capture time, or None before the first frame arrives.
+
+        After the reader stopped (see :attr:`error`) this stays the last frame: its capture time says how old it is.
+        """
         with self._changed:
             return self._slot
 
     def wait_for_frame(self, timeout_s: float, newer_than: int = 0) -> Frame:
-        """Block until more than ``newer_than`` frames have been read; raise TimeoutError or CameraError."""
+        """Block until more than ``newer_than`` frames have been read; raise TimeoutError or CameraError.
+
+        CameraError when the reader stopped for good; a reconnecting source is waited for until the timeout.
+        """
         with self._changed:
-            self._changed.wait_for(lambda: self._frame_count > newer_than or self._error is not None, timeout=timeout_s)
+            self._changed.wait_for(lambda: self._frame_count > newer_than or self._ended(), timeout=timeout_s)
             if self._frame_count > newer_than and self._slot is not None:
                 return self._slot
-            if self._error is not None:
+            if self._ended():
                 raise CameraError(self._error)
-        raise TimeoutError(f"{self._description}: no new frame within {timeout_s} s")
+            why = f" ({self._error})" if self._error is not None else ""
+        raise TimeoutError(f"{self._description}: no new frame within {timeout_s} s{why}")
+
+    def _ended(self) -> bool:
+        """The reader stopped for good (the lock is held)."""
+        return self._error is not None and not self.reconnect
 
     @property
     def frame_count(self) -> int:
@@ -105,7 +127,10 @@ class _ThreadedCamera(ABC):
 
     @property
     def error(self) -> str | None:
-        """Why the reader thread stopped on its own (device lost, end of a file), or None while it runs."""
+        """Why frames stopped coming (device lost, end of a file), or None while they come.
+
+        Without ``reconnect`` the reader thread has ended; with it, the device is being reopened.
+        """
         with self._changed:
             return self._error
 
@@ -134,31 +159,54 @@ class _ThreadedCamera(ABC):
         failures = 0
         while not self._stop_requested.is_set():
             try:
-                rgb = self._read()
+                frame = self._read()
             except Exception as e:  # a driver exception ends the stream; the consumer sees it in .error
-                self._finish(f"{self._description}: read failed: {e}")
-                return
-            if rgb is None:
+                if not self._lost(f"{self._description}: read failed: {e}"):
+                    return
+                failures = 0
+                continue
+            if frame is None:
                 failures += 1
                 if failures >= self.max_consecutive_failures:
-                    self._finish(
+                    lost = self._lost(
                         f"{self._description}: stopped delivering frames ({failures} failed reads in a row; "
                         "device unplugged, in use elsewhere, or end of file)"
                     )
-                    return
+                    if not lost:
+                        return
+                    failures = 0
                 continue
             failures = 0
-            stamp = time.monotonic()
+            rgb, captured_at = frame
             rgb.flags.writeable = False  # the same array is handed to every caller of latest()
             with self._changed:
-                self._slot = (rgb, stamp)
+                self._slot = (rgb, captured_at)
                 self._frame_count += 1
+                if self._error is not None:
+                    log.info("%s: delivering frames again", self._description)
+                    self._error = None
                 self._changed.notify_all()
 
-    def _finish(self, reason: str) -> None:
+    def _lost(self, reason: str) -> bool:
+        """Frames stopped: report it once; with ``reconnect``, reopen the device. False: the reader ends."""
         with self._changed:
             self._error = reason
             self._changed.notify_all()
+        if not self.reconnect:
+            log.error("%s", reason)
+            return False
+        log.error("%s; reopening it", reason)
+        backoff = REOPEN_BACKOFF_S
+        while not self._stop_requested.wait(backoff):
+            try:
+                self._close()
+                self._open()
+            except Exception as e:  # still gone: try again later (the reason above was already reported)
+                log.debug("%s: reopening failed: %s", self._description, e)
+                backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
+                continue
+            return True
+        return False
 
 
 class OpenCVCamera(_ThreadedCamera):
@@ -170,9 +218,14 @@ class OpenCVCamera(_ThreadedCamera):
     """
 
     def __init__(
-        self, device: int | str, width: int | None = None, height: int | None = None, fps: float | None = None
+        self,
+        device: int | str,
+        width: int | None = None,
+        height: int | None = None,
+        fps: float | None = None,
+        reconnect: bool = False,
     ) -> None:
-        super().__init__(f"OpenCV camera {device!r}")
+        super().__init__(f"OpenCV camera {device!r}", reconnect)
         self.device = device
         self.width, self.height, self.fps = width, height, fps
         self._capture: Any = None
@@ -199,11 +252,13 @@ class OpenCVCamera(_ThreadedCamera):
                 capture.set(prop, float(value))
         self._capture, self._cv2 = capture, cv2
 
-    def _read(self) -> np.ndarray | None:
+    def _read(self) -> Frame | None:
         ok, bgr = self._capture.read()
+        # OpenCV's own timestamps are not in this clock: the read's return is the closest capture time there is.
+        captured_at = time.monotonic()
         if not ok or bgr is None:
             return None
-        return self._cv2.cvtColor(bgr, self._cv2.COLOR_BGR2RGB)
+        return self._cv2.cvtColor(bgr, self._cv2.COLOR_BGR2RGB), captured_at
 
     def _close(self) -> None:
         if self._capture is not None:
@@ -214,8 +269,10 @@ class OpenCVCamera(_ThreadedCamera):
 class RealSenseCamera(_ThreadedCamera):
     """The colour stream of an Intel RealSense camera (needs ``pyrealsense2``); frames are RGB from the driver."""
 
-    def __init__(self, serial: str | None = None, width: int = 640, height: int = 480, fps: int = 30) -> None:
-        super().__init__(f"RealSense camera {serial or '(first found)'}")
+    def __init__(
+        self, serial: str | None = None, width: int = 640, height: int = 480, fps: int = 30, reconnect: bool = False
+    ) -> None:
+        super().__init__(f"RealSense camera {serial or '(first found)'}", reconnect)
         self.serial = serial
         self.width, self.height, self.fps = width, height, fps
         self._pipeline: Any = None
@@ -236,20 +293,21 @@ class RealSenseCamera(_ThreadedCamera):
             raise CameraError(f"{self._description}: could not start the colour stream: {e}") from e
         self._pipeline = pipeline
 
-    def _read(self) -> np.ndarray | None:
+    def _read(self) -> Frame | None:
         # The timeout bounds how long stop() waits for this thread.
         ok, frames = self._pipeline.try_wait_for_frames(1000)
+        captured_at = time.monotonic()  # the SDK's frame timestamps are in the device's clock, not this one
         if not ok:
             return None
         color = frames.get_color_frame()
         if not color:
             return None
-        return np.asanyarray(color.get_data()).copy()
+        return np.asanyarray(color.get_data()).copy(), captured_at
 
     def _close(self) -> None:
-        if self._pipeline is not None:
-            self._pipeline.stop()
-            self._pipeline = None
+        pipeline, self._pipeline = self._pipeline, None  # forgotten first: an unplugged device may fail to stop
+        if pipeline is not None:
+            pipeline.stop()
 
 
 def _check_rgb(rgb: np.ndarray, name: str) -> np.ndarray:

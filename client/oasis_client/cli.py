@@ -240,7 +240,7 @@ def open_cameras(config: RobotConfig) -> Iterator[dict[str, Any]]:
             for cam in config.cameras:
                 if cam.device is None:
                     raise CliError(f"camera {cam.name!r} has no 'device' in the robot config")
-                source = OpenCVCamera(cam.device, cam.width, cam.height)
+                source = OpenCVCamera(cam.device, cam.width, cam.height, reconnect=cam.reconnect)
                 sources[cam.name] = source
                 source.start()
                 source.wait_for_frame(CAMERA_WAIT_S)

@@ -9,14 +9,17 @@ Modes: ``stream`` (newest chunk wins, cross-faded in; the gripper is the vote of
 (execute a whole chunk, then ask: the paper's evaluation mode), ``ensemble`` (ACT temporal ensembling). All
 blending is on absolute SE(3) targets, each taken from its own chunk's anchor (lerp + slerp), never on relative
 actions. Every command passes :meth:`Safety.clamp`; anything doubtful becomes a :class:`Hold` that says why.
+Camera frames older than ``safety.max_frame_age_s`` hold the arm too (:meth:`ChunkExecutor.stale_frames`): such a
+frame is not sent, and no chunk answering a frame from before that hold is taken.
 
 Runner loop (one tick)::
 
     obs = robot.get_observation(); now = time.monotonic()
     for msg, received_at in new_chunk_messages: executor.add_chunk(Chunk.from_message(msg, received_at), now)
-    out = executor.tick(now, obs.pose, obs.gripper)
+    out = executor.tick(now, obs.pose, obs.gripper, obs.frames_captured_at)
     robot.send_target(out.pose, out.gripper) if isinstance(out, Command) else robot.hold(out.reason)
-    if executor.wants_observation(now): executor.observation_sent(client.send_obs(obs), now)
+    if executor.wants_observation(now) and executor.stale_frames(obs.frames_captured_at, now) is None:
+        executor.observation_sent(client.send_obs(obs), now)
 """
 
 from __future__ import annotations
@@ -176,6 +179,9 @@ class ChunkExecutor:
         self.chunk_size = chunk_size
         self.safety = safety if safety is not None else Safety(SafetyConfig(), chunk_size=chunk_size)
         self.watchdog = Watchdog(self.safety.config.watchdog_s)
+        self.max_frame_age_s = self.safety.config.max_frame_age_s
+        if not self.max_frame_age_s > 0:
+            raise ValueError(f"executor: safety.max_frame_age_s must be positive, got {self.max_frame_age_s}")
         self.epoch = 0
         # Enough tick times to count up to a whole chunk's worth of elapsed steps.
         self._tick_times: deque[float] = deque(maxlen=chunk_size + 1)
@@ -186,6 +192,7 @@ class ChunkExecutor:
         self._sync = _SyncState()
         self._rejected: str | None = None  # a bad chunk arrived: hold until a good one does
         self._stopped: str | None = None  # why the last hold dropped the plans (repeated until a fresh chunk)
+        self._frames_stale_at = -math.inf  # the last tick whose camera frames were too old
 
     # --- episode and link -------------------------------------------------------------------------------------
 
@@ -196,6 +203,7 @@ class ChunkExecutor:
         self._newest_t = -math.inf
         self._rejected = None
         self._stopped = None
+        self._frames_stale_at = -math.inf
         self._sync = _SyncState()
         self.safety.reset()
         self.watchdog.reset()
@@ -215,6 +223,9 @@ class ChunkExecutor:
         """
         if chunk.epoch < self.epoch:
             return f"chunk seq {chunk.seq} is from epoch {chunk.epoch}, the episode is at epoch {self.epoch}"
+        if chunk.t <= self._frames_stale_at:
+            # Its frame went out before the cameras stalled: the arm resumes only on a frame seen after they came back.
+            return f"chunk seq {chunk.seq} answers a frame from before the camera hold (capture t {chunk.t:.3f})"
         problem = self.safety.check_chunk(chunk)
         if problem is not None:
             self._clear_plans()
@@ -302,9 +313,31 @@ class ChunkExecutor:
         self._sync.pending_seq = seq
         self._sync.pending_since = now
 
-    def tick(self, now: float, current_pose: np.ndarray, current_gripper: float | None = None) -> Command | Hold:
-        """The command for the control tick at ``now`` given the measured pose (4x4) and gripper."""
+    def stale_frames(self, frames_captured_at: Mapping[str, float], now: float) -> str | None:
+        """Why these camera frames must not be used (the oldest is past ``max_frame_age_s``), or None."""
+        if not frames_captured_at:
+            return None
+        camera = min(frames_captured_at, key=lambda name: frames_captured_at[name])
+        age = now - frames_captured_at[camera]
+        if age <= self.max_frame_age_s:  # NaN compares False: an unreadable capture time holds too
+            return None
+        return f"camera {camera}: no frame for {age:.2f} s (limit {self.max_frame_age_s:.2f} s)"
+
+    def tick(
+        self,
+        now: float,
+        current_pose: np.ndarray,
+        current_gripper: float | None = None,
+        frames_captured_at: Mapping[str, float] | None = None,
+    ) -> Command | Hold:
+        """The command for the control tick at ``now`` given the measured pose (4x4) and gripper, and the capture
+        times of the camera frames read with them (None: no cameras to check)."""
         self._tick_times.append(now)
+        stale = self.stale_frames(frames_captured_at or {}, now)
+        if stale is not None:
+            self._frames_stale_at = now
+            self._sync.pending_seq = None  # its answer will be refused: ask again once the frames are fresh
+            return self._hold(stale)
         if self._rejected is not None:
             return self._hold(self._rejected)
         if self.mode == "sync":

@@ -5,7 +5,8 @@ fresh chunks to the executor; ``executor.tick``; send the command or hold; then,
 capture the images and send the frame. Commanding before rendering keeps the image cost off the command path.
 
 Holds are edge-triggered: the robot's ``hold`` is called when the arm stops (not on every held tick), and the
-reason is logged then. The loop is paced against absolute deadlines (sleep until about a millisecond before,
+reason is logged then. The executor holds on camera frames older than ``safety.max_frame_age_s`` as well, and such
+a frame is never sent. The loop is paced against absolute deadlines (sleep until about a millisecond before,
 then spin), so the average rate is exact however the per-tick work jitters.
 """
 
@@ -246,6 +247,7 @@ class EpisodeRunner:
         self._holding: str | None = None  # the reason of the current hold, None while commanding
         self._moved = False  # a command was sent this episode
         self._last_chunk: Chunk | None = None
+        self._frames_captured_at: dict[str, float] = {}  # of the last observation (for the status line)
         self._connected = True
         self._started = 0.0  # clock at the reset's ack
 
@@ -301,7 +303,8 @@ class EpisodeRunner:
         obs = self._sim.get_observation(render=False) if self._sim is not None else self.robot.get_observation()
         self._follow_link(now)
         accepted = self._take_chunks(now)
-        outcome = self.executor.tick(now, obs.pose, obs.gripper)
+        outcome = self.executor.tick(now, obs.pose, obs.gripper, obs.frames_captured_at)
+        self._frames_captured_at = obs.frames_captured_at
         tick = self.first_tick + index
         if isinstance(outcome, Command):
             self._command(outcome, now, tick, obs)
@@ -309,7 +312,7 @@ class EpisodeRunner:
             self._hold(outcome, now, tick, obs)
         sent = None
         if self.executor.wants_observation(now):
-            sent = self._send_frame(obs)
+            sent = self._send_frame(obs, now)
             if sent is not None:
                 self.executor.observation_sent(sent, now)
                 summary.frames_sent += 1
@@ -386,9 +389,12 @@ class EpisodeRunner:
         if self.viz is not None:
             self.viz.log_executed(tick, now, obs.pose, obs.gripper)
 
-    def _send_frame(self, obs: RobotObservation) -> int | None:
+    def _send_frame(self, obs: RobotObservation, now: float) -> int | None:
         # A simulated robot renders only when a frame goes out; its state has not changed since the read above.
-        images = self._sim.get_observation().images if self._sim is not None else obs.images
+        captured = self._sim.get_observation() if self._sim is not None else obs
+        if self.executor.stale_frames(captured.frames_captured_at, now) is not None:
+            return None  # a stale image never reaches the policy (the executor holds the arm for it)
+        images = captured.images
         frame: dict[str, wire.Image] = {}
         for server_name, robot_name in self.cameras.items():
             image = images[robot_name]
@@ -420,9 +426,11 @@ class EpisodeRunner:
         limit = f"/{self.max_steps}" if self.max_steps else ""
         latency = f"{summary.latencies_ms[-1]:.0f} ms" if summary.latencies_ms else "-"
         age = f"{(now - self._last_chunk.t) * 1e3:.0f} ms" if self._last_chunk is not None else "-"
+        captured = self._frames_captured_at
+        frame_age = f"{(now - min(captured.values())) * 1e3:.0f} ms" if captured else "-"
         state = "run" if self._holding is None else f"HOLD ({hold_kind(self._holding)})"
         link = "" if self._connected else " | link DOWN"
         return (
             f"ep {self.episode}{of} step {summary.steps}{limit} | {state} | latency {latency} | chunk age {age} "
-            f"| holds {summary.holds}{link}"
+            f"| frame age {frame_age} | holds {summary.holds}{link}"
         )

@@ -16,12 +16,16 @@ cameras:
       - [0.0, -0.654931, -0.755689, 0.75]
       - [0.0, 0.0, 0.0, 1.0]
     device: 0
+    # Reopen the device when it stops delivering (the arm holds meanwhile). Only with a stable device path
+    # (/dev/v4l/by-id/...): a replugged camera may come back under another index, as another camera's input.
+    reconnect: false
   # On the hand: it moves with the end-effector, so it has no fixed extrinsic.
   - name: cam_wrist
     width: 224
     height: 224
     intrinsics: [[160.0, 0.0, 112.0], [0.0, 160.0, 112.0], [0.0, 0.0, 1.0]]
     device: 1
+    reconnect: false
 safety:
   max_step_translation_m: 0.02  # 0.4 m/s at 20 Hz
   max_step_rotation_rad: 0.15
@@ -32,6 +36,8 @@ safety:
   workspace_max: [0.60, 0.25, 0.55]
   gripper_debounce_ticks: 3
   watchdog_s: 0.5
+  # A camera frame older than this holds the arm and is never sent: two periods of a 30 fps camera, plus jitter.
+  max_frame_age_s: 0.1
 adapter:
   host: 172.16.0.2  # the robot's FCI address (Desk > Settings > Network)
   sim: false  # true for franky-sim (no real-time kernel needed); the real robot needs a PREEMPT_RT kernel

@@ -16,12 +16,16 @@ cameras:
       - [0.0, -0.654931, -0.755689, 0.75]
       - [0.0, 0.0, 0.0, 1.0]
     device: 0
+    # Reopen the device when it stops delivering (the arm holds meanwhile). Only with a stable device path
+    # (/dev/v4l/by-id/...): a replugged camera may come back under another index, as another camera's input.
+    reconnect: false
   # The Gen3's wrist camera (or any camera on the hand): it moves with the tool, so no fixed extrinsic.
   - name: cam_wrist
     width: 224
     height: 224
     intrinsics: [[160.0, 0.0, 112.0], [0.0, 160.0, 112.0], [0.0, 0.0, 1.0]]
     device: 1
+    reconnect: false
 safety:
   max_step_translation_m: 0.02  # 0.4 m/s at 20 Hz; the adapter's max_speed_m_s is the tighter limit
   max_step_rotation_rad: 0.15
@@ -31,6 +35,8 @@ safety:
   workspace_max: [0.75, 0.40, 0.70]
   gripper_debounce_ticks: 3
   watchdog_s: 0.5
+  # A camera frame older than this holds the arm and is never sent: two periods of a 30 fps camera, plus jitter.
+  max_frame_age_s: 0.1
 adapter:
   host: 192.168.1.10  # Kinova's factory address
   port: 10000

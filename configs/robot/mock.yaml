@@ -30,6 +30,8 @@ safety:
   workspace_max: [0.85, 0.45, 0.5]
   gripper_debounce_ticks: 2
   watchdog_s: 0.5
+  # Rendered frames are of the tick's own instant; a camera source given to MockRobot is held to this age.
+  max_frame_age_s: 0.1
 adapter:
   episode_steps: 150  # 15 s at 10 Hz
   max_speed_m_s: 0.5

@@ -34,6 +34,7 @@ class CameraConfig:
     intrinsics: list[list[float]] | None = None  # 3x3 K in pixels at width x height
     extrinsic: list[list[float]] | None = None  # 4x4 base_from_camera (OpenCV camera axes: x right, y down, z forward)
     device: str | int | None = None  # OpenCV index / path for real cameras; None for simulated ones
+    reconnect: bool = False  # reopen the device when it stops delivering (the arm holds meanwhile)
 
 
 @dataclass
@@ -46,6 +47,8 @@ class SafetyConfig:
     workspace_max: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
     gripper_debounce_ticks: int = 3  # a gripper change must persist this many ticks
     watchdog_s: float = 0.5  # no fresh chunk within this window -> hold
+    # A camera frame older than this holds the arm and is not sent: two periods of a 30 fps camera, plus read jitter.
+    max_frame_age_s: float = 0.1
 
 
 @dataclass
@@ -86,12 +89,19 @@ class RobotConfig:
 
 @dataclass
 class RobotObservation:
-    """What the robot reports each tick."""
+    """What the robot reports each tick.
+
+    ``timestamp`` is when the state was measured, and stays the chunk anchor: a chunk's targets are absolute poses
+    planned from this state, so its steps count control ticks from here. The images are older (a camera delivers
+    at its own rate), and how much older is ``frames_captured_at``: the executor holds the arm when the oldest frame
+    is past ``safety.max_frame_age_s``, which also bounds how far images and state can be apart in a frame sent.
+    """
 
     images: dict[str, np.ndarray]  # camera name -> HxWx3 uint8 RGB
     pose: np.ndarray  # (4, 4) base_from_ee, measured
     gripper: float  # 0 = open, 1 = closed
-    timestamp: float  # time.monotonic() at capture
+    timestamp: float  # time.monotonic() when the state was read
+    frames_captured_at: dict[str, float] = field(default_factory=dict)  # camera name -> its frame's capture time
 
     @property
     def state(self) -> np.ndarray:
@@ -127,15 +137,18 @@ class FrameSource(Protocol):
     def latest(self) -> Frame | None: ...
 
 
-def read_frames(cameras: Mapping[str, FrameSource]) -> dict[str, np.ndarray]:
-    """The newest RGB frame of each camera; a camera without a frame yet is an error (never a stale policy input)."""
-    images = {}
+def read_frames(cameras: Mapping[str, FrameSource]) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """The newest RGB frame of each camera and its capture time; a camera without a frame yet is an error.
+
+    A frame is returned however old it is: the capture times let the executor refuse it (and hold the arm).
+    """
+    images, captured_at = {}, {}
     for name, source in cameras.items():
         frame = source.latest()
         if frame is None:
             raise RuntimeError(f"camera {name!r} has not delivered a frame yet")
-        images[name] = frame[0]
-    return images
+        images[name], captured_at[name] = frame
+    return images, captured_at
 
 
 def check_camera_names(config: RobotConfig, cameras: Mapping[str, FrameSource]) -> None:

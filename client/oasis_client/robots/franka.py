@@ -161,9 +161,8 @@ class FrankaRobot:
         self._flush_gripper()
         timestamp = time.monotonic()
         pose = self._measured_pose()
-        return RobotObservation(
-            images=read_frames(self._cameras), pose=pose, gripper=self._gripper_closure(), timestamp=timestamp
-        )
+        images, captured_at = read_frames(self._cameras)
+        return RobotObservation(images, pose, self._gripper_closure(), timestamp, frames_captured_at=captured_at)
 
     def send_target(self, pose: np.ndarray, gripper: float) -> None:
         """Move towards an absolute base-frame pose (clamped to the workspace); the hand moves on edges only."""

@@ -212,11 +212,13 @@ class KinovaRobot:
         timestamp = self._clock()
         with self._lock:
             feedback = self._feedback()
+        images, captured_at = read_frames(self._cameras)
         return RobotObservation(
-            images=read_frames(self._cameras),
+            images=images,
             pose=self._pose_from(feedback),
             gripper=self._gripper_from(feedback),
             timestamp=timestamp,
+            frames_captured_at=captured_at,
         )
 
     def send_target(self, pose: np.ndarray, gripper: float) -> None:

@@ -6,21 +6,23 @@ and by default every :meth:`send_target` / :meth:`hold` advances it by one contr
 deterministic per seed whatever the wall clock does. Only the observation timestamp reads the (injectable) clock.
 
 Cameras come from the config: one with an ``extrinsic`` is fixed (base_from_camera), the one named by
-``adapter.wrist_camera`` rides on the end-effector (``adapter.ee_from_wrist_camera``). Both need intrinsics.
+``adapter.wrist_camera`` rides on the end-effector (``adapter.ee_from_wrist_camera``). Both need intrinsics. A
+rendered frame is of the instant the state is read, so it is captured then; a camera can instead be given a real
+source (``cameras``), whose frames keep their own capture times (to run a real or failing camera over the sim).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
 from oasis_client import se3
-from oasis_client.robots.base import CameraConfig, RobotConfig, RobotObservation
+from oasis_client.robots.base import CameraConfig, FrameSource, RobotConfig, RobotObservation, read_frames
 from oasis_client.robots.mock_expert import ScriptedExpert
 from oasis_client.robots.mock_render import Camera, render_view
 from oasis_client.robots.mock_scene import (
@@ -101,12 +103,24 @@ class _MountedCamera:
 class MockRobot:
     """Simulated arm + tabletop with language-conditioned tasks, success checks and a scripted expert."""
 
-    def __init__(self, config: RobotConfig, seed: int = 0, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        config: RobotConfig,
+        seed: int = 0,
+        clock: Callable[[], float] = time.monotonic,
+        cameras: Mapping[str, FrameSource] | None = None,
+    ) -> None:
         self.config = config
         self.settings = MockSettings.from_adapter(config.adapter)
         self._clock = clock
         self._rng = np.random.default_rng(seed)
         self._cameras = {cam.name: self._mount(cam) for cam in config.cameras}
+        self._sources = dict(cameras or {})  # cameras read from a source instead of rendered
+        if not set(self._sources) <= set(self._cameras):
+            raise ValueError(
+                f"mock robot: camera sources {sorted(self._sources)} are not all configured cameras "
+                f"{sorted(self._cameras)}"
+            )
         self._suite = MockTaskSuite(tuple(self.settings.families))
         self._home = se3.pose_to_matrix(np.asarray(self.settings.home, dtype=np.float64))
         self.connected = False
@@ -240,10 +254,15 @@ class MockRobot:
         self.connected = False
 
     def get_observation(self, render: bool = True) -> RobotObservation:
-        """Measured pose and gripper, and (unless ``render`` is False) one image per configured camera."""
+        """Measured pose and gripper, and (unless ``render`` is False) one image per configured camera; the capture
+        time of every camera's frame either way."""
         captured = self._clock()  # the state is read now; rendering only takes the frames of this instant
-        images = {name: self.render(name) for name in self._cameras} if render else {}
-        return RobotObservation(images, self._pose.copy(), self._gripper, captured)
+        frames, captured_at = read_frames(self._sources)
+        captured_at.update({name: captured for name in self._cameras if name not in self._sources})
+        images = {}
+        if render:
+            images = {name: frames[name] if name in frames else self.render(name) for name in self._cameras}
+        return RobotObservation(images, self._pose.copy(), self._gripper, captured, captured_at)
 
     def send_target(self, pose: np.ndarray, gripper: float) -> None:
         pose = np.asarray(pose, dtype=np.float64)
