@@ -22,9 +22,15 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
+from camera_faults import FAULTS, FaultyCamera
+from oasis_client import cameras
+from oasis_client.executor import ChunkExecutor
 from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.franka import FrankaError, FrankaRobot, FrankaSettings
+from oasis_client.runner import EpisodeRunner
+from oasis_client.safety import Safety
 from oasis_client.se3 import pose_to_matrix, rotation_angle
+from test_runner import ScriptedStream, check_camera_fault, drift_x, run_camera_fault
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "franka-fr3.yaml"
 SIM_PORTS = (1337, 1338)  # robot, gripper
@@ -346,6 +352,45 @@ def test_motion_error_is_recovered_and_reported(at_home: FrankaRobot, monkeypatc
     assert position_error(at_home.get_observation().pose, start) < 1e-3  # well short of the 2 cm target
     at_home.send_target(target, at_home.get_observation().gripper)
     assert wait_until(lambda: position_error(at_home.get_observation().pose, target) < 1e-3, timeout_s=3.0)
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_a_camera_that_stops_delivering_holds_the_arm_through_the_runner(
+    at_home: FrankaRobot, fault: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(cameras, "REOPEN_BACKOFF_S", 0.05)  # the dead camera comes back within the test
+    camera = FaultyCamera(224, 224, reconnect=True)
+    monkeypatch.setitem(at_home._cameras, "cam_high", camera)  # the sim serves one client: this one, re-cabled
+    config = at_home.config
+    executor = ChunkExecutor(config.control_hz, "stream", safety=Safety(config.safety))
+    with camera:
+        camera.wait_for_frame(10.0)
+        run = run_camera_fault(
+            lambda on_tick, status: EpisodeRunner(
+                at_home, ScriptedStream(drift_x(-0.002)), executor, "camera fault", status=status,
+                max_steps=100_000, on_tick=on_tick,
+            ),  # fmt: skip
+            camera,
+            fault,
+            measure=lambda: at_home.get_observation().pose,
+            held_ticks=20,
+        )
+    excursion = check_camera_fault(run, config.safety.max_frame_age_s, config.control_hz)
+    held_at, rest = run.poses[run.hold], run.poses[run.cleared - 1]
+    moving = position_error(run.poses[run.hold - 1], run.poses[run.hold - 5])
+    print(
+        f"\n{fault}: held {1e3 * (run.records[run.hold].time - run.fresh_at):.0f} ms after the last fresh frame; "
+        f"braking excursion {1e3 * excursion:.2f} mm; at rest {1e3 * position_error(rest, held_at):.3f} mm from the "
+        f"hold pose after {len(run.records[run.hold : run.cleared])} held ticks"
+    )
+    assert moving > 0.005  # it was under way (4 cm/s)
+    # Braking overshoots by a few mm; then the arm rests where it held, and stays there.
+    assert position_error(rest, held_at) < 1e-3
+    settled = [pose for record, pose in zip(run.records[run.hold : run.cleared], run.poses[run.hold : run.cleared])
+               if record.time >= run.records[run.hold].time + 0.5]  # fmt: skip
+    assert settled and max(position_error(pose, rest) for pose in settled) < 1e-3
+    at_home.arm.poll_motion()
+    assert not at_home.arm.has_errors
 
 
 def test_connect_to_a_silent_address_fails_with_its_name() -> None:
