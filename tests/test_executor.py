@@ -302,6 +302,32 @@ def test_link_loss_holds_and_the_old_plan_is_not_resumed():
     assert isinstance(ex.tick(4 * DT, HOME), Command)
 
 
+@pytest.mark.parametrize("mode", ["stream", "sync", "ensemble"])
+def test_a_stale_camera_frame_holds_naming_the_camera_and_only_a_fresh_frame_resumes(mode):
+    ex = executor(mode)  # max_frame_age_s 0.1: two ticks at 20 Hz
+    assert ex.add_chunk(make_chunk(1, t=0.0), now=0.01) is None
+    ex.observation_sent(1, 0.0)
+
+    def frames(now: float) -> dict[str, float]:  # the wrist camera keeps delivering; cam_high stopped at 0.06 s
+        return {"cam_high": min(now, 0.06), "cam_wrist": now}
+
+    moving = [ex.tick(k * DT, HOME, frames_captured_at=frames(k * DT)) for k in (1, 2, 3)]
+    assert all(isinstance(out, Command) for out in moving)  # at 3 * DT its frame is 0.09 s old
+    assert ex.stale_frames(frames(3 * DT), 3 * DT) is None
+    held = ex.tick(4 * DT, HOME, frames_captured_at=frames(4 * DT))
+    assert isinstance(held, Hold) and held.reason == "camera cam_high: no frame for 0.14 s (limit 0.10 s)"
+    assert ex.stale_frames(frames(4 * DT), 4 * DT) == held.reason  # the runner sends no such frame
+    assert ex.wants_observation(4 * DT)  # sync too: the frame it asked with is answered too late to run
+    # The camera is back: still no command from the plan made before the hold, nor from a frame sent before it.
+    back = {"cam_high": 5 * DT, "cam_wrist": 5 * DT}
+    after = ex.tick(5 * DT, HOME, frames_captured_at=back)
+    assert isinstance(after, Hold) and after.reason == f"{held.reason} (no fresh chunk since)"
+    refused = ex.add_chunk(make_chunk(2, t=3 * DT), now=5 * DT + 0.01)
+    assert refused is not None and "before the camera hold" in refused
+    assert ex.add_chunk(make_chunk(3, t=5 * DT), now=5 * DT + 0.02) is None
+    assert isinstance(ex.tick(6 * DT, HOME, frames_captured_at={"cam_high": 6 * DT, "cam_wrist": 6 * DT}), Command)
+
+
 def test_nan_chunk_is_rejected_and_the_robot_holds_until_a_good_one():
     ex = executor()
     ex.add_chunk(make_chunk(1, t=0.0), now=0.01)
@@ -373,6 +399,8 @@ def test_chunk_from_message_and_invalid_settings():
         ChunkExecutor(0.0)
     with pytest.raises(ValueError, match="crossfade_steps"):
         ChunkExecutor(HZ, crossfade_steps=-1)
+    with pytest.raises(ValueError, match="max_frame_age_s must be positive"):
+        ChunkExecutor(HZ, safety=Safety(SafetyConfig(max_frame_age_s=0.0)))
 
 
 # --- with the mock robot ---------------------------------------------------------------------------------------
