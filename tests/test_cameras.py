@@ -115,6 +115,34 @@ def test_opencv_camera_restart_and_double_start(video_file: Path) -> None:
         camera.stop()
 
 
+def test_a_camera_that_stops_is_reported_once_and_keeps_its_last_frame_with_its_capture_time(
+    video_file: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with OpenCVCamera(str(video_file)) as camera:
+        with pytest.raises(CameraError, match="stopped delivering frames"):
+            camera.wait_for_frame(timeout_s=10.0, newer_than=FRAMES)
+        ended_at = time.monotonic()
+        latest = camera.latest()
+        assert latest is not None and latest[1] < ended_at  # its age is there for the consumer to refuse it
+        assert camera.latest() == latest  # nothing newer comes, and nothing is restamped
+    lost = [r for r in caplog.records if r.name == "oasis_client.cameras"]
+    assert [r.levelname for r in lost] == ["ERROR"] and "stopped delivering frames" in lost[0].message
+
+
+def test_reconnect_reopens_a_source_that_stopped(video_file: Path, caplog: pytest.LogCaptureFixture,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    monkeypatch.setattr(cameras, "REOPEN_BACKOFF_S", 0.01)
+    caplog.set_level("INFO", logger="oasis_client.cameras")
+    with OpenCVCamera(str(video_file), reconnect=True) as camera:
+        # The file holds FRAMES frames and ends; each reopening plays it again (no CameraError while it does).
+        _, second_pass_at = camera.wait_for_frame(timeout_s=10.0, newer_than=FRAMES)
+        _, third_pass_at = camera.wait_for_frame(timeout_s=10.0, newer_than=2 * FRAMES)
+    assert third_pass_at > second_pass_at
+    messages = [r.message for r in caplog.records if r.name == "oasis_client.cameras"]
+    assert any("stopped delivering frames" in m and "reopening it" in m for m in messages)
+    assert any("delivering frames again" in m for m in messages)
+
+
 def test_missing_device_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(CameraError, match=r"could not open video source 97: is it connected"):
         OpenCVCamera(97).start()
