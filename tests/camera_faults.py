@@ -18,7 +18,7 @@ NO_FAULT = {"frozen": False, "dead": False, "lag_s": 0.0}
 
 
 class FaultyCamera(_ThreadedCamera):
-    """A grey ``height x width`` image at ``fps``; ``fresh_at`` is the capture time of its last frame without a fault."""
+    """A grey ``height x width`` image at ``fps``; ``fresh_at``: the capture time of its last frame without a fault."""
 
     def __init__(self, height: int, width: int, fps: float = 30.0, reconnect: bool = False) -> None:
         super().__init__("faulty test camera", reconnect)

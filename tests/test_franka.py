@@ -183,6 +183,7 @@ def test_observation_reports_pose_gripper_and_frames(at_home: FrankaRobot) -> No
     assert obs.pose[2, 2] < -0.99
     assert 0.0 <= obs.gripper <= 1.0
     assert set(obs.images) == {"cam_high", "cam_wrist"} and obs.images["cam_high"].shape == (224, 224, 3)
+    assert set(obs.frames_captured_at) == {"cam_high", "cam_wrist"}  # the sources' own stamps, for the age check
     assert obs.state.shape == (7,) and obs.state.dtype == np.float32
 
 

@@ -10,7 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from camera_faults import FaultyCamera
 from kortex_fake import Base_pb2, FakeClock, FakeKortex, KServerException, euler_to_rotation
+from oasis_client.executor import ChunkExecutor
 from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.kinova import (
     KinovaError,
@@ -20,6 +22,7 @@ from oasis_client.robots.kinova import (
     matrix_to_euler_xyz_deg,
     servo_twist,
 )
+from oasis_client.safety import Safety
 from oasis_client.se3 import pose_to_matrix, rotation_angle
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "kinova-gen3.yaml"
@@ -116,6 +119,26 @@ def test_observation_reads_home_from_feedback(kinova: KinovaRobot) -> None:
     assert obs.gripper == 0.0
     assert set(obs.images) == {"cam_high", "cam_wrist"}
     assert obs.state.shape == (7,)
+
+
+def test_observation_carries_each_frame_capture_time(fake: FakeKortex, clock: FakeClock) -> None:
+    late = FaultyCamera(224, 224)
+    late.set_fault(lag_s=0.5)  # its driver delivers every frame half a second after capture
+    robot = KinovaRobot(fake_config(), cameras={"cam_high": late, "cam_wrist": SyntheticCamera()}, clock=clock)
+    robot.connect()
+    try:
+        with late:
+            late.wait_for_frame(5.0)
+            obs = robot.get_observation()
+            read_at = time.monotonic()
+    finally:
+        robot.disconnect()
+    assert obs.timestamp == clock()  # the state's read time (the chunk anchor), on the adapter's clock
+    assert set(obs.frames_captured_at) == {"cam_high", "cam_wrist"}
+    assert obs.frames_captured_at["cam_high"] <= read_at - 0.5 < obs.frames_captured_at["cam_wrist"]
+    executor = ChunkExecutor(robot.config.control_hz, safety=Safety(robot.config.safety))
+    reason = executor.stale_frames(obs.frames_captured_at, read_at)
+    assert reason is not None and reason.startswith("camera cam_high: no frame for 0.5")
 
 
 def test_repeated_send_target_reaches_the_target(kinova: KinovaRobot, fake: FakeKortex, clock: FakeClock) -> None:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from camera_faults import FaultyCamera
 
 from oasis_client import se3
 from oasis_client.robots.base import RobotConfig
@@ -76,6 +77,24 @@ def test_observation_matches_the_protocol(config):
     assert obs.state.dtype == np.float32 and obs.state.shape == (7,) and obs.gripper == 0.0
     robot.disconnect()
     assert not robot.connected
+
+
+def test_rendered_frames_are_captured_with_the_state_and_a_source_keeps_its_own_capture_time(config):
+    clock = [7.0]
+    rendered = MockRobot(config, seed=0, clock=lambda: clock[0])
+    for render in (True, False):  # the runner reads the state unrendered: the capture times are there all the same
+        assert rendered.get_observation(render=render).frames_captured_at == {"cam_high": 7.0, "cam_wrist": 7.0}
+    late = FaultyCamera(112, 112)
+    late.set_fault(lag_s=0.5)
+    robot = MockRobot(config, seed=0, cameras={"cam_high": late})
+    with late:
+        late.wait_for_frame(5.0)
+        obs = robot.get_observation()
+    assert obs.frames_captured_at["cam_high"] <= obs.timestamp - 0.5
+    assert obs.frames_captured_at["cam_wrist"] == obs.timestamp
+    assert obs.images["cam_high"] is late.image and obs.images["cam_wrist"].shape == (112, 112, 3)
+    with pytest.raises(ValueError, match=r"camera sources \['cam_side'\] are not all configured cameras"):
+        MockRobot(config, cameras={"cam_side": late})
 
 
 def test_bad_configs_are_refused(config):
