@@ -27,6 +27,7 @@ from oasis_client.robots.mock import MockRobot
 from oasis_client.runner import EpisodeRunner, EpisodeSummary, Pacer, StatusLine, TickRecord, hold_kind
 from oasis_client.safety import Safety
 from oasis_client.se3 import matrix_to_pose
+from oasis_client.viz import ExecutionViz, RerunSink
 
 REPO = Path(__file__).resolve().parents[1]
 MOCK_CONFIG = REPO / "configs" / "robot" / "mock.yaml"
@@ -489,22 +490,27 @@ def check_camera_fault(run: CameraFaultRun, max_frame_age_s: float, hz: float) -
 
 @pytest.mark.parametrize("fault", list(FAULTS))
 def test_a_camera_that_stops_delivering_holds_the_mock_still_until_it_is_back(
-    fault: str, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+    fault: str, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
+    from test_viz import rows
+
     monkeypatch.setattr(cameras, "REOPEN_BACKOFF_S", 0.05)  # the dead camera comes back within the test
     config = mock_config(episode_steps=100_000)
     camera = FaultyCamera(112, 112, reconnect=True)
     robot = RecordingMock(config, seed=8, cameras={"cam_high": camera})
-    with camera:
+    recording = tmp_path / "robot.rrd"
+    with camera, ExecutionViz(RerunSink(mode="save", target=str(recording)), "camera-fault") as viz:
         camera.wait_for_frame(DEADLINE_S)
         run = run_camera_fault(
             lambda on_tick, status: make_runner(
-                robot, ScriptedStream(drift_x(0.002)), max_steps=100_000, on_tick=on_tick, status=status
+                robot, ScriptedStream(drift_x(0.002)), max_steps=100_000, on_tick=on_tick, status=status, viz=viz
             ),
             camera,
             fault,
             measure=lambda: robot.get_observation(render=False).pose,
         )
+    hold_events = rows(recording, "/events/hold", "TextLog:text", index="tick")
+    assert hold_events[run.hold][0].startswith("hold: camera cam_high: no frame for"), hold_events
     moved = check_camera_fault(run, config.safety.max_frame_age_s, config.control_hz)
     assert moved == 0.0  # the mock holds exactly
     held_from = run.records[run.hold].time
