@@ -66,6 +66,7 @@ class _ThreadedCamera(ABC):
         self._slot: Frame | None = None
         self._frame_count = 0
         self._error: str | None = None
+        self._reopen_backoff_s = REOPEN_BACKOFF_S
         self._changed = threading.Condition()
         self._stop_requested = threading.Event()
         self._thread: threading.Thread | None = None
@@ -90,6 +91,7 @@ class _ThreadedCamera(ABC):
         self._stop_requested.clear()
         with self._changed:
             self._slot, self._frame_count, self._error = None, 0, None
+            self._reopen_backoff_s = REOPEN_BACKOFF_S
         self._thread = threading.Thread(target=self._run, name=f"camera {self._description}", daemon=True)
         self._thread.start()
 
@@ -185,25 +187,32 @@ class _ThreadedCamera(ABC):
                 if self._error is not None:
                     log.info("%s: delivering frames again", self._description)
                     self._error = None
+                    self._reopen_backoff_s = REOPEN_BACKOFF_S
                 self._changed.notify_all()
 
     def _lost(self, reason: str) -> bool:
-        """Frames stopped: report it once; with ``reconnect``, reopen the device. False: the reader ends."""
+        """Frames stopped: report it (once until frames come again); with ``reconnect``, reopen the device.
+
+        False: the reader ends. A device that reopens but still delivers nothing is retried with the backoff growing.
+        """
         with self._changed:
+            first = self._error is None
             self._error = reason
             self._changed.notify_all()
         if not self.reconnect:
             log.error("%s", reason)
             return False
-        log.error("%s; reopening it", reason)
-        backoff = REOPEN_BACKOFF_S
-        while not self._stop_requested.wait(backoff):
+        if first:
+            log.error("%s; reopening it", reason)
+        else:
+            log.debug("%s", reason)
+        while not self._stop_requested.wait(self._reopen_backoff_s):
+            self._reopen_backoff_s = min(2.0 * self._reopen_backoff_s, REOPEN_BACKOFF_MAX_S)
             try:
                 self._close()
                 self._open()
-            except Exception as e:  # still gone: try again later (the reason above was already reported)
+            except Exception as e:  # still gone: try again later (the loss was already reported)
                 log.debug("%s: reopening failed: %s", self._description, e)
-                backoff = min(2.0 * backoff, REOPEN_BACKOFF_MAX_S)
                 continue
             return True
         return False
