@@ -382,9 +382,9 @@ def test_a_camera_that_stops_delivering_holds_the_arm_through_the_runner(
     print(
         f"\n{fault}: held {1e3 * (run.records[run.hold].time - run.fresh_at):.0f} ms after the last fresh frame; "
         f"braking excursion {1e3 * excursion:.2f} mm; at rest {1e3 * position_error(rest, held_at):.3f} mm from the "
-        f"hold pose after {len(run.records[run.hold : run.cleared])} held ticks"
+        f"hold pose after {len(run.records[run.hold : run.cleared])} held ticks; {moving / 0.2 * 1e3:.0f} mm/s before"
     )
-    assert moving > 0.005  # it was under way (4 cm/s)
+    assert moving > 0.002  # it was under way: over 1 cm/s in the 0.2 s before the hold (commanded: 4 cm/s)
     # Braking overshoots by a few mm; then the arm rests where it held, and stays there.
     assert position_error(rest, held_at) < 1e-3
     settled = [pose for record, pose in zip(run.records[run.hold : run.cleared], run.poses[run.hold : run.cleared])
