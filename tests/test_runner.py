@@ -196,6 +196,7 @@ def test_hold_kind_strips_numbers_and_details() -> None:
     assert hold_kind("link lost: connection closed (no fresh chunk since)") == "link lost"
     assert hold_kind("rejected chunk seq 12: targets contains NaN/inf") == "rejected chunk seq N"
     assert hold_kind("waiting for the first chunk") == "waiting for the first chunk"
+    assert hold_kind("camera cam_high: no frame for 0.25 s (limit 0.10 s)") == "camera cam_high"
 
 
 class FakeTerminal:
