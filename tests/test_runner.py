@@ -525,3 +525,13 @@ def test_a_camera_that_stops_delivering_holds_the_mock_still_until_it_is_back(
         assert camera.opens >= 2
     else:
         assert lost == []  # a hung or late driver reports nothing itself: the frame age is what tells
+
+
+def test_a_camera_the_policy_is_not_sent_holds_nothing() -> None:
+    camera = FaultyCamera(112, 112)
+    robot = RecordingMock(mock_config(), seed=9, cameras={"cam_high": camera})
+    with camera:
+        camera.wait_for_frame(DEADLINE_S)
+        camera.set_fault(dead=True)  # gone for the whole episode, but the model only takes the wrist camera
+        summary = make_runner(robot, ScriptedStream(drift_x()), max_steps=20, cameras={"wrist": "cam_wrist"}).run()
+    assert summary.commands == 19 and summary.holds == 0

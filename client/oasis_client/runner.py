@@ -247,7 +247,7 @@ class EpisodeRunner:
         self._holding: str | None = None  # the reason of the current hold, None while commanding
         self._moved = False  # a command was sent this episode
         self._last_chunk: Chunk | None = None
-        self._frames_captured_at: dict[str, float] = {}  # of the last observation (for the status line)
+        self._frames_captured_at: dict[str, float] = {}  # the sent cameras of the last observation
         self._connected = True
         self._started = 0.0  # clock at the reset's ack
 
@@ -303,8 +303,8 @@ class EpisodeRunner:
         obs = self._sim.get_observation(render=False) if self._sim is not None else self.robot.get_observation()
         self._follow_link(now)
         accepted = self._take_chunks(now)
-        outcome = self.executor.tick(now, obs.pose, obs.gripper, obs.frames_captured_at)
-        self._frames_captured_at = obs.frames_captured_at
+        self._frames_captured_at = self._captured_at(obs)
+        outcome = self.executor.tick(now, obs.pose, obs.gripper, self._frames_captured_at)
         tick = self.first_tick + index
         if isinstance(outcome, Command):
             self._command(outcome, now, tick, obs)
@@ -392,7 +392,7 @@ class EpisodeRunner:
     def _send_frame(self, obs: RobotObservation, now: float) -> int | None:
         # A simulated robot renders only when a frame goes out; its state has not changed since the read above.
         captured = self._sim.get_observation() if self._sim is not None else obs
-        if self.executor.stale_frames(captured.frames_captured_at, now) is not None:
+        if self.executor.stale_frames(self._captured_at(captured), now) is not None:
             return None  # a stale image never reaches the policy (the executor holds the arm for it)
         images = captured.images
         frame: dict[str, wire.Image] = {}
@@ -405,6 +405,11 @@ class EpisodeRunner:
             else:
                 frame[server_name] = image
         return self.client.send(frame, obs.state, t=obs.timestamp)
+
+    def _captured_at(self, obs: RobotObservation) -> dict[str, float]:
+        """Capture times of the cameras the policy is sent: a camera it does not use holds nothing, and one without
+        a capture time counts as never delivered."""
+        return {name: obs.frames_captured_at.get(name, -math.inf) for name in self.cameras.values()}
 
     def _episode_end(self) -> str | None:
         if self.max_steps is not None and self.summary.steps >= self.max_steps:
