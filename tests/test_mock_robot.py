@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from camera_faults import FaultyCamera
 
 from oasis_client import se3
 from oasis_client.robots.base import RobotConfig
@@ -76,6 +77,37 @@ def test_observation_matches_the_protocol(config):
     assert obs.state.dtype == np.float32 and obs.state.shape == (7,) and obs.gripper == 0.0
     robot.disconnect()
     assert not robot.connected
+
+
+def test_rendered_frames_are_captured_with_the_state_and_a_source_keeps_its_own_capture_time(config):
+    clock = [7.0]
+    rendered = MockRobot(config, seed=0, clock=lambda: clock[0])
+    for render in (True, False):  # the runner reads the state unrendered: the capture times are there all the same
+        assert rendered.get_observation(render=render).frames_captured_at == {"cam_high": 7.0, "cam_wrist": 7.0}
+    late = FaultyCamera(112, 112)
+    late.set_fault(lag_s=0.5)
+    robot = MockRobot(config, seed=0, cameras={"cam_high": late})
+    with late:
+        late.wait_for_frame(5.0)
+        obs = robot.get_observation()
+    assert obs.frames_captured_at["cam_high"] <= obs.timestamp - 0.5
+    assert obs.frames_captured_at["cam_wrist"] == obs.timestamp
+    assert obs.images["cam_high"] is late.image and obs.images["cam_wrist"].shape == (112, 112, 3)
+    with pytest.raises(ValueError, match=r"camera sources \['cam_side'\] are not all configured cameras"):
+        MockRobot(config, cameras={"cam_side": late})
+
+
+def test_bad_camera_settings_in_a_robot_config_name_file_and_key(tmp_path):
+    text = CONFIG_PATH.read_text()
+    path = tmp_path / "mock.yaml"
+    for value, shown in (("0", "0"), ("soon", "'soon'")):
+        path.write_text(text.replace("  max_frame_age_s: 0.1", f"  max_frame_age_s: {value}"))
+        with pytest.raises(ValueError, match=f"mock.yaml: robot config: safety.max_frame_age_s must be a positive "
+                                             f"number of seconds, got {shown}"):  # fmt: skip
+            RobotConfig.from_yaml(path)
+    path.write_text(text.replace("    width: 112\n", "    width: 112\n    reconnect: maybe\n", 1))
+    with pytest.raises(ValueError, match="camera 'cam_high': reconnect must be true or false, got 'maybe'"):
+        RobotConfig.from_yaml(path)
 
 
 def test_bad_configs_are_refused(config):
