@@ -13,6 +13,8 @@ from hypothesis import strategies as st
 from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
 
+import frame_fuzz
+
 
 def ndarray_map(data: bytes, dtype: str, shape: list[int], key_type: type = bytes) -> dict:
     k = (lambda s: s.encode()) if key_type is bytes else (lambda s: s)
@@ -137,7 +139,7 @@ def test_dangerous_or_bogus_dtypes_are_refused(dtype: str, needle: str) -> None:
 
 def test_array_whose_data_disagrees_with_shape_and_dtype_is_refused() -> None:
     data = msgpack.packb({"type": "ping", "t": 0, "x": ndarray_map(b"\x00" * 10, "<f4", [3])})
-    assert refused(data).message == "array of shape [3] and dtype <f4 needs 12 bytes, data has 10"
+    assert refused(data).message == "array 'x' of shape [3] and dtype <f4 needs 12 bytes, data has 10"
 
 
 def test_shape_claiming_gigabytes_is_refused_before_allocating() -> None:
@@ -256,3 +258,76 @@ def test_fuzz_arrays_round_trip_exactly(dtype: str, shape: list[int], rng: objec
     array = np.frombuffer(raw, dtype=dtype).reshape(shape)
     back = wire.unpackb(wire.packb({"a": array}))["a"]
     assert back.dtype == array.dtype and back.shape == array.shape and back.tobytes() == array.tobytes()
+
+
+# --- the decoders never raise anything but ProtocolError, and their messages stay short ----------------------
+
+
+def _refused_or_decoded(data: bytes, decode) -> ProtocolError | None:
+    try:
+        decode(data)
+    except ProtocolError as e:
+        return e
+    return None
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("dtype", b"\x91" * frame_fuzz.DEEP_DEPTH + b"\xa3<f4"), ("shape", b"\x91" * frame_fuzz.DEEP_DEPTH + b"\x00")],
+)
+def test_array_fields_nested_a_thousand_deep_are_refused_by_name(field: str, value: bytes) -> None:
+    envelope = {"__ndarray__": True, "data": b"", "dtype": "<f4", "shape": [0], field: frame_fuzz.Raw(value)}
+    error = refused(frame_fuzz.pack(obs_dict(state=envelope)))
+    assert error.code is ErrorCode.BAD_MESSAGE and error.message.startswith(f"array 'state': {field} must")
+    assert "a list of 1" in error.message and len(error.message) < 120
+
+
+def test_a_type_that_is_not_a_string_is_an_unknown_type() -> None:
+    error = refused(msgpack.packb({"type": [], "seq": 4}))
+    assert error.code is ErrorCode.BAD_MESSAGE and error.message.startswith("unknown message type a list of 0")
+    assert error.seq == 4
+
+
+def test_client_hello_with_a_bare_array_as_camera_extrinsics_is_refused_by_name() -> None:
+    hello = {"type": "hello", "client": "c", "robot": "mock", "control_hz": 20.0, "camera_extrinsics": np.eye(4)}
+    error = refused(wire.packb(hello))
+    assert error.message == (
+        "'camera_extrinsics' must map camera names to 4x4 matrices, got an array of dtype <f8 and shape [4, 4]"
+    )
+
+
+def test_huge_values_are_cut_short_in_error_messages() -> None:
+    error = refused(wire.packb(obs_dict(images={b"x" * 100_000: np.zeros((4, 4, 3), np.uint8)})))
+    assert error.message.endswith("... (100000 long)") and len(error.message) < 120
+
+
+def test_fuzz_mutated_valid_frames_decode_or_raise_a_short_protocol_error() -> None:
+    image = np.zeros((4, 4, 3), np.uint8)
+    timing = wire.Timing(1.0, 2.0, 3.0, 4.0, 10.5)
+    client_frames = [
+        wire.ClientHello("c", "mock", 20.0, {"front": np.eye(4)}).to_dict(),
+        wire.Reset("pick", episode="e1").to_dict(),
+        wire.Obs(3, 1.25, {"front": image, "wrist": wire.Jpeg(b"\xff\xd8\xff\xd9")}, np.zeros(7), "go", True).to_dict(),
+        wire.Ping(2.5).to_dict(),
+    ]
+    hello = wire.ServerHello(
+        server="s", model={"name": "m"}, chunk_size=8, state_dim=7, action_dim=7, cameras=["front"],
+        image_size=[56, 56], rate_hz=20.0, action_space={"frame": "ee"}, trajectory_frame="front",
+        max_frame_bytes=1 << 20, extrinsics={"front": np.eye(4).tolist()},
+    )  # fmt: skip
+    server_frames = [
+        hello.to_dict(),
+        wire.ResetAck(1, "pick").to_dict(),
+        wire.Chunk(3, 1.0, 1, np.zeros((8, 7)), np.zeros((8, 6)), np.zeros((8, 7)), timing, 0).to_dict(),
+        wire.Error("busy", "full", seq=2).to_dict(),
+        wire.Pong(1.0, 2.0).to_dict(),
+    ]
+    outcomes = {"refused": 0, "decoded": 0}
+    for frames, decode in ((client_frames, wire.decode_client_message), (server_frames, wire.decode_server_message)):
+        for data in frame_fuzz.mutated_frames(frames, 1500, seed=22):
+            if isinstance(data, str):
+                continue  # text frames never reach the decoder
+            error = _refused_or_decoded(data, decode)
+            outcomes["refused" if error else "decoded"] += 1
+            assert error is None or len(error.message) < 300, error.message
+    assert min(outcomes.values()) > 100, outcomes  # the mutations reach both outcomes

@@ -79,58 +79,87 @@ def _get(d: dict, key: str) -> Any:
     return d.get(key.encode())
 
 
-def _parse_dtype(raw: Any) -> np.dtype:
+def _brief(value: Any, limit: int = 40) -> str:
+    """A received value for an error message: short whatever was sent (never the repr of a huge or deep value)."""
+    if isinstance(value, (str, bytes)):
+        text = repr(value[:limit])
+        return text if len(value) <= limit else f"{text}... ({len(value)} long)"
+    if value is None or isinstance(value, (bool, int, float)):
+        return repr(value)[:limit]
+    if isinstance(value, np.ndarray):
+        return f"an array of dtype {value.dtype.str} and shape {list(value.shape)}"
+    if isinstance(value, (dict, list)):
+        return f"a {'map' if isinstance(value, dict) else 'list'} of {len(value)}"
+    return type(value).__name__
+
+
+Place = tuple[Any, ...]  # keys and list indices from the frame's top to a value
+
+
+def _named(what: str, path: Place) -> str:
+    """``what`` and where in the frame it sits, for error messages: "array 'images.wrist'"."""
+    if not path:
+        return what
+    names = [k.decode("utf-8", "replace") if isinstance(k, bytes) else str(k) for k in path]
+    return f"{what} {_brief('.'.join(names), 80)}"
+
+
+def _refused(what: str, path: Place, problem: str) -> ProtocolError:
+    # the place is only spelled out for a refusal: decoding a valid frame stays cheap
+    return ProtocolError(ErrorCode.BAD_MESSAGE, _named(what, path) + problem)
+
+
+def _parse_dtype(raw: Any, what: str, path: Place) -> np.dtype:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", errors="replace")
     if not isinstance(raw, str) or len(raw) > 16:
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"array dtype must be a short string like '<f4', got {raw!r:.40}")
+        raise _refused(what, path, f": dtype must be a short string like '<f4', got {_brief(raw)}")
     try:
         dtype = np.dtype(raw)
     except (TypeError, ValueError):
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"array dtype {raw!r} is not a numpy dtype") from None
+        raise _refused(what, path, f": dtype {raw!r} is not a numpy dtype") from None
     _check_dtype(dtype)
     return dtype
 
 
-def _decode_ndarray(d: dict) -> np.ndarray:
-    dtype = _parse_dtype(_get(d, "dtype"))
+def _decode_ndarray(d: dict, path: Place) -> np.ndarray:
+    dtype = _parse_dtype(_get(d, "dtype"), "array", path)
     shape = _get(d, "shape")
     data = _get(d, "data")
-    if not isinstance(shape, (list, tuple)) or len(shape) > MAX_NDIM:
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"array shape must be a list of at most {MAX_NDIM} ints")
-    if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape):
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"array shape {list(shape)!r:.80} must hold non-negative ints")
+    if not isinstance(shape, list) or len(shape) > MAX_NDIM:
+        raise _refused("array", path, f": shape must be a list of at most {MAX_NDIM} ints, got {_brief(shape)}")
+    for n in shape:
+        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+            raise _refused("array", path, f": shape must hold non-negative ints, got {_brief(n)}")
     if not isinstance(data, bytes):
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"array data must be bytes, got {type(data).__name__}")
+        raise _refused("array", path, f": data must be bytes, got {type(data).__name__}")
     # Python ints do not overflow: a shape claiming gigabytes is refused here, before anything is allocated.
     expected = math.prod(shape) * dtype.itemsize
     if expected != len(data):
-        raise ProtocolError(
-            ErrorCode.BAD_MESSAGE,
-            f"array of shape {list(shape)} and dtype {dtype.str} needs {expected} bytes, data has {len(data)}",
+        raise _refused(
+            "array", path, f" of shape {shape} and dtype {dtype.str} needs {expected} bytes, data has {len(data)}"
         )
     # A read-only view of the frame's bytes: no copy.
     return np.ndarray(buffer=data, dtype=dtype, shape=tuple(shape))
 
 
-def _decode_npgeneric(d: dict) -> np.generic:
-    dtype = _parse_dtype(_get(d, "dtype"))
+def _decode_npgeneric(d: dict, path: Place) -> np.generic:
+    dtype = _parse_dtype(_get(d, "dtype"), "numpy scalar", path)
     value = _get(d, "data")
     if not isinstance(value, (bool, int, float, str, bytes)):
-        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"numpy scalar data must be a number, got {type(value).__name__}")
+        raise _refused("numpy scalar", path, f": data must be a number, got {type(value).__name__}")
     try:
         return dtype.type(value)
     except (TypeError, ValueError, OverflowError):
-        raise ProtocolError(
-            ErrorCode.BAD_MESSAGE, f"numpy scalar {value!r:.40} does not fit dtype {dtype.str}"
-        ) from None
+        raise _refused("numpy scalar", path, f": data {_brief(value)} does not fit dtype {dtype.str}") from None
 
 
-def _object_hook(d: dict) -> Any:
+def _from_envelope(d: dict, path: Place) -> Any:
+    """An array or numpy scalar map as numpy; the map unchanged when it is neither."""
     if _get(d, "__ndarray__") is True:
-        return _decode_ndarray(d)
+        return _decode_ndarray(d, path)
     if _get(d, "__npgeneric__") is True:
-        return _decode_npgeneric(d)
+        return _decode_npgeneric(d, path)
     return d
 
 
@@ -138,16 +167,24 @@ def _refuse_ext(code: int, data: bytes) -> Any:
     raise ProtocolError(ErrorCode.BAD_MESSAGE, f"msgpack extension type {code} is not part of the protocol")
 
 
-def _check_depth(obj: Any, limit: int) -> None:
-    stack = [(obj, 1)]
+def _decode_arrays(obj: Any, limit: int) -> Any:
+    """Check the nesting depth and turn array maps into numpy, without recursion (a frame may nest deep)."""
+    if isinstance(obj, dict):
+        obj = _from_envelope(obj, ())
+    stack: list[tuple[Any, int, Place]] = [(obj, 1, ())] if isinstance(obj, (dict, list)) else []
     while stack:
-        item, depth = stack.pop()
-        children = item.values() if isinstance(item, dict) else item if isinstance(item, list) else ()
-        for child in children:
+        container, depth, path = stack.pop()
+        for key, child in container.items() if isinstance(container, dict) else enumerate(container):
+            if isinstance(child, dict):
+                decoded = _from_envelope(child, (*path, key))
+                if decoded is not child:
+                    container[key] = decoded  # replaces a value, so iterating on is safe
+                    continue
             if isinstance(child, (dict, list)):
                 if depth + 1 > limit:
                     raise ProtocolError(ErrorCode.BAD_MESSAGE, f"message nests containers deeper than {limit} levels")
-                stack.append((child, depth + 1))
+                stack.append((child, depth + 1, (*path, key)))
+    return obj
 
 
 def packb(obj: Any) -> bytes:
@@ -160,7 +197,7 @@ def unpackb(data: bytes, max_depth: int = MAX_DEPTH) -> Any:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtocolError(ErrorCode.BAD_MESSAGE, f"a frame must be bytes, got {type(data).__name__}")
     try:
-        obj = msgpack.unpackb(data, object_hook=_object_hook, ext_hook=_refuse_ext, raw=False, strict_map_key=True)
+        obj = msgpack.unpackb(data, ext_hook=_refuse_ext, raw=False, strict_map_key=True)
     except ProtocolError:
         raise
     except msgpack.exceptions.StackError:
@@ -172,8 +209,7 @@ def unpackb(data: bytes, max_depth: int = MAX_DEPTH) -> Any:
         raise ProtocolError(
             ErrorCode.BAD_MESSAGE, f"frame is not valid msgpack: {str(e) or type(e).__name__}"
         ) from None
-    _check_depth(obj, max_depth)
-    return obj
+    return _decode_arrays(obj, max_depth)
 
 
 # --- message fields ---------------------------------------------------------------------------------------
@@ -205,6 +241,23 @@ def _str(value: Any, name: str, seq: int | None = None, max_chars: int = MAX_INS
         raise ProtocolError(ErrorCode.BAD_MESSAGE, f"'{name}' must be a string, got {type(value).__name__}", seq)
     if len(value) > max_chars:
         raise ProtocolError(ErrorCode.BAD_MESSAGE, f"'{name}' has {len(value)} characters, at most {max_chars}", seq)
+    return value
+
+
+def _map(value: Any, name: str) -> dict:
+    if not isinstance(value, dict):
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"'{name}' must be a map, got {_brief(value)}")
+    return dict(value)
+
+
+def _optional_map(d: dict, key: str) -> dict:
+    value = d.get(key)
+    return {} if value is None else _map(value, key)
+
+
+def _list(value: Any, name: str) -> list:
+    if not isinstance(value, list):
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, f"'{name}' must be a list, got {_brief(value)}")
     return value
 
 
@@ -296,18 +349,18 @@ class ServerHello:
             recording_id = _str(recording_id, "rerun_recording_id", max_chars=256)
         return cls(
             server=_str(_require(d, "server", "str"), "server"),
-            model=dict(_require(d, "model", "map")),
+            model=_map(_require(d, "model", "map"), "model"),
             chunk_size=_int(_require(d, "chunk_size", "int"), "chunk_size"),
             state_dim=_int(_require(d, "state_dim", "int"), "state_dim"),
             action_dim=_int(_require(d, "action_dim", "int"), "action_dim"),
             cameras=list(cameras),
-            image_size=[_int(n, "image_size") for n in _require(d, "image_size", "[h, w]")],
+            image_size=[_int(n, "image_size") for n in _list(_require(d, "image_size", "[h, w]"), "image_size")],
             rate_hz=_float(_require(d, "rate_hz", "float"), "rate_hz"),
-            action_space=dict(_require(d, "action_space", "map")),
+            action_space=_map(_require(d, "action_space", "map"), "action_space"),
             trajectory_frame=_str(_require(d, "trajectory_frame", "str"), "trajectory_frame"),
             max_frame_bytes=_int(_require(d, "max_frame_bytes", "int"), "max_frame_bytes"),
-            extrinsics=dict(d.get("extrinsics") or {}),
-            intrinsics=dict(d.get("intrinsics") or {}),
+            extrinsics=_optional_map(d, "extrinsics"),
+            intrinsics=_optional_map(d, "intrinsics"),
             rerun_recording_id=recording_id,
             protocol=protocol,
         )
@@ -328,9 +381,14 @@ class ClientHello:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ClientHello:
-        raw_extrinsics = d.get("camera_extrinsics") or {}
+        raw_extrinsics = d.get("camera_extrinsics")
+        if raw_extrinsics is None:
+            raw_extrinsics = {}
         if not isinstance(raw_extrinsics, dict):
-            raise ProtocolError(ErrorCode.BAD_MESSAGE, "'camera_extrinsics' must map camera names to 4x4 matrices")
+            raise ProtocolError(
+                ErrorCode.BAD_MESSAGE,
+                f"'camera_extrinsics' must map camera names to 4x4 matrices, got {_brief(raw_extrinsics)}",
+            )
         return cls(
             client=_str(_require(d, "client", "str"), "client", max_chars=256),
             robot=_str(_require(d, "robot", "str"), "robot", max_chars=256),
@@ -423,7 +481,7 @@ class Obs:
         images: dict[str, Image] = {}
         for name, image in raw_images.items():
             if not isinstance(name, str):
-                raise ProtocolError(ErrorCode.BAD_OBSERVATION, f"camera names must be strings, got {name!r:.40}", seq)
+                raise ProtocolError(ErrorCode.BAD_OBSERVATION, f"camera names must be strings, got {_brief(name)}", seq)
             if isinstance(image, np.ndarray):
                 images[name] = image
             elif isinstance(image, dict) and isinstance(image.get("jpeg"), bytes):
@@ -539,11 +597,13 @@ class Error:
     def from_dict(cls, d: dict[str, Any]) -> Error:
         seq = d.get("seq")
         fatal = d.get("fatal", False)
+        if not isinstance(fatal, bool):
+            raise ProtocolError(ErrorCode.BAD_MESSAGE, f"'fatal' must be a bool, got {type(fatal).__name__}")
         return cls(
             code=_str(_require(d, "code", "str"), "code", max_chars=64),
             message=_str(_require(d, "message", "str"), "message", max_chars=65536),
             seq=None if seq is None else _int(seq, "seq"),
-            fatal=bool(fatal),
+            fatal=fatal,
         )
 
 
@@ -602,10 +662,10 @@ def _decode(data: bytes, types: dict[str, Any]) -> Any:
     if not isinstance(obj, dict):
         raise ProtocolError(ErrorCode.BAD_MESSAGE, f"a frame must hold a msgpack map, got {type(obj).__name__}")
     kind = obj.get("type")
-    if kind not in types:
+    if not isinstance(kind, str) or kind not in types:
         seq = obj.get("seq") if isinstance(obj.get("seq"), int) else None
         raise ProtocolError(
-            ErrorCode.BAD_MESSAGE, f"unknown message type {kind!r:.40}; expected one of {sorted(types)}", seq
+            ErrorCode.BAD_MESSAGE, f"unknown message type {_brief(kind)}; expected one of {sorted(types)}", seq
         )
     return types[kind].from_dict(obj)
 

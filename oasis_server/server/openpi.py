@@ -7,6 +7,7 @@ observation does not close the connection: the next observation is served as usu
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -27,6 +28,8 @@ from oasis_server.server.session import (
     visualise_after_send,
 )
 from oasis_server.server.worker import Result
+
+log = logging.getLogger("oasis_server.openpi")
 
 
 @dataclass
@@ -124,5 +127,9 @@ async def serve_openpi(websocket: WebSocket, ctx: ServingContext) -> None:
         except ProtocolError as e:
             ctx.counters.error(e.code)
             outbox.put(f"{e.code.value}: {e.message}")
+        except Exception as e:  # a bug must not take the connection down: report it and keep serving
+            log.exception("session %d: internal error", session.id)
+            ctx.counters.error(ErrorCode.INTERNAL)
+            outbox.put(f"{ErrorCode.INTERNAL.value}: internal error: {type(e).__name__}: {e}")
 
     await run_connection(websocket, ctx, "openpi", greet, handle)
