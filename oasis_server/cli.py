@@ -124,6 +124,12 @@ def _serve_parser() -> argparse.ArgumentParser:
         "--threads", type=int, default=0,
         help="torch CPU threads (default 0: torch's choice; 1 is fastest for small models on a busy CPU)",
     )  # fmt: skip
+    parser.add_argument(
+        "--openpi-keys", default="libero", metavar="libero|droid|FILE",
+        help="observation keys of the openpi endpoint /: 'libero' (default: openpi's LIBERO example, its 8-value "
+        "state mapped to ours, the reply's gripper -1 open..+1 closed) or a YAML/JSON file with images (list), "
+        "state, layout (oasis|libero) and prompt; 'droid' is refused: its client executes joint velocities",
+    )  # fmt: skip
     add_rerun_argument(parser)
     return parser
 
@@ -180,7 +186,12 @@ def serve_main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
 
-    from oasis_server.server.config import ServerSettings
+    from oasis_server.server.config import OpenpiKeys, ServerSettings
+
+    try:
+        openpi_keys = OpenpiKeys.from_spec(args.openpi_keys)
+    except ValueError as exc:
+        parser.error(f"--openpi-keys: {exc}")  # a file's errors name the file
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     log = logging.getLogger("oasis_server")
@@ -193,6 +204,7 @@ def serve_main(argv: list[str] | None = None) -> int:
             rate_hz=args.rate_hz,
             max_sessions=args.max_sessions,
             max_frame_bytes=int(args.max_frame_mb * (1 << 20)),
+            openpi=openpi_keys,
         )
         settings.check_bind_safety()
         from oasis_server.server.app import bind_socket, run_server  # imports torch: after the cheap checks

@@ -33,7 +33,7 @@ def images(cameras: list[str]) -> dict[str, np.ndarray]:
 
 def libero_obs(cameras: list[str]) -> dict:
     first, second = images(cameras).values()
-    state = np.array([0.4, 0, 0.3, 3.1, 0, 0, 0])
+    state = np.array([0.4, 0, 0.3, 3.1, 0, 0, 0.04, -0.04])
     return {"observation/image": first, "observation/wrist_image": second, "observation/state": state,
             "prompt": "pick up the bowl"}  # fmt: skip
 

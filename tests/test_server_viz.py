@@ -100,7 +100,7 @@ def test_saved_recording_holds_every_inference_as_sent(served, tiny_checkpoint, 
             ws.recv(timeout=30)  # the metadata map
             openpi_obs = {
                 "observation/image": image(3), "observation/wrist_image": image(4),
-                "observation/state": np.zeros(7, np.float32), "prompt": INSTRUCTION,
+                "observation/state": np.array([0, 0, 0, 0, 0, 0, 0.04, -0.04]), "prompt": INSTRUCTION,  # LIBERO's
             }  # fmt: skip
             ws.send(wire.packb(openpi_obs))
             openpi_reply = wire.unpackb(ws.recv(timeout=60))

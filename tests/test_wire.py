@@ -313,7 +313,7 @@ def test_fuzz_mutated_valid_frames_decode_or_raise_a_short_protocol_error() -> N
     hello = wire.ServerHello(
         server="s", model={"name": "m"}, chunk_size=8, state_dim=7, action_dim=7, cameras=["front"],
         image_size=[56, 56], rate_hz=20.0, action_space={"frame": "ee"}, trajectory_frame="front",
-        max_frame_bytes=1 << 20, extrinsics={"front": np.eye(4).tolist()},
+        max_frame_bytes=1 << 20, extrinsics={"front": np.eye(4).tolist()}, openpi={"keys": "libero"},
     )  # fmt: skip
     server_frames = [
         hello.to_dict(),

@@ -325,6 +325,8 @@ class ServerHello:
     # The server's Rerun recording when it visualises (``--rerun``), so the robot can log into the same one.
     # Absent from the frame when off; clients that predate it ignore the key.
     rerun_recording_id: str | None = None
+    # The openpi endpoint's observation keys ({keys, images: {key: camera}, state, layout, prompt}).
+    openpi: dict[str, Any] = field(default_factory=dict)
     protocol: int = PROTOCOL_VERSION
     type: str = field(default="hello", init=False)
 
@@ -362,6 +364,7 @@ class ServerHello:
             extrinsics=_optional_map(d, "extrinsics"),
             intrinsics=_optional_map(d, "intrinsics"),
             rerun_recording_id=recording_id,
+            openpi=_optional_map(d, "openpi"),
             protocol=protocol,
         )
 

@@ -51,6 +51,7 @@ def build_hello(
         extrinsics=metadata.extrinsics,
         intrinsics=metadata.intrinsics,
         rerun_recording_id=rerun_recording_id,
+        openpi=settings.openpi.describe(list(metadata.cameras)),
     )
 
 

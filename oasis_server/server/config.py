@@ -4,21 +4,98 @@ from __future__ import annotations
 
 import ipaddress
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
 
 MIB = 1 << 20
 
 
+# How an openpi client's numbers read. oasis: our 7 state values (base-frame position, axis-angle, gripper 0
+# open..1 closed) and the reply's gripper as the checkpoint declares it. libero: LIBERO's 8 state values
+# (end-effector position, axis-angle, the two finger joints of its Panda gripper) and the reply's gripper in
+# LIBERO's convention, -1 open .. +1 closed.
+OPENPI_LAYOUTS = ("oasis", "libero")
+OPENPI_FILE_KEYS = ("images", "state", "layout", "prompt")  # prompt is optional
+
+# openpi's DROID example sends joint positions and executes every chunk as 10 joint velocities + a gripper
+# position: nothing in an end-effector policy's output may be executed that way.
+DROID_REFUSAL = (
+    "openpi's DROID example cannot be served: it sends joint positions and executes 10x8 chunks of joint "
+    "velocities + gripper position, while this server takes an end-effector pose and returns end-effector "
+    "motions; drive a DROID Franka with oasis-robot --robot franka instead"
+)
+DROID_STATE_KEY = "observation/joint_position"  # DROID's joint positions: no end-effector pose
+
+
 @dataclass(frozen=True)
 class OpenpiKeys:
-    """Which keys of an openpi observation map feed the policy.
+    """Which keys of an openpi observation map feed the policy, and how state and gripper read (``layout``).
 
     ``images`` pairs openpi keys with the served cameras in order (the first key feeds the first camera of the
-    checkpoint); the defaults are openpi's LIBERO keys.
+    checkpoint). The defaults are openpi's LIBERO example (preset ``libero``).
     """
 
+    name: str = "libero"  # the preset, or "file NAME" for a layout read from a file
     images: tuple[str, ...] = ("observation/image", "observation/wrist_image")
     state: str = "observation/state"
+    layout: str = "libero"  # one of OPENPI_LAYOUTS
     prompt: str = "prompt"
+
+    def __post_init__(self) -> None:
+        keys = [*self.images, self.state, self.prompt]
+        if not self.images or not all(isinstance(k, str) and k for k in keys):
+            raise ValueError("'images' (a list), 'state' and 'prompt' must be non-empty strings")
+        if len(set(keys)) != len(keys):
+            raise ValueError(f"each key may feed one input only, got {keys}")
+        if self.state == DROID_STATE_KEY:
+            raise ValueError(f"'state': '{DROID_STATE_KEY}' holds DROID's joint positions, not a pose")
+        if self.layout not in OPENPI_LAYOUTS:
+            raise ValueError(f"'layout' must be one of {list(OPENPI_LAYOUTS)}, got {self.layout!r}")
+
+    @classmethod
+    def from_spec(cls, spec: str) -> OpenpiKeys:
+        """A preset (``libero``) or a YAML/JSON file with ``images``, ``state``, ``layout`` and ``prompt``."""
+        if spec == "droid":
+            raise ValueError(DROID_REFUSAL)
+        if spec in OPENPI_PRESETS:
+            return OPENPI_PRESETS[spec]
+        path = Path(spec)
+        if not path.is_file():
+            raise ValueError(f"'{spec}' is neither a preset ({', '.join([*OPENPI_PRESETS, 'droid'])}) nor a file")
+        try:
+            layout = yaml.safe_load(path.read_text())
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+            reason = " ".join(str(exc).split())  # YAML's messages span lines: the error stays one line
+            raise ValueError(f"{path}: not a readable YAML/JSON file: {reason}") from None
+        expected = "expected a map with images (list), state, layout (oasis|libero) and optionally prompt"
+        if not isinstance(layout, dict):
+            raise ValueError(f"{path}: {expected}, got {type(layout).__name__}")
+        unknown = sorted(str(k) for k in layout if k not in OPENPI_FILE_KEYS)
+        missing = [k for k in OPENPI_FILE_KEYS[:3] if k not in layout]
+        if unknown or missing:
+            problem = f"unknown key '{unknown[0]}'" if unknown else f"missing '{missing[0]}'"
+            raise ValueError(f"{path}: {problem} ({expected})")
+        if not isinstance(layout["images"], list):
+            raise ValueError(f"{path}: 'images' must be a list of keys, got {type(layout['images']).__name__}")
+        try:
+            return cls(name=f"file {path.name}", **{**layout, "images": tuple(layout["images"])})
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+
+    def describe(self, cameras: list[str]) -> dict[str, Any]:
+        """The layout as the hello (and so ``/metadata``) lists it: which key feeds which input."""
+        return {
+            "keys": self.name,
+            "images": dict(zip(self.images, cameras, strict=False)),
+            "state": self.state,
+            "layout": self.layout,
+            "prompt": self.prompt,
+        }
+
+
+OPENPI_PRESETS = {"libero": OpenpiKeys()}
 
 
 @dataclass(frozen=True)

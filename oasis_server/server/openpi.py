@@ -2,21 +2,24 @@
 
 openpi's sequence: the server's metadata map first, then lockstep observation map -> result map. Errors are
 text frames (openpi-client raises ``RuntimeError`` with the text). Unlike upstream openpi, a malformed
-observation does not close the connection: the next observation is served as usual.
+observation does not close the connection: the next observation is served as usual. Which keys feed the policy
+is ``ServerSettings.openpi`` (``--openpi-keys``); the ``libero`` layout maps LIBERO's state to ours and the
+reply's gripper to LIBERO's convention here.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
+import numpy as np
 from fastapi import WebSocket
 from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
 
-from oasis_server.server.config import OpenpiKeys
+from oasis_server.server.config import DROID_REFUSAL, DROID_STATE_KEY, OpenpiKeys
 from oasis_server.server.session import (
     Frame,
     Outbox,
@@ -31,11 +34,36 @@ from oasis_server.server.worker import Result
 
 log = logging.getLogger("oasis_server.openpi")
 
+# LIBERO's Panda fingers: joint 1 opens to +0.04 m, joint 2 to -0.04 m, so their difference is the opening
+LIBERO_GRIPPER_OPEN_M = 0.08
+
 
 @dataclass
 class _OpenpiState:
     next_seq: int = 0  # openpi frames carry no ids: number them for logs and errors
     prev_total_ms: float | None = None  # worker thread only
+    libero_gripper: tuple[float, float] | None = None  # the checkpoint's (open, close) when replying LIBERO's
+
+
+def libero_state(state: np.ndarray, key: str, seq: int) -> np.ndarray:
+    """LIBERO's 8 state values as our 7: the finger opening becomes the gripper, 0 open (0.08 m) .. 1 closed."""
+    if state.shape != (8,):
+        raise ProtocolError(
+            ErrorCode.BAD_OBSERVATION,
+            f"'{key}' must have LIBERO's 8 values [eef x, y, z, axis-angle rx, ry, rz, finger joint 1, "
+            f"finger joint 2], got {state.shape[0]}",
+            seq,
+        )
+    gripper = np.clip(1.0 - (state[6] - state[7]) / LIBERO_GRIPPER_OPEN_M, 0.0, 1.0)
+    return np.append(state[:6], gripper).astype(np.float32)
+
+
+def libero_actions(actions: np.ndarray, open_close: tuple[float, float]) -> np.ndarray:
+    """The actions with their gripper in LIBERO's convention: the checkpoint's open -> -1, its close -> +1."""
+    opened, closed = open_close
+    out = actions.copy()
+    out[:, -1] = np.clip(2.0 * (actions[:, -1] - opened) / (closed - opened) - 1.0, -1.0, 1.0)
+    return out
 
 
 def obs_from_openpi(obj: Any, keys: OpenpiKeys, cameras: list[str], seq: int) -> wire.Obs:
@@ -44,6 +72,8 @@ def obs_from_openpi(obj: Any, keys: OpenpiKeys, cameras: list[str], seq: int) ->
         raise ProtocolError(
             ErrorCode.BAD_MESSAGE, f"an openpi observation must be a msgpack map, got {type(obj).__name__}"
         )
+    if keys.state not in obj and DROID_STATE_KEY in obj:
+        raise ProtocolError(ErrorCode.BAD_OBSERVATION, DROID_REFUSAL, seq)
     if len(keys.images) < len(cameras):
         raise ProtocolError(
             ErrorCode.BAD_OBSERVATION,
@@ -73,7 +103,10 @@ def obs_from_openpi(obj: Any, keys: OpenpiKeys, cameras: list[str], seq: int) ->
         "instruction": prompt,
         "sync": True,
     }
-    return wire.Obs.from_dict(frame)
+    obs = wire.Obs.from_dict(frame)
+    if keys.layout == "libero":
+        obs = replace(obs, state=libero_state(obs.state, keys.state, seq))
+    return obs
 
 
 def _reply(state: _OpenpiState, result: Result) -> bytes | str:
@@ -84,9 +117,10 @@ def _reply(state: _OpenpiState, result: Result) -> bytes | str:
     server_timing: dict[str, float] = {"infer_ms": (result.finished_at - result.started_at) * 1e3}
     if state.prev_total_ms is not None:
         server_timing["prev_total_ms"] = state.prev_total_ms
+    actions = out.actions if state.libero_gripper is None else libero_actions(out.actions, state.libero_gripper)
     data = wire.packb(
         {
-            "actions": out.actions,
+            "actions": actions,
             "trajectory": out.trajectory,
             "targets": out.targets,
             "server_timing": server_timing,
@@ -106,7 +140,10 @@ async def serve_openpi(websocket: WebSocket, ctx: ServingContext) -> None:
         outbox.put_threadsafe(_reply(state, result), visualise_after_send(ctx, session, result))
 
     def greet(session: Session, outbox: Outbox) -> None:
-        assert ctx.hello is not None
+        assert ctx.hello is not None and ctx.metadata is not None
+        if ctx.settings.openpi.layout == "libero":
+            gripper = ctx.metadata.action_space["gripper"]
+            state.libero_gripper = (float(gripper["open"]), float(gripper["close"]))
         session.on_result = lambda result: deliver(session, outbox, result)
         outbox.put(wire.packb(ctx.hello.to_dict()))
 
