@@ -370,10 +370,15 @@ class Outbox:
         self._loop = loop
         self._queue: asyncio.Queue[tuple[bytes | str, AfterSend | None] | _Close] = asyncio.Queue()
         self._closing = False
+        # set while fewer than OUTBOX_HIGH_WATER frames wait, and for good once the writer has stopped
+        self._room = asyncio.Event()
+        self._room.set()
 
     def put(self, frame: bytes | str, after_send: AfterSend | None = None) -> None:
         if not self._closing:
             self._queue.put_nowait((frame, after_send))
+            if self._queue.qsize() >= OUTBOX_HIGH_WATER:
+                self._room.clear()
 
     def put_threadsafe(self, frame: bytes | str, after_send: AfterSend | None = None) -> None:
         try:
@@ -388,12 +393,23 @@ class Outbox:
             self._closing = True
 
     async def wait_for_room(self) -> None:
-        if self._queue.qsize() >= OUTBOX_HIGH_WATER:
-            await self._queue.join()
+        """Until fewer than OUTBOX_HIGH_WATER frames wait, or the writer has stopped (then nothing waits)."""
+        await self._room.wait()
 
     async def run(self) -> None:
+        try:
+            await self._write_until_closed()
+        finally:
+            # the close is sent, the client is gone or the connection handler ended: what is queued is
+            # discarded, later frames too, and the receive loop must never wait for room again
+            self._closing = True
+            self._room.set()
+
+    async def _write_until_closed(self) -> None:
         while True:
             item = await self._queue.get()
+            if self._queue.qsize() < OUTBOX_HIGH_WATER:
+                self._room.set()
             try:
                 if isinstance(item, _Close):
                     await self._websocket.close(item.code, item.reason)
@@ -405,8 +421,6 @@ class Outbox:
                     await self._websocket.send_bytes(frame)
             except (WebSocketDisconnect, RuntimeError, OSError):
                 return  # the client went away mid-send; the receive loop sees the disconnect
-            finally:
-                self._queue.task_done()
             if after_send is not None:
                 try:
                     after_send()
