@@ -287,15 +287,20 @@ def test_upgrade_without_the_right_token_is_refused_with_401(secured) -> None:
 
 
 def test_frame_over_the_limit_closes_with_1009_and_others_keep_serving(secured, peer) -> None:
-    with peer(secured.stream_url, TOKEN) as other, peer(secured.stream_url, TOKEN) as p:
-        try:
-            p.send(b"\x00" * (1536 << 10))
-        except ConnectionClosed as closed:  # the server may refuse the frame before the client has finished sending it
-            assert closed.rcvd is not None and closed.rcvd.code == 1009
-        else:
-            assert closed_code(p.ws) == 1009
+    # the close must reach the client every time, also when the frame is larger than the sockets' buffers
+    sizes_mib = [1.5, 16, 64] * 2
+    codes: list[int | None] = []
+    with peer(secured.stream_url, TOKEN) as other:
+        for size_mib in sizes_mib:
+            with peer(secured.stream_url, TOKEN) as p:
+                try:
+                    p.send(bytes(int(size_mib * (1 << 20))))
+                    p.ws.recv(timeout=30)
+                except ConnectionClosed as closed:  # while sending (the server refuses the frame at its header) or after
+                    codes.append(closed.rcvd.code if closed.rcvd is not None else None)
         assert isinstance(other.request(wire.Ping(2.0)), wire.Pong)
-    poll_until(lambda: metric(secured.get("/metrics")[1], 'oasis_errors_total{code="too_large"}') == 1)
+    assert codes == [1009] * len(sizes_mib)
+    poll_until(lambda: metric(secured.get("/metrics")[1], 'oasis_errors_total{code="too_large"}') == len(sizes_mib))
 
 
 def test_busy_when_no_slot_is_free_and_a_vanished_client_frees_its_slot(secured, peer) -> None:

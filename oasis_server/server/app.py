@@ -24,6 +24,7 @@ from oasis_server.server.config import ServerSettings
 from oasis_server.server.openpi import serve_openpi
 from oasis_server.server.session import ServingContext, ServingCounters, SessionTable, serve_native
 from oasis_server.server.worker import InferenceWorker
+from oasis_server.server.wsprotocol import LingeringCloseProtocol
 
 if TYPE_CHECKING:
     from oasis_server.viz import InferenceViz
@@ -255,7 +256,7 @@ def bind_socket(host: str, port: int) -> socket.socket:
 def uvicorn_config(app: FastAPI, settings: ServerSettings) -> uvicorn.Config:
     return uvicorn.Config(
         app,
-        ws="websockets-sansio",  # REFERENCE §11: fastest, not deprecated
+        ws=LingeringCloseProtocol,  # websockets-sansio (REFERENCE §11: fastest, not deprecated), whose 1009 is read
         ws_per_message_deflate=False,  # deflate costs 17-28 ms per 300 KB frame
         ws_max_size=settings.max_frame_bytes,  # a larger frame is closed with 1009
         lifespan="on",
