@@ -296,7 +296,7 @@ def test_frame_over_the_limit_closes_with_1009_and_others_keep_serving(secured, 
                 try:
                     p.send(bytes(int(size_mib * (1 << 20))))
                     p.ws.recv(timeout=30)
-                except ConnectionClosed as closed:  # while sending (the server refuses the frame at its header) or after
+                except ConnectionClosed as closed:  # while sending (refused at the frame's header) or after
                     codes.append(closed.rcvd.code if closed.rcvd is not None else None)
         assert isinstance(other.request(wire.Ping(2.0)), wire.Pong)
     assert codes == [1009] * len(sizes_mib)
@@ -428,9 +428,10 @@ def test_streaming_is_limited_to_rate_hz_per_session(standin_server, peer) -> No
                 chunks.append(wire.decode_server_message(p.ws.recv(timeout=0.003)))
         while sum(c.dropped for c in chunks) + len(chunks) < sent:
             chunks.append(p.recv())
-    starts = [t for t, _ in srv.policy.calls]
-    gaps = np.diff(starts)
-    assert gaps.min() >= 1 / rate_hz - 0.002, gaps
+    starts = np.array([t for t, _ in srv.policy.calls])
+    # the k-th start is never before the k-th point of the session's grid (a late start may be made up by the
+    # next one, so two starts can be closer than a period)
+    assert (starts - starts[0] >= np.arange(len(starts)) / rate_hz - 0.002).all(), np.diff(starts)
     assert sum(c.dropped for c in chunks) + len(chunks) == sent
     assert all(c.timing.queue_ms < 1e3 / rate_hz + 50 for c in chunks)  # never older than a period (+ slack)
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -71,6 +72,19 @@ class ServingCounters:
             self.errors[code.value] += 1
 
 
+def next_grid_point(due: float | None, now: float, period_s: float) -> float:
+    """A streaming session's next due time after an inference that started at ``now`` (``due`` <= ``now``).
+
+    The session's starts keep to one grid, ``period_s`` apart from its first inference: a start delayed by the
+    batch in flight is made up by the next period instead of pushing every later one back. Grid points that
+    passed without an inference (no frame came, or the model is slower than the rate) are skipped, never made
+    up in a burst. ``due`` None (no inference yet) starts the grid at ``now``.
+    """
+    if due is None:
+        return now + period_s
+    return due + (math.floor((now - due) / period_s) + 1) * period_s
+
+
 class Session:
     """A client's state. Mailbox: at most one streaming frame (latest wins) plus a short FIFO of sync frames."""
 
@@ -90,7 +104,8 @@ class Session:
         self.pending: Frame | None = None
         self.sync_queue: deque[Frame] = deque()
         self.dropped_unreported = 0
-        self.next_due = 0.0  # monotonic time the next streaming inference may start
+        # monotonic time the next streaming inference may start, a point on the session's grid (None: any time)
+        self.next_due: float | None = None
         self.closed = False
 
     # --- mailbox (worker lock held) ------------------------------------------------------------------------
@@ -112,7 +127,9 @@ class Session:
         return superseded
 
     def ready(self, now: float) -> bool:
-        return bool(self.sync_queue) or (self.pending is not None and now >= self.next_due)
+        return bool(self.sync_queue) or (
+            self.pending is not None and (self.next_due is None or now >= self.next_due)
+        )
 
     def due_at(self) -> float | None:
         """When this session becomes ready without new input, if it is waiting on its rate limit."""
@@ -131,7 +148,7 @@ class Session:
         else:
             assert self.pending is not None, "take() on a session that is not ready"
             frame, self.pending = self.pending, None
-            self.next_due = now + period_s
+            self.next_due = next_grid_point(self.next_due, now, period_s)
         frame.dropped, self.dropped_unreported = self.dropped_unreported, 0
         return frame
 
