@@ -287,15 +287,20 @@ def test_upgrade_without_the_right_token_is_refused_with_401(secured) -> None:
 
 
 def test_frame_over_the_limit_closes_with_1009_and_others_keep_serving(secured, peer) -> None:
-    with peer(secured.stream_url, TOKEN) as other, peer(secured.stream_url, TOKEN) as p:
-        try:
-            p.send(b"\x00" * (1536 << 10))
-        except ConnectionClosed as closed:  # the server may refuse the frame before the client has finished sending it
-            assert closed.rcvd is not None and closed.rcvd.code == 1009
-        else:
-            assert closed_code(p.ws) == 1009
+    # the close must reach the client every time, also when the frame is larger than the sockets' buffers
+    sizes_mib = [1.5, 16, 64] * 2
+    codes: list[int | None] = []
+    with peer(secured.stream_url, TOKEN) as other:
+        for size_mib in sizes_mib:
+            with peer(secured.stream_url, TOKEN) as p:
+                try:
+                    p.send(bytes(int(size_mib * (1 << 20))))
+                    p.ws.recv(timeout=30)
+                except ConnectionClosed as closed:  # while sending (refused at the frame's header) or after
+                    codes.append(closed.rcvd.code if closed.rcvd is not None else None)
         assert isinstance(other.request(wire.Ping(2.0)), wire.Pong)
-    poll_until(lambda: metric(secured.get("/metrics")[1], 'oasis_errors_total{code="too_large"}') == 1)
+    assert codes == [1009] * len(sizes_mib)
+    poll_until(lambda: metric(secured.get("/metrics")[1], 'oasis_errors_total{code="too_large"}') == len(sizes_mib))
 
 
 def test_busy_when_no_slot_is_free_and_a_vanished_client_frees_its_slot(secured, peer) -> None:
@@ -423,9 +428,10 @@ def test_streaming_is_limited_to_rate_hz_per_session(standin_server, peer) -> No
                 chunks.append(wire.decode_server_message(p.ws.recv(timeout=0.003)))
         while sum(c.dropped for c in chunks) + len(chunks) < sent:
             chunks.append(p.recv())
-    starts = [t for t, _ in srv.policy.calls]
-    gaps = np.diff(starts)
-    assert gaps.min() >= 1 / rate_hz - 0.002, gaps
+    starts = np.array([t for t, _ in srv.policy.calls])
+    # the k-th start is never before the k-th point of the session's grid (a late start may be made up by the
+    # next one, so two starts can be closer than a period)
+    assert (starts - starts[0] >= np.arange(len(starts)) / rate_hz - 0.002).all(), np.diff(starts)
     assert sum(c.dropped for c in chunks) + len(chunks) == sent
     assert all(c.timing.queue_ms < 1e3 / rate_hz + 50 for c in chunks)  # never older than a period (+ slack)
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -71,6 +72,19 @@ class ServingCounters:
             self.errors[code.value] += 1
 
 
+def next_grid_point(due: float | None, now: float, period_s: float) -> float:
+    """A streaming session's next due time after an inference that started at ``now`` (``due`` <= ``now``).
+
+    The session's starts keep to one grid, ``period_s`` apart from its first inference: a start delayed by the
+    batch in flight is made up by the next period instead of pushing every later one back. Grid points that
+    passed without an inference (no frame came, or the model is slower than the rate) are skipped, never made
+    up in a burst. ``due`` None (no inference yet) starts the grid at ``now``.
+    """
+    if due is None:
+        return now + period_s
+    return due + (math.floor((now - due) / period_s) + 1) * period_s
+
+
 class Session:
     """A client's state. Mailbox: at most one streaming frame (latest wins) plus a short FIFO of sync frames."""
 
@@ -90,7 +104,8 @@ class Session:
         self.pending: Frame | None = None
         self.sync_queue: deque[Frame] = deque()
         self.dropped_unreported = 0
-        self.next_due = 0.0  # monotonic time the next streaming inference may start
+        # monotonic time the next streaming inference may start, a point on the session's grid (None: any time)
+        self.next_due: float | None = None
         self.closed = False
 
     # --- mailbox (worker lock held) ------------------------------------------------------------------------
@@ -112,7 +127,9 @@ class Session:
         return superseded
 
     def ready(self, now: float) -> bool:
-        return bool(self.sync_queue) or (self.pending is not None and now >= self.next_due)
+        return bool(self.sync_queue) or (
+            self.pending is not None and (self.next_due is None or now >= self.next_due)
+        )
 
     def due_at(self) -> float | None:
         """When this session becomes ready without new input, if it is waiting on its rate limit."""
@@ -131,7 +148,7 @@ class Session:
         else:
             assert self.pending is not None, "take() on a session that is not ready"
             frame, self.pending = self.pending, None
-            self.next_due = now + period_s
+            self.next_due = next_grid_point(self.next_due, now, period_s)
         frame.dropped, self.dropped_unreported = self.dropped_unreported, 0
         return frame
 
@@ -370,10 +387,15 @@ class Outbox:
         self._loop = loop
         self._queue: asyncio.Queue[tuple[bytes | str, AfterSend | None] | _Close] = asyncio.Queue()
         self._closing = False
+        # set while fewer than OUTBOX_HIGH_WATER frames wait, and for good once the writer has stopped
+        self._room = asyncio.Event()
+        self._room.set()
 
     def put(self, frame: bytes | str, after_send: AfterSend | None = None) -> None:
         if not self._closing:
             self._queue.put_nowait((frame, after_send))
+            if self._queue.qsize() >= OUTBOX_HIGH_WATER:
+                self._room.clear()
 
     def put_threadsafe(self, frame: bytes | str, after_send: AfterSend | None = None) -> None:
         try:
@@ -388,12 +410,23 @@ class Outbox:
             self._closing = True
 
     async def wait_for_room(self) -> None:
-        if self._queue.qsize() >= OUTBOX_HIGH_WATER:
-            await self._queue.join()
+        """Until fewer than OUTBOX_HIGH_WATER frames wait, or the writer has stopped (then nothing waits)."""
+        await self._room.wait()
 
     async def run(self) -> None:
+        try:
+            await self._write_until_closed()
+        finally:
+            # the close is sent, the client is gone or the connection handler ended: what is queued is
+            # discarded, later frames too, and the receive loop must never wait for room again
+            self._closing = True
+            self._room.set()
+
+    async def _write_until_closed(self) -> None:
         while True:
             item = await self._queue.get()
+            if self._queue.qsize() < OUTBOX_HIGH_WATER:
+                self._room.set()
             try:
                 if isinstance(item, _Close):
                     await self._websocket.close(item.code, item.reason)
@@ -405,8 +438,6 @@ class Outbox:
                     await self._websocket.send_bytes(frame)
             except (WebSocketDisconnect, RuntimeError, OSError):
                 return  # the client went away mid-send; the receive loop sees the disconnect
-            finally:
-                self._queue.task_done()
             if after_send is not None:
                 try:
                     after_send()
