@@ -248,6 +248,18 @@ def test_runner_feeds_chunks_commands_every_tick_and_sends_mapped_frames() -> No
     assert "success=" in summary.line() and "steps=30" in summary.line()
 
 
+def test_summary_reports_how_far_the_arm_is_from_each_target_a_tick_later() -> None:
+    robot = RecordingMock(mock_config(), seed=1)
+    records: list[TickRecord] = []
+    # 4 mm a step at 10 Hz: the mock (0.5 m/s cap) reaches each target within its tick.
+    summary = make_runner(robot, ScriptedStream(drift_x()), max_steps=30, on_tick=records.append).run()
+    followed = sum(isinstance(r.outcome, Command) for r in records[:-1])
+    assert followed == 28 and len(summary.tracking_mm) == followed  # the first tick holds, the last is not followed
+    mean, p95, peak = summary.tracking_stats_mm()
+    assert 0.0 <= mean <= p95 <= peak < 1.0
+    assert f"tracking_mean_mm={mean:.1f} tracking_p95_mm={p95:.1f} tracking_max_mm={peak:.1f}" in summary.line()
+
+
 def test_jpeg_frames_decode_to_the_camera_images() -> None:
     robot = RecordingMock(mock_config(), seed=2)
     stream = ScriptedStream(drift_x())

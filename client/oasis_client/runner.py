@@ -125,6 +125,8 @@ class EpisodeSummary:
     safety_events: int = 0
     late_ticks: int = 0
     latencies_ms: list[float] = field(default_factory=list)  # capture -> chunk arrival, per accepted chunk
+    # |measured position at tick k+1 - target sent at tick k|, for every command followed by a tick
+    tracking_mm: list[float] = field(default_factory=list)
     first_command_s: float | None = None  # episode start -> first command
     wall_s: float = 0.0  # first tick -> last tick
     success: bool | None = None  # None: the robot cannot tell
@@ -138,17 +140,26 @@ class EpisodeSummary:
     def mean_latency_ms(self) -> float:
         return float(np.mean(self.latencies_ms)) if self.latencies_ms else float("nan")
 
+    def tracking_stats_mm(self) -> tuple[float, float, float]:
+        """Mean, p95 and max of :attr:`tracking_mm` (NaN without commands)."""
+        if not self.tracking_mm:
+            return math.nan, math.nan, math.nan
+        errors = np.asarray(self.tracking_mm)
+        return float(errors.mean()), float(np.percentile(errors, 95)), float(errors.max())
+
     def line(self, episodes: int | None = None) -> str:
         """The one-line summary printed after each episode."""
         of = f"/{episodes}" if episodes else ""
         success = "n/a" if self.success is None else ("yes" if self.success else "no")
         reasons = ", ".join(f"{kind} x{n}" for kind, n in self.hold_reasons.most_common()) or "-"
         first = "n/a" if self.first_command_s is None else f"{self.first_command_s:.2f}"
+        track_mean, track_p95, track_max = self.tracking_stats_mm()
         return (
             f"episode {self.episode}{of}: success={success} stopped={self.stopped} steps={self.steps} "
             f"commands={self.commands} holds={self.holds} hold_ticks={self.hold_ticks} chunks={self.chunks} "
             f"mean_latency_ms={self.mean_latency_ms:.1f} rate_hz={self.rate_hz:.2f} late_ticks={self.late_ticks} "
-            f"first_command_s={first} wall_s={self.wall_s:.2f} hold_reasons=[{reasons}] "
+            f"first_command_s={first} wall_s={self.wall_s:.2f} tracking_mean_mm={track_mean:.1f} "
+            f"tracking_p95_mm={track_p95:.1f} tracking_max_mm={track_max:.1f} hold_reasons=[{reasons}] "
             f"instruction={self.instruction!r}"
         )
 
@@ -246,6 +257,7 @@ class EpisodeRunner:
         self._holding: str | None = None  # the reason of the current hold, None while commanding
         self._moved = False  # a command was sent this episode
         self._last_chunk: Chunk | None = None
+        self._sent_target: np.ndarray | None = None  # the pose commanded last tick, for the tracking error
         self._connected = True
         self._started = 0.0  # clock at the reset's ack
 
@@ -351,6 +363,7 @@ class EpisodeRunner:
 
     def _command(self, command: Command, now: float, tick: int, obs: RobotObservation) -> None:
         summary = self.summary
+        self._track(obs)
         if not self._moved:
             summary.first_command_s = now - self._started
             log.info("episode %d: first command %.2f s after the reset", self.episode, summary.first_command_s)
@@ -359,6 +372,7 @@ class EpisodeRunner:
         self._holding = None
         self._moved = True
         self.robot.send_target(command.pose, command.gripper)
+        self._sent_target = np.asarray(command.pose)
         summary.commands += 1
         summary.safety_events += len(command.events)
         for event in command.events:
@@ -370,6 +384,8 @@ class EpisodeRunner:
 
     def _hold(self, hold: Hold, now: float, tick: int, obs: RobotObservation) -> None:
         summary = self.summary
+        self._track(obs)
+        self._sent_target = None
         summary.hold_ticks += 1
         if self._holding is None:
             # The arm stops now: tell the robot once, and say why.
@@ -385,6 +401,11 @@ class EpisodeRunner:
         self._holding = hold.reason
         if self.viz is not None:
             self.viz.log_executed(tick, now, obs.pose, obs.gripper)
+
+    def _track(self, obs: RobotObservation) -> None:
+        """How far the arm is from the target it was sent a tick ago (the lag the policy's next state shows)."""
+        if self._sent_target is not None:
+            self.summary.tracking_mm.append(float(np.linalg.norm(obs.pose[:3, 3] - self._sent_target[:3, 3])) * 1e3)
 
     def _send_frame(self, obs: RobotObservation) -> int | None:
         # A simulated robot renders only when a frame goes out; its state has not changed since the read above.
