@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 from oasis_client.robots.base import RobotConfig
-from oasis_client.robots.franka import FrankaError, FrankaRobot, FrankaSettings
+from oasis_client.robots.franka import DynamicsFactor, FrankaError, FrankaRobot, FrankaSettings
 from oasis_client.se3 import pose_to_matrix, rotation_angle
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "franka-fr3.yaml"
@@ -377,6 +377,12 @@ def test_config_and_cameras_are_validated() -> None:
         FrankaSettings.from_adapter({})
     with pytest.raises(ValueError, match="dynamics_factor"):
         FrankaSettings.from_adapter({"host": "127.0.0.1", "dynamics_factor": 1.5})
+    with pytest.raises(ValueError, match=r"dynamics_factor jerk must be a number in \(0, 1\], got 0"):
+        FrankaSettings.from_adapter({"host": "h", "dynamics_factor": {"velocity": 0.5, "acceleration": 1, "jerk": 0}})
+    with pytest.raises(ValueError, match=r"exactly the keys \['acceleration', 'jerk', 'velocity'\], got \['vel"):
+        FrankaSettings.from_adapter({"host": "h", "dynamics_factor": {"velocity": 0.5}})
+    one_number = FrankaSettings.from_adapter({"host": "h", "dynamics_factor": 0.4})
+    assert one_number.dynamics_factor == DynamicsFactor(0.4, 0.4, 0.4)
     with pytest.raises(ValueError, match="cam_wrist"):
         FrankaRobot(config, cameras={"cam_high": SyntheticCamera()})
     assert FrankaRobot(config, cameras={"cam_high": SyntheticCamera(), "cam_wrist": SyntheticCamera()}).settings.sim

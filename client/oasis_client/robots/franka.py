@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import SimpleNamespace
 from typing import Any
 
@@ -46,12 +46,40 @@ class FrankaError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class DynamicsFactor:
+    """Fractions of franky's velocity, acceleration and jerk limits (its ``RelativeDynamicsFactor``)."""
+
+    velocity: float
+    acceleration: float
+    jerk: float
+
+    @classmethod
+    def parse(cls, value: object) -> DynamicsFactor:
+        """A number (all three alike) or a mapping with keys velocity, acceleration and jerk, each in (0, 1]."""
+        if isinstance(value, DynamicsFactor):
+            return value
+        names = ("velocity", "acceleration", "jerk")
+        if isinstance(value, Mapping):
+            if set(value) != set(names):
+                raise ValueError(
+                    f"franka adapter: dynamics_factor needs exactly the keys {sorted(names)}, got {sorted(value)}"
+                )
+            parts = [value[name] for name in names]
+        else:
+            parts = [value] * len(names)
+        for name, part in zip(names, parts):
+            if isinstance(part, bool) or not isinstance(part, (int, float)) or not 0.0 < part <= 1.0:
+                raise ValueError(f"franka adapter: dynamics_factor {name} must be a number in (0, 1], got {part!r}")
+        return cls(*(float(part) for part in parts))
+
+
+@dataclass(frozen=True)
 class FrankaSettings:
     """``adapter:`` keys of a franka robot config."""
 
     host: str
     sim: bool = False  # true for franky-sim: no real-time kernel needed (RealtimeConfig.Ignore)
-    dynamics_factor: float = 0.3  # scales franky's velocity, acceleration and jerk limits
+    dynamics_factor: DynamicsFactor = DynamicsFactor(0.3, 0.3, 0.3)  # a number or {velocity, acceleration, jerk}
     gripper: bool = True
     gripper_speed_m_s: float = 0.05
     gripper_force_n: float = 20.0
@@ -63,9 +91,7 @@ class FrankaSettings:
         if "host" not in adapter:
             raise ValueError("franka adapter: missing key 'host' (the FCI address of the robot)")
         settings = adapter_settings(cls, adapter, "franka")
-        if not 0.0 < settings.dynamics_factor <= 1.0:
-            raise ValueError(f"franka adapter: dynamics_factor must be in (0, 1], got {settings.dynamics_factor}")
-        return settings
+        return replace(settings, dynamics_factor=DynamicsFactor.parse(settings.dynamics_factor))
 
 
 def _import_franky() -> SimpleNamespace:
@@ -82,6 +108,7 @@ def _import_franky() -> SimpleNamespace:
             RealtimeConfig,
             RealtimeException,
             ReferenceType,
+            RelativeDynamicsFactor,
         )
         from franky import Exception as FrankyException
         from franky import Robot as FrankyRobot
@@ -95,6 +122,7 @@ def _import_franky() -> SimpleNamespace:
         Robot=FrankyRobot,
         RealtimeConfig=RealtimeConfig,
         ReferenceType=ReferenceType,
+        RelativeDynamicsFactor=RelativeDynamicsFactor,
         # Ruckig planner failures arrive as plain RuntimeError; motion-type switches are outside franky.Exception.
         motion_errors=(FrankyException, InvalidMotionTypeException, RuntimeError),
         fatal_errors=(NetworkException, IncompatibleVersionException, RealtimeException),
@@ -141,7 +169,8 @@ class FrankaRobot:
                         f"{self.settings.connect_timeout_s:.1f} s: {e}"
                     ) from e
                 time.sleep(_CONNECT_RETRY_S)  # back-off between attempts; nothing to wait on
-        arm.relative_dynamics_factor = self.settings.dynamics_factor
+        factor = self.settings.dynamics_factor
+        arm.relative_dynamics_factor = fr.RelativeDynamicsFactor(factor.velocity, factor.acceleration, factor.jerk)
         if arm.has_errors:
             log.warning("franka: the robot reports errors at connect; running automatic recovery")
             if not arm.recover_from_errors():
@@ -154,7 +183,7 @@ class FrankaRobot:
                 self.disconnect()
                 raise FrankaError(f"franka: cannot connect to the hand at {self.settings.host}: {e}") from e
         self._move_absolute(self._measured_pose())
-        log.info("franka: connected to %s (dynamics factor %.2f)", self.settings.host, self.settings.dynamics_factor)
+        log.info("franka: connected to %s (dynamics factor %s)", self.settings.host, self.settings.dynamics_factor)
 
     def get_observation(self) -> RobotObservation:
         """Measured end-effector pose (O_T_EE), hand closure (0 open .. 1 closed) and the newest camera frames."""
