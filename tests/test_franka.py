@@ -9,11 +9,13 @@ from __future__ import annotations
 import ctypes
 import os
 import random
+import re
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
@@ -23,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 from oasis_client.robots.base import RobotConfig
-from oasis_client.robots.franka import DynamicsFactor, FrankaError, FrankaRobot, FrankaSettings
+from oasis_client.robots.franka import DynamicsFactor, FrankaError, FrankaRobot, FrankaSettings, MotionLimits
 from oasis_client.se3 import pose_to_matrix, rotation_angle
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "franka-fr3.yaml"
@@ -229,6 +231,174 @@ def test_20hz_stream_holds_for_10_s(at_home: FrankaRobot) -> None:
     assert p99_ms < 100.0  # loose: two shared cores
     assert np.mean(lags) < 0.005  # 2.5 cm/s: the arm follows the stream within a few mm
     assert wait_until(lambda: position_error(at_home.get_observation().pose, target) < 1e-3, timeout_s=3.0)
+
+
+def settle_at(robot: FrankaRobot, target: np.ndarray) -> None:
+    robot.send_target(target, robot.get_observation().gripper)
+
+    def there() -> bool:
+        pose = robot.get_observation().pose
+        return position_error(pose, target) < 2e-4 and rotation_error_deg(pose, target) < 0.05
+
+    assert wait_until(there, timeout_s=5.0), "the arm did not settle on its start pose"
+
+
+def left_of(pose: np.ndarray, metres: float) -> np.ndarray:
+    moved = pose.copy()
+    moved[1, 3] -= metres
+    return moved
+
+
+def arm_clock(robot: FrankaRobot) -> float:
+    """The arm's own time in seconds (franky-sim's simulated time: it runs slower than real time on a busy machine)."""
+    return robot.arm.state.time.to_sec()
+
+
+def follow_on_arm_clock(robot: FrankaRobot, targets: list[np.ndarray]) -> tuple[list[np.ndarray], list[float]]:
+    """Send one target per tick; (the measured pose one tick of the arm's own clock after each, send gaps in s).
+
+    Paced from each send on the arm's clock, so a sim slowed (or a test process descheduled) by a busy machine
+    still gives every target a full tick: wall-clock pacing of a sim at 0.5x real time would command twice the speed.
+    """
+    gripper = robot.get_observation().gripper
+    measured, sent_at = [], []
+    for target in [*targets, None]:
+        if sent_at:
+            wall_deadline = time.monotonic() + 2.0
+            while (state := robot.arm.state).time.to_sec() < sent_at[-1] + CONTROL_DT:
+                assert time.monotonic() < wall_deadline, "the sim's clock stopped"
+                time.sleep(0.0005)  # rate pacing on the arm's clock, not synchronisation
+            measured.append(np.array(state.O_T_EE.matrix))  # the pose at the instant of that clock reading
+        if target is None:
+            break
+        robot.send_target(target, gripper)
+        sent_at.append(arm_clock(robot))
+    return measured, np.diff(sent_at).tolist()
+
+
+START_TICKS = 5  # a ramp's start from rest: the arm falls about a tick behind, then catches up
+
+
+class Lags(NamedTuple):
+    """Errors one tick after each target of a ramp from rest, in the ramp's unit (m or rad)."""
+
+    errors: list[float]
+    gaps_s: list[float]  # arm time between sends
+    rtf: float  # the sim's real-time factor meanwhile
+
+    @property
+    def past_start(self) -> float:
+        return max(self.errors[START_TICKS:])
+
+    def check(self, step: float, scale: float, unit: str) -> None:
+        """Past the start within half a step, the start within two and a half; every tick a full tick of arm time.
+
+        Half a step is the stopping distance at the clamp's speed that the connect check's acceleration
+        guarantees. The start is bounded loosely: on a busy machine the sim steps on while franky's loop is
+        descheduled, and the start from rest lagged by up to 36 mm (1.8 steps) at a real-time factor of 0.2.
+        """
+        e = np.asarray(self.errors) * scale
+        print(
+            f"one tick after each target: mean {e.mean():.1f} {unit}, p95 {np.percentile(e, 95):.1f} {unit}, max "
+            f"{e.max():.1f} {unit}, past the start max {self.past_start * scale:.1f} {unit} (one step: "
+            f"{step * scale:.0f} {unit}; ticks {1e3 * np.mean(self.gaps_s):.1f} ms of arm time; sim at {self.rtf:.2f}x)"
+        )
+        # The ramp really ran at the clamp's speed on the arm's clock (late ticks would make it slower, and easier).
+        assert np.mean(self.gaps_s) < 1.1 * CONTROL_DT, f"ticks {np.round(1e3 * np.asarray(self.gaps_s), 1)} ms"
+        lags = f"lags {np.round(e, 1).tolist()} {unit} (sim at {self.rtf:.2f}x)"
+        assert self.past_start < step / 2, lags
+        assert max(self.errors) < 2.5 * step, lags
+
+
+def ramp_lags(robot: FrankaRobot, start: np.ndarray, targets: list[np.ndarray], error: Callable) -> Lags:
+    settle_at(robot, start)
+    since = arm_clock(robot), time.monotonic()
+    measured, gaps = follow_on_arm_clock(robot, targets)
+    rtf = (arm_clock(robot) - since[0]) / (time.monotonic() - since[1])
+    return Lags([error(pose, target) for pose, target in zip(measured, targets)], gaps, rtf)
+
+
+def test_ramp_at_the_clamp_speed_is_followed_within_a_tick(at_home: FrankaRobot) -> None:
+    # The fastest a policy can command: the safety clamp's step every tick (0.4 m/s at 20 Hz), from rest, as a
+    # fast chunk starts (the arm plans to stop at each target, so it falls about a tick behind, then catches up).
+    # Past the start it trails by 4-5 mm; dynamics_factor 0.3 trailed by 30-44 mm (benchmarks/franka_tracking.py).
+    step = at_home.config.safety.max_step_translation_m
+    start = left_of(at_home.get_observation().pose, 0.2)
+    lags = ramp_lags(at_home, start, [left_of(start, -k * step) for k in range(1, 21)], position_error)
+    print(f"\ntranslation ramp at {step / CONTROL_DT:.2f} m/s:", end=" ")
+    lags.check(step, 1e3, "mm")
+    assert not at_home.arm.has_errors
+
+
+def test_rotation_at_the_clamp_speed_is_followed_within_a_tick(at_home: FrankaRobot) -> None:
+    # The same about the hand's axis at the clamp's rotation step (0.04 rad, 0.8 rad/s). With the step at 0.06
+    # rad the arm's rotation acceleration (17.5 rad/s^2) is short of the 24 rad/s^2 that speed needs: it lagged
+    # 0.8 to 1.5 ticks (up to 0.09 rad) all through the ramp.
+    step = at_home.config.safety.max_step_rotation_rad
+    start = at_home.get_observation().pose @ pose_to_matrix(np.array([0, 0, 0, 0, 0, -15 * step]))
+    targets = [start @ pose_to_matrix(np.array([0, 0, 0, 0, 0, k * step])) for k in range(1, 31)]
+    lags = ramp_lags(at_home, start, targets, lambda a, b: np.radians(rotation_error_deg(a, b)))
+    print(f"\nrotation ramp at {step / CONTROL_DT:.2f} rad/s:", end=" ")
+    lags.check(step, 1e3, "mrad")
+    assert not at_home.arm.has_errors
+
+
+def test_committed_motion_settings_let_the_safety_clamp_bind(franka: FrankaRobot) -> None:
+    limits = franka.motion_limits  # the connected arm's own limits under the committed dynamics_factor
+    assert limits.problems() == ([], [])
+    assert limits.arm_speed_m_s >= 2 * limits.clamp_speed_m_s  # headroom to catch up after a lag
+    assert limits.arm_rotation_rad_s >= 1.5 * limits.clamp_rotation_rad_s
+
+
+def connect_within(robot: FrankaRobot, timeout_s: float) -> None:
+    """connect(), failing instead of hanging: a second client of franky-sim blocks forever."""
+    failure: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            robot.connect()
+        except BaseException as e:  # handed to the test thread
+            failure.append(e)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(timeout_s)
+    assert not thread.is_alive(), f"connect() blocked for {timeout_s} s: the sim still serves another client"
+    if failure:
+        raise failure[0]
+
+
+def test_motion_settings_slower_than_the_safety_clamp_are_refused_at_connect(franka: FrankaRobot) -> None:
+    slow = replace(franka.config, adapter=dict(franka.config.adapter, dynamics_factor=0.2))
+    robot = FrankaRobot(slow, cameras={"cam_high": SyntheticCamera(), "cam_wrist": SyntheticCamera()})
+    franka.disconnect()  # the sim serves one client
+    try:
+        with pytest.raises(FrankaError, match="inconsistent motion settings") as refused:
+            connect_within(robot, 15.0)
+        # Both speeds, each against the clamp's, in one message.
+        message = str(refused.value)
+        assert re.search(r"translation speed limit 0\.340 m/s .* below the safety clamp's 0\.400 m/s", message)
+        assert re.search(r"rotation speed limit 0\.500 rad/s .* below the safety clamp's 0\.800 rad/s", message)
+        with pytest.raises(RuntimeError, match="not connected"):
+            robot.arm
+    finally:
+        # The refused connect let the arm go: the module's robot gets it back at once.
+        connect_within(franka, 15.0)
+    assert not franka.arm.has_errors
+
+
+def test_too_little_acceleration_is_warned_naming_both_numbers() -> None:
+    # dynamics_factor {velocity: 0.5, acceleration: 0.3} against franky's limits: the speeds fit, the
+    # accelerations (3.9 m/s^2, 7.5 rad/s^2) are below the clamp's speed x control_hz (8 m/s^2, 16 rad/s^2).
+    limits = MotionLimits(
+        arm_speed_m_s=0.85, arm_rotation_rad_s=1.25, arm_acceleration_m_s2=3.9, arm_rotation_acceleration_rad_s2=7.5,
+        clamp_speed_m_s=0.4, clamp_rotation_rad_s=0.8, control_hz=20.0,
+    )  # fmt: skip
+    refusals, warnings = limits.problems()
+    assert refusals == [] and len(warnings) == 2, warnings
+    assert "translation acceleration limit 3.90 m/s^2" in warnings[0] and "8.00 m/s^2 needed" in warnings[0]
+    assert "lower max_step_translation_m to 0.0097 or less" in warnings[0]
+    assert "rotation acceleration limit 7.50 rad/s^2" in warnings[1] and "16.00 rad/s^2 needed" in warnings[1]
 
 
 @pytest.mark.parametrize(

@@ -23,8 +23,11 @@ cameras:
     intrinsics: [[160.0, 0.0, 112.0], [0.0, 160.0, 112.0], [0.0, 0.0, 1.0]]
     device: 1
 safety:
-  max_step_translation_m: 0.02  # 0.4 m/s at 20 Hz
-  max_step_rotation_rad: 0.15
+  # These bind, not the arm (README, "Tuning the tracking"): at connect the adapter refuses a speed cap
+  # (dynamics_factor velocity x franky's 1.7 m/s, 2.5 rad/s) below them, and warns on an acceleration below
+  # their speed x control_hz (8 m/s^2, 16 rad/s^2 here).
+  max_step_translation_m: 0.02  # 0.4 m/s at 20 Hz (the arm: 0.85 m/s, 9.1 m/s^2)
+  max_step_rotation_rad: 0.04  # 0.8 rad/s at 20 Hz (the arm: 1.25 rad/s, 17.5 rad/s^2; 0.06 lagged over a tick)
   # Reachable with the hand pointing down (checked corner by corner in franky-sim); the adapter clamps every
   # target into it, because an unreachable target makes the IK wreck the arm. Raise workspace_min z above
   # your table surface.
@@ -35,7 +38,9 @@ safety:
 adapter:
   host: 172.16.0.2  # the robot's FCI address (Desk > Settings > Network)
   sim: false  # true for franky-sim (no real-time kernel needed); the real robot needs a PREEMPT_RT kernel
-  dynamics_factor: 0.3  # fraction of franky's velocity/acceleration/jerk limits; below 0.2 it lags 8 cm/s motions
+  # Fractions of franky's limits (1.7 m/s, 13 m/s^2, 6500 m/s^3; 2.5 rad/s, 25 rad/s^2, 12500 rad/s^3); a
+  # single number scales all three. This follows the clamp's speed within a tick; 0.3 lagged it by 2 ticks.
+  dynamics_factor: {velocity: 0.5, acceleration: 0.7, jerk: 0.7}
   gripper: true
   gripper_speed_m_s: 0.05
   gripper_force_n: 20.0

@@ -20,6 +20,7 @@ from oasis_client.robots.base import (
     FrameSource,
     RobotConfig,
     RobotObservation,
+    SafetyConfig,
     adapter_settings,
     check_camera_names,
     read_frames,
@@ -73,13 +74,18 @@ class DynamicsFactor:
         return cls(*(float(part) for part in parts))
 
 
+# What the committed config uses (see the README's "Tuning the tracking"): the velocity cap leaves the safety
+# clamp's speed headroom to catch up, and the acceleration lets the arm follow that speed within one tick.
+DEFAULT_DYNAMICS = DynamicsFactor(velocity=0.5, acceleration=0.7, jerk=0.7)
+
+
 @dataclass(frozen=True)
 class FrankaSettings:
     """``adapter:`` keys of a franka robot config."""
 
     host: str
     sim: bool = False  # true for franky-sim: no real-time kernel needed (RealtimeConfig.Ignore)
-    dynamics_factor: DynamicsFactor = DynamicsFactor(0.3, 0.3, 0.3)  # a number or {velocity, acceleration, jerk}
+    dynamics_factor: DynamicsFactor = DEFAULT_DYNAMICS  # a number or {velocity, acceleration, jerk} in the config
     gripper: bool = True
     gripper_speed_m_s: float = 0.05
     gripper_force_n: float = 20.0
@@ -92,6 +98,62 @@ class FrankaSettings:
             raise ValueError("franka adapter: missing key 'host' (the FCI address of the robot)")
         settings = adapter_settings(cls, adapter, "franka")
         return replace(settings, dynamics_factor=DynamicsFactor.parse(settings.dynamics_factor))
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """The arm's Cartesian limits after the dynamics factor, next to what the safety clamp lets a policy command."""
+
+    arm_speed_m_s: float  # factor x franky's translation velocity limit
+    arm_rotation_rad_s: float  # factor x franky's rotation velocity limit
+    arm_acceleration_m_s2: float  # factor x franky's translation acceleration limit
+    arm_rotation_acceleration_rad_s2: float  # factor x franky's rotation acceleration limit
+    clamp_speed_m_s: float  # max_step_translation_m x control_hz
+    clamp_rotation_rad_s: float  # max_step_rotation_rad x control_hz
+    control_hz: float
+
+    @classmethod
+    def of(cls, arm: Any, factor: DynamicsFactor, safety: SafetyConfig, control_hz: float) -> MotionLimits:
+        """A franky ``Robot``'s own limits scaled by ``factor``, beside the clamp's speeds at ``control_hz``."""
+        return cls(
+            arm_speed_m_s=factor.velocity * arm.translation_velocity_limit.get(),
+            arm_rotation_rad_s=factor.velocity * arm.rotation_velocity_limit.get(),
+            arm_acceleration_m_s2=factor.acceleration * arm.translation_acceleration_limit.get(),
+            arm_rotation_acceleration_rad_s2=factor.acceleration * arm.rotation_acceleration_limit.get(),
+            clamp_speed_m_s=safety.max_step_translation_m * control_hz,
+            clamp_rotation_rad_s=safety.max_step_rotation_rad * control_hz,
+            control_hz=control_hz,
+        )
+
+    def problems(self) -> tuple[list[str], list[str]]:
+        """(refusals, warnings): a velocity cap below the clamp's speed is refused, too little acceleration warned.
+
+        The acceleration needed is the clamp's speed x control_hz: the arm plans to stop at every target, and with
+        it the arm reaches the clamp's speed within one tick and stops within half a tick's motion of any target.
+        """
+        refusals, warnings = [], []
+        for what, unit, arm_speed, clamp_speed, acceleration, key in (
+            ("translation", "m", self.arm_speed_m_s, self.clamp_speed_m_s, self.arm_acceleration_m_s2,
+             "max_step_translation_m"),
+            ("rotation", "rad", self.arm_rotation_rad_s, self.clamp_rotation_rad_s,
+             self.arm_rotation_acceleration_rad_s2, "max_step_rotation_rad"),
+        ):  # fmt: skip
+            if arm_speed < clamp_speed:
+                refusals.append(
+                    f"the arm's {what} speed limit {arm_speed:.3f} {unit}/s (dynamics_factor velocity) is below the "
+                    f"safety clamp's {clamp_speed:.3f} {unit}/s ({key} x control_hz): raise the factor or lower "
+                    f"{key} to {arm_speed / self.control_hz:.4f} or less"
+                )
+            needed = clamp_speed * self.control_hz
+            if acceleration < needed:
+                warnings.append(
+                    f"the arm's {what} acceleration limit {acceleration:.2f} {unit}/s^2 (dynamics_factor "
+                    f"acceleration) is below the {needed:.2f} {unit}/s^2 needed at the safety clamp's "
+                    f"{clamp_speed:.3f} {unit}/s: it needs {clamp_speed**2 / (2 * acceleration):.4f} {unit} to stop, "
+                    f"over half a tick's step, so fast targets trail further (raise the factor or lower {key} to "
+                    f"{acceleration / self.control_hz**2:.4f} or less)"
+                )
+        return refusals, warnings
 
 
 def _import_franky() -> SimpleNamespace:
@@ -171,6 +233,10 @@ class FrankaRobot:
                 time.sleep(_CONNECT_RETRY_S)  # back-off between attempts; nothing to wait on
         factor = self.settings.dynamics_factor
         arm.relative_dynamics_factor = fr.RelativeDynamicsFactor(factor.velocity, factor.acceleration, factor.jerk)
+        refusal = self._check_motion_limits(MotionLimits.of(arm, factor, self.config.safety, self.config.control_hz))
+        if refusal:
+            del arm  # franky serves one client: free it, so a corrected config can connect from this process
+            raise FrankaError(f"franka: inconsistent motion settings: {refusal}")
         if arm.has_errors:
             log.warning("franka: the robot reports errors at connect; running automatic recovery")
             if not arm.recover_from_errors():
@@ -183,7 +249,28 @@ class FrankaRobot:
                 self.disconnect()
                 raise FrankaError(f"franka: cannot connect to the hand at {self.settings.host}: {e}") from e
         self._move_absolute(self._measured_pose())
-        log.info("franka: connected to %s (dynamics factor %s)", self.settings.host, self.settings.dynamics_factor)
+        log.info("franka: connected to %s", self.settings.host)
+
+    @property
+    def motion_limits(self) -> MotionLimits:
+        """The connected arm's limits under the dynamics factor, beside the safety clamp's speeds."""
+        return MotionLimits.of(self.arm, self.settings.dynamics_factor, self.config.safety, self.config.control_hz)
+
+    @staticmethod
+    def _check_motion_limits(limits: MotionLimits) -> str | None:
+        """Log which limit binds and any warning; the refusals, joined, or None."""
+        refusals, warnings = limits.problems()
+        if refusals:
+            return "; ".join(refusals)
+        for warning in warnings:
+            log.warning("franka: %s", warning)
+        log.info(
+            "franka: %s binds: clamp %.3f m/s, %.3f rad/s; arm %.3f m/s, %.3f rad/s, %.2f m/s^2, %.2f rad/s^2",
+            "the arm's acceleration" if warnings else "the safety clamp", limits.clamp_speed_m_s,
+            limits.clamp_rotation_rad_s, limits.arm_speed_m_s, limits.arm_rotation_rad_s, limits.arm_acceleration_m_s2,
+            limits.arm_rotation_acceleration_rad_s2,
+        )  # fmt: skip
+        return None
 
     def get_observation(self) -> RobotObservation:
         """Measured end-effector pose (O_T_EE), hand closure (0 open .. 1 closed) and the newest camera frames."""
