@@ -24,8 +24,13 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
-from oasis_client.robots.base import RobotConfig
+from conftest import StandInPolicy
+from oasis_client.connection import StreamClient
+from oasis_client.executor import ChunkExecutor, Command
+from oasis_client.robots.base import RobotConfig, RobotObservation
 from oasis_client.robots.franka import DynamicsFactor, FrankaError, FrankaRobot, FrankaSettings, MotionLimits
+from oasis_client.runner import EpisodeRunner, TickRecord
+from oasis_client.safety import Safety
 from oasis_client.se3 import pose_to_matrix, rotation_angle
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "franka-fr3.yaml"
@@ -341,6 +346,79 @@ def test_rotation_at_the_clamp_speed_is_followed_within_a_tick(at_home: FrankaRo
     print(f"\nrotation ramp at {step / CONTROL_DT:.2f} rad/s:", end=" ")
     lags.check(step, 1e3, "mrad")
     assert not at_home.arm.has_errors
+
+
+class RampPolicy(StandInPolicy):
+    """Plans the safety clamp's step along +y every step from the frame's state: the fastest a policy may go."""
+
+    def __init__(self, step_m: float) -> None:
+        super().__init__(cameras=("front", "wrist"))
+        self.step_m = step_m
+
+    def infer(self, batch: list) -> list:
+        from oasis_server.policy import PolicyOutput
+
+        outputs = []
+        for obs in batch:
+            targets = np.tile(obs.state.astype(np.float32), (8, 1))
+            targets[:, 1] += self.step_m * np.arange(1, 9, dtype=np.float32)
+            outputs.append(PolicyOutput(np.zeros((8, 7), np.float32), np.zeros((8, 6), np.float32), targets))
+        return outputs
+
+
+class MeasuredPoses:
+    """The real adapter, keeping every pose the runner measured."""
+
+    def __init__(self, robot: FrankaRobot) -> None:
+        self._robot = robot
+        self.poses: list[np.ndarray] = []
+
+    def get_observation(self) -> RobotObservation:
+        obs = self._robot.get_observation()
+        self.poses.append(obs.pose)
+        return obs
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._robot, name)
+
+
+def test_episode_summary_reports_the_tracking_error_at_the_clamp_speed(at_home: FrankaRobot, standin_server) -> None:
+    config = at_home.config
+    step = config.safety.max_step_translation_m
+    settle_at(at_home, left_of(at_home.get_observation().pose, 0.2))
+    robot = MeasuredPoses(at_home)
+    records: list[TickRecord] = []
+    with standin_server(RampPolicy(step)) as server:
+        stream = StreamClient(f"ws://127.0.0.1:{server.port}").start()
+        try:
+            stream.wait_connected(10.0)
+            # sync: each chunk runs whole, 8 targets a step apart from the frame's state, as a fast chunk starts.
+            executor = ChunkExecutor(config.control_hz, "sync", safety=Safety(config.safety))
+            runner = EpisodeRunner(
+                robot, stream, executor, "ramp", cameras={"front": "cam_high", "wrist": "cam_wrist"},
+                max_steps=20, on_tick=records.append,
+            )  # fmt: skip
+            summary = runner.run()
+        finally:
+            stream.close()
+    commanded = [r.outcome.pose[1, 3] for r in records if isinstance(r.outcome, Command)]
+    assert len(commanded) >= 15, f"only {len(commanded)} commands"
+    # The policy really ran at the clamp's speed: most ticks command a whole step.
+    assert np.median(np.diff(commanded)) > 0.9 * step
+    # One error for every command a tick followed: |measured at that tick - commanded|, in mm.
+    expected = [
+        1e3 * position_error(robot.poses[r.index + 1], r.outcome.pose)
+        for r in records[:-1]
+        if isinstance(r.outcome, Command)
+    ]
+    np.testing.assert_allclose(summary.tracking_mm, expected)
+    mean, p95, peak = summary.tracking_stats_mm()
+    assert (mean, p95, peak) == pytest.approx((np.mean(expected), np.percentile(expected, 95), max(expected)))
+    line = summary.line()
+    assert f"tracking_mean_mm={mean:.1f} tracking_p95_mm={p95:.1f} tracking_max_mm={peak:.1f}" in line, line
+    # No bound here: the runner paces on the wall clock, and a sim slowed by a busy machine lags more (the test
+    # above holds the bound on the arm's clock).
+    print(f"\nrunner at the clamp speed: {line}")
 
 
 def test_committed_motion_settings_let_the_safety_clamp_bind(franka: FrankaRobot) -> None:
