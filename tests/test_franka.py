@@ -9,11 +9,13 @@ from __future__ import annotations
 import ctypes
 import os
 import random
+import re
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
@@ -23,11 +25,13 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 from camera_faults import FAULTS, FaultyCamera
+from conftest import StandInPolicy
 from oasis_client import cameras
-from oasis_client.executor import ChunkExecutor
-from oasis_client.robots.base import RobotConfig
-from oasis_client.robots.franka import FrankaError, FrankaRobot, FrankaSettings
-from oasis_client.runner import EpisodeRunner
+from oasis_client.connection import StreamClient
+from oasis_client.executor import ChunkExecutor, Command
+from oasis_client.robots.base import RobotConfig, RobotObservation
+from oasis_client.robots.franka import DynamicsFactor, FrankaError, FrankaRobot, FrankaSettings, MotionLimits
+from oasis_client.runner import EpisodeRunner, TickRecord
 from oasis_client.safety import Safety
 from oasis_client.se3 import pose_to_matrix, rotation_angle
 from test_runner import ScriptedStream, check_camera_fault, drift_x, run_camera_fault
@@ -238,6 +242,247 @@ def test_20hz_stream_holds_for_10_s(at_home: FrankaRobot) -> None:
     assert wait_until(lambda: position_error(at_home.get_observation().pose, target) < 1e-3, timeout_s=3.0)
 
 
+def settle_at(robot: FrankaRobot, target: np.ndarray) -> None:
+    robot.send_target(target, robot.get_observation().gripper)
+
+    def there() -> bool:
+        pose = robot.get_observation().pose
+        return position_error(pose, target) < 2e-4 and rotation_error_deg(pose, target) < 0.05
+
+    assert wait_until(there, timeout_s=5.0), "the arm did not settle on its start pose"
+
+
+def left_of(pose: np.ndarray, metres: float) -> np.ndarray:
+    moved = pose.copy()
+    moved[1, 3] -= metres
+    return moved
+
+
+def arm_clock(robot: FrankaRobot) -> float:
+    """The arm's own time in seconds (franky-sim's simulated time: it runs slower than real time on a busy machine)."""
+    return robot.arm.state.time.to_sec()
+
+
+def follow_on_arm_clock(robot: FrankaRobot, targets: list[np.ndarray]) -> tuple[list[np.ndarray], list[float]]:
+    """Send one target per tick; (the measured pose one tick of the arm's own clock after each, send gaps in s).
+
+    Paced from each send on the arm's clock, so a sim slowed (or a test process descheduled) by a busy machine
+    still gives every target a full tick: wall-clock pacing of a sim at 0.5x real time would command twice the speed.
+    """
+    gripper = robot.get_observation().gripper
+    measured, sent_at = [], []
+    for target in [*targets, None]:
+        if sent_at:
+            wall_deadline = time.monotonic() + 2.0
+            while (state := robot.arm.state).time.to_sec() < sent_at[-1] + CONTROL_DT:
+                assert time.monotonic() < wall_deadline, "the sim's clock stopped"
+                time.sleep(0.0005)  # rate pacing on the arm's clock, not synchronisation
+            measured.append(np.array(state.O_T_EE.matrix))  # the pose at the instant of that clock reading
+        if target is None:
+            break
+        robot.send_target(target, gripper)
+        sent_at.append(arm_clock(robot))
+    return measured, np.diff(sent_at).tolist()
+
+
+START_TICKS = 5  # a ramp's start from rest: the arm falls about a tick behind, then catches up
+
+
+class Lags(NamedTuple):
+    """Errors one tick after each target of a ramp from rest, in the ramp's unit (m or rad)."""
+
+    errors: list[float]
+    gaps_s: list[float]  # arm time between sends
+    rtf: float  # the sim's real-time factor meanwhile
+
+    @property
+    def past_start(self) -> float:
+        return max(self.errors[START_TICKS:])
+
+    def check(self, step: float, scale: float, unit: str) -> None:
+        """Past the start within half a step, the start within two and a half; every tick a full tick of arm time.
+
+        Half a step is the stopping distance at the clamp's speed that the connect check's acceleration
+        guarantees. The start is bounded loosely: on a busy machine the sim steps on while franky's loop is
+        descheduled, and the start from rest lagged by up to 36 mm (1.8 steps) at a real-time factor of 0.2.
+        """
+        e = np.asarray(self.errors) * scale
+        print(
+            f"one tick after each target: mean {e.mean():.1f} {unit}, p95 {np.percentile(e, 95):.1f} {unit}, max "
+            f"{e.max():.1f} {unit}, past the start max {self.past_start * scale:.1f} {unit} (one step: "
+            f"{step * scale:.0f} {unit}; ticks {1e3 * np.mean(self.gaps_s):.1f} ms of arm time; sim at {self.rtf:.2f}x)"
+        )
+        # The ramp really ran at the clamp's speed on the arm's clock (late ticks would make it slower, and easier).
+        assert np.mean(self.gaps_s) < 1.1 * CONTROL_DT, f"ticks {np.round(1e3 * np.asarray(self.gaps_s), 1)} ms"
+        lags = f"lags {np.round(e, 1).tolist()} {unit} (sim at {self.rtf:.2f}x)"
+        assert self.past_start < step / 2, lags
+        assert max(self.errors) < 2.5 * step, lags
+
+
+def ramp_lags(robot: FrankaRobot, start: np.ndarray, targets: list[np.ndarray], error: Callable) -> Lags:
+    settle_at(robot, start)
+    since = arm_clock(robot), time.monotonic()
+    measured, gaps = follow_on_arm_clock(robot, targets)
+    rtf = (arm_clock(robot) - since[0]) / (time.monotonic() - since[1])
+    return Lags([error(pose, target) for pose, target in zip(measured, targets)], gaps, rtf)
+
+
+def test_ramp_at_the_clamp_speed_is_followed_within_a_tick(at_home: FrankaRobot) -> None:
+    # The fastest a policy can command: the safety clamp's step every tick (0.4 m/s at 20 Hz), from rest, as a
+    # fast chunk starts (the arm plans to stop at each target, so it falls about a tick behind, then catches up).
+    # Past the start it trails by 4-5 mm; dynamics_factor 0.3 trailed by 30-44 mm (benchmarks/franka_tracking.py).
+    step = at_home.config.safety.max_step_translation_m
+    start = left_of(at_home.get_observation().pose, 0.2)
+    lags = ramp_lags(at_home, start, [left_of(start, -k * step) for k in range(1, 21)], position_error)
+    print(f"\ntranslation ramp at {step / CONTROL_DT:.2f} m/s:", end=" ")
+    lags.check(step, 1e3, "mm")
+    assert not at_home.arm.has_errors
+
+
+def test_rotation_at_the_clamp_speed_is_followed_within_a_tick(at_home: FrankaRobot) -> None:
+    # The same about the hand's axis at the clamp's rotation step (0.04 rad, 0.8 rad/s). With the step at 0.06
+    # rad the arm's rotation acceleration (17.5 rad/s^2) is short of the 24 rad/s^2 that speed needs: it lagged
+    # 0.8 to 1.5 ticks (up to 0.09 rad) all through the ramp.
+    step = at_home.config.safety.max_step_rotation_rad
+    start = at_home.get_observation().pose @ pose_to_matrix(np.array([0, 0, 0, 0, 0, -15 * step]))
+    targets = [start @ pose_to_matrix(np.array([0, 0, 0, 0, 0, k * step])) for k in range(1, 31)]
+    lags = ramp_lags(at_home, start, targets, lambda a, b: np.radians(rotation_error_deg(a, b)))
+    print(f"\nrotation ramp at {step / CONTROL_DT:.2f} rad/s:", end=" ")
+    lags.check(step, 1e3, "mrad")
+    assert not at_home.arm.has_errors
+
+
+class RampPolicy(StandInPolicy):
+    """Plans the safety clamp's step along +y every step from the frame's state: the fastest a policy may go."""
+
+    def __init__(self, step_m: float) -> None:
+        super().__init__(cameras=("front", "wrist"))
+        self.step_m = step_m
+
+    def infer(self, batch: list) -> list:
+        from oasis_server.policy import PolicyOutput
+
+        outputs = []
+        for obs in batch:
+            targets = np.tile(obs.state.astype(np.float32), (8, 1))
+            targets[:, 1] += self.step_m * np.arange(1, 9, dtype=np.float32)
+            outputs.append(PolicyOutput(np.zeros((8, 7), np.float32), np.zeros((8, 6), np.float32), targets))
+        return outputs
+
+
+class MeasuredPoses:
+    """The real adapter, keeping every pose the runner measured."""
+
+    def __init__(self, robot: FrankaRobot) -> None:
+        self._robot = robot
+        self.poses: list[np.ndarray] = []
+
+    def get_observation(self) -> RobotObservation:
+        obs = self._robot.get_observation()
+        self.poses.append(obs.pose)
+        return obs
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._robot, name)
+
+
+def test_episode_summary_reports_the_tracking_error_at_the_clamp_speed(at_home: FrankaRobot, standin_server) -> None:
+    config = at_home.config
+    step = config.safety.max_step_translation_m
+    settle_at(at_home, left_of(at_home.get_observation().pose, 0.2))
+    robot = MeasuredPoses(at_home)
+    records: list[TickRecord] = []
+    with standin_server(RampPolicy(step)) as server:
+        stream = StreamClient(f"ws://127.0.0.1:{server.port}").start()
+        try:
+            stream.wait_connected(10.0)
+            # sync: each chunk runs whole, 8 targets a step apart from the frame's state, as a fast chunk starts.
+            executor = ChunkExecutor(config.control_hz, "sync", safety=Safety(config.safety))
+            runner = EpisodeRunner(
+                robot, stream, executor, "ramp", cameras={"front": "cam_high", "wrist": "cam_wrist"},
+                max_steps=20, on_tick=records.append,
+            )  # fmt: skip
+            summary = runner.run()
+        finally:
+            stream.close()
+    commanded = [r.outcome.pose[1, 3] for r in records if isinstance(r.outcome, Command)]
+    assert len(commanded) >= 15, f"only {len(commanded)} commands"
+    # The policy really ran at the clamp's speed: most ticks command a whole step.
+    assert np.median(np.diff(commanded)) > 0.9 * step
+    # One error for every command a tick followed: |measured at that tick - commanded|, in mm.
+    expected = [
+        1e3 * position_error(robot.poses[r.index + 1], r.outcome.pose)
+        for r in records[:-1]
+        if isinstance(r.outcome, Command)
+    ]
+    np.testing.assert_allclose(summary.tracking_mm, expected)
+    mean, p95, peak = summary.tracking_stats_mm()
+    assert (mean, p95, peak) == pytest.approx((np.mean(expected), np.percentile(expected, 95), max(expected)))
+    line = summary.line()
+    assert f"tracking_mean_mm={mean:.1f} tracking_p95_mm={p95:.1f} tracking_max_mm={peak:.1f}" in line, line
+    # No bound here: the runner paces on the wall clock, and a sim slowed by a busy machine lags more (the test
+    # above holds the bound on the arm's clock).
+    print(f"\nrunner at the clamp speed: {line}")
+
+
+def test_committed_motion_settings_let_the_safety_clamp_bind(franka: FrankaRobot) -> None:
+    limits = franka.motion_limits  # the connected arm's own limits under the committed dynamics_factor
+    assert limits.problems() == ([], [])
+    assert limits.arm_speed_m_s >= 2 * limits.clamp_speed_m_s  # headroom to catch up after a lag
+    assert limits.arm_rotation_rad_s >= 1.5 * limits.clamp_rotation_rad_s
+
+
+def connect_within(robot: FrankaRobot, timeout_s: float) -> None:
+    """connect(), failing instead of hanging: a second client of franky-sim blocks forever."""
+    failure: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            robot.connect()
+        except BaseException as e:  # handed to the test thread
+            failure.append(e)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(timeout_s)
+    assert not thread.is_alive(), f"connect() blocked for {timeout_s} s: the sim still serves another client"
+    if failure:
+        raise failure[0]
+
+
+def test_motion_settings_slower_than_the_safety_clamp_are_refused_at_connect(franka: FrankaRobot) -> None:
+    slow = replace(franka.config, adapter=dict(franka.config.adapter, dynamics_factor=0.2))
+    robot = FrankaRobot(slow, cameras={"cam_high": SyntheticCamera(), "cam_wrist": SyntheticCamera()})
+    franka.disconnect()  # the sim serves one client
+    try:
+        with pytest.raises(FrankaError, match="inconsistent motion settings") as refused:
+            connect_within(robot, 15.0)
+        # Both speeds, each against the clamp's, in one message.
+        message = str(refused.value)
+        assert re.search(r"translation speed limit 0\.340 m/s .* below the safety clamp's 0\.400 m/s", message)
+        assert re.search(r"rotation speed limit 0\.500 rad/s .* below the safety clamp's 0\.800 rad/s", message)
+        with pytest.raises(RuntimeError, match="not connected"):
+            robot.arm
+    finally:
+        # The refused connect let the arm go: the module's robot gets it back at once.
+        connect_within(franka, 15.0)
+    assert not franka.arm.has_errors
+
+
+def test_too_little_acceleration_is_warned_naming_both_numbers() -> None:
+    # dynamics_factor {velocity: 0.5, acceleration: 0.3} against franky's limits: the speeds fit, the
+    # accelerations (3.9 m/s^2, 7.5 rad/s^2) are below the clamp's speed x control_hz (8 m/s^2, 16 rad/s^2).
+    limits = MotionLimits(
+        arm_speed_m_s=0.85, arm_rotation_rad_s=1.25, arm_acceleration_m_s2=3.9, arm_rotation_acceleration_rad_s2=7.5,
+        clamp_speed_m_s=0.4, clamp_rotation_rad_s=0.8, control_hz=20.0,
+    )  # fmt: skip
+    refusals, warnings = limits.problems()
+    assert refusals == [] and len(warnings) == 2, warnings
+    assert "translation acceleration limit 3.90 m/s^2" in warnings[0] and "8.00 m/s^2 needed" in warnings[0]
+    assert "lower max_step_translation_m to 0.0097 or less" in warnings[0]
+    assert "rotation acceleration limit 7.50 rad/s^2" in warnings[1] and "16.00 rad/s^2 needed" in warnings[1]
+
+
 @pytest.mark.parametrize(
     "corrupt",
     [
@@ -423,6 +668,12 @@ def test_config_and_cameras_are_validated() -> None:
         FrankaSettings.from_adapter({})
     with pytest.raises(ValueError, match="dynamics_factor"):
         FrankaSettings.from_adapter({"host": "127.0.0.1", "dynamics_factor": 1.5})
+    with pytest.raises(ValueError, match=r"dynamics_factor jerk must be a number in \(0, 1\], got 0"):
+        FrankaSettings.from_adapter({"host": "h", "dynamics_factor": {"velocity": 0.5, "acceleration": 1, "jerk": 0}})
+    with pytest.raises(ValueError, match=r"exactly the keys \['acceleration', 'jerk', 'velocity'\], got \['vel"):
+        FrankaSettings.from_adapter({"host": "h", "dynamics_factor": {"velocity": 0.5}})
+    one_number = FrankaSettings.from_adapter({"host": "h", "dynamics_factor": 0.4})
+    assert one_number.dynamics_factor == DynamicsFactor(0.4, 0.4, 0.4)
     with pytest.raises(ValueError, match="cam_wrist"):
         FrankaRobot(config, cameras={"cam_high": SyntheticCamera()})
     assert FrankaRobot(config, cameras={"cam_high": SyntheticCamera(), "cam_wrist": SyntheticCamera()}).settings.sim
