@@ -148,9 +148,10 @@ def test_a_stalled_stream_skips_the_grid_points_it_missed_instead_of_bursting(st
     slots = grid_slots(starts)
     lateness_ms = [round((t - starts[0] - slot * PERIOD_S) * 1e3, 1) for t, slot in zip(starts, slots, strict=True)]
     detail = f"slots {slots}, lateness ms {lateness_ms}"
-    # the frame that waited through the stall starts at once (half a period after grid point 4); grid point 5 is
-    # the next start (a burst would start again at once), and 3 is skipped, not made up
+    # the frame that waited through the stall starts at once (as the stalled batch ends, half a period after grid
+    # point 4, however late that batch began on a loaded machine); grid point 5 is the next start (a burst would
+    # start again at once), and 3 is skipped, not made up
     assert slots == [0, 1, 2, 4, 5, 6], detail
-    assert 0.4 * PERIOD_S <= starts[3] - starts[0] - 4 * PERIOD_S <= 0.6 * PERIOD_S + ON_GRID_S, detail
+    assert policy.stall_s <= starts[3] - starts[2] <= policy.stall_s + PERIOD_S / 4, detail
     # after the stall the session is back on its original grid, not on a new one counted from the late start
     assert all(late <= PERIOD_S / 4 * 1e3 for late in lateness_ms[4:]), detail
