@@ -15,6 +15,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Iterator
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -326,6 +327,30 @@ def test_bad_configs_and_arguments_are_one_line_and_exit_2(tmp_path: Path) -> No
     assert_clean_error(run_cli("run", "--server", "http://example", "--robot", "mock"), r"ws:// or wss://")
     assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--episodes", "0"),
                        r"--episodes must be at least 1")  # fmt: skip
+
+
+def test_an_arm_that_cannot_be_connected_is_one_line_and_exit_2(standin_server: Any, tmp_path: Path) -> None:
+    pytest.importorskip("franky", reason="franky-control is not installed")
+    import cv2
+    import yaml
+    from test_franka import free_loopback_address
+
+    clip = tmp_path / "clip.avi"  # real OpenCV sources for both cameras, so only the arm is missing
+    writer = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (224, 224))
+    for i in range(60):
+        writer.write(np.full((224, 224, 3), i, np.uint8))
+    writer.release()
+    config = yaml.safe_load(FRANKA_CONFIG.read_text())
+    host = free_loopback_address()  # nothing answers there
+    config["adapter"].update(host=host, sim=True, connect_timeout_s=0.3)
+    for camera in config["cameras"]:
+        camera["device"] = str(clip)
+    path = tmp_path / "franka.yaml"
+    path.write_text(yaml.safe_dump(config))
+    with standin_server() as server:
+        result = run_cli("run", "--server", address(server), "--robot", "franka", "--config", str(path),
+                         "--instruction", "pick", "--connect-timeout", "5")  # fmt: skip
+    assert_clean_error(result, rf"franka: cannot connect to {re.escape(host)}")
 
 
 def test_cameras_the_model_cannot_take_are_refused(standin_server: Any) -> None:

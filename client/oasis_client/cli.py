@@ -25,7 +25,7 @@ import yaml
 from oasis_client import __version__, wire
 from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, StreamClient, stream_url
 from oasis_client.executor import MODES, ChunkExecutor
-from oasis_client.robots.base import Robot, RobotConfig
+from oasis_client.robots.base import Robot, RobotConfig, RobotError
 from oasis_client.robots.mock_scene import FAMILIES
 from oasis_client.runner import EpisodeRunner, EpisodeSummary, ServerUnavailable, StatusLine
 from oasis_client.safety import Safety
@@ -366,7 +366,7 @@ def run_command(args: argparse.Namespace) -> int:
             stack.callback(viz.close)
         try:
             robot.connect()
-        except ImportError as e:
+        except (ImportError, RobotError) as e:
             raise CliError(str(e)) from None
         stack.callback(_disconnect_robot, robot)
         try:

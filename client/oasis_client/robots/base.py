@@ -119,6 +119,10 @@ class RobotObservation:
         return np.concatenate([matrix_to_pose(self.pose), [self.gripper]]).astype(np.float32)
 
 
+class RobotError(RuntimeError):
+    """The arm cannot be driven (not reachable, refused, faulted); the message names the arm and what happened."""
+
+
 class Robot(Protocol):
     """An arm the client can drive. Every command it receives has passed the safety checks."""
 

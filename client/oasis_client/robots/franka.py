@@ -19,6 +19,7 @@ import numpy as np
 from oasis_client.robots.base import (
     FrameSource,
     RobotConfig,
+    RobotError,
     RobotObservation,
     SafetyConfig,
     adapter_settings,
@@ -38,7 +39,7 @@ FRANKY_INSTALL_HINT = (
 _CONNECT_RETRY_S = 0.2
 
 
-class FrankaError(RuntimeError):
+class FrankaError(RobotError):
     """The arm reported an error; the message says what happened and what state the arm is left in."""
 
     def __init__(self, message: str, recovered: bool = False) -> None:

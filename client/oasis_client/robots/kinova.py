@@ -23,6 +23,7 @@ import numpy as np
 from oasis_client.robots.base import (
     FrameSource,
     RobotConfig,
+    RobotError,
     RobotObservation,
     adapter_settings,
     check_camera_names,
@@ -45,7 +46,7 @@ _FINGER_ID = 1
 _GRIPPER_CLOSED_AT = 0.5  # commands at or above this close the hand
 
 
-class KinovaError(RuntimeError):
+class KinovaError(RobotError):
     """The arm refused a request or reports faults; the message names the call and Kortex's error codes."""
 
 
