@@ -121,6 +121,16 @@ def _serve_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-sessions", type=int, default=8, help="concurrent sessions (more get 'busy')")
     parser.add_argument("--max-frame-mb", type=float, default=8.0, help="largest frame accepted, MiB (default 8)")
     parser.add_argument(
+        "--request-timeout-s", type=float, default=10.0,
+        help="close a connection whose request (or WebSocket upgrade) is not complete this long after it began "
+        "(default 10)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-connections-per-ip", type=int, default=32,
+        help="open connections from one client address; more get HTTP 429 (default 32; robots behind one NAT "
+        "share an address)",
+    )  # fmt: skip
+    parser.add_argument(
         "--threads", type=int, default=0,
         help="torch CPU threads (default 0: torch's choice; 1 is fastest for small models on a busy CPU)",
     )  # fmt: skip
@@ -193,6 +203,8 @@ def serve_main(argv: list[str] | None = None) -> int:
             rate_hz=args.rate_hz,
             max_sessions=args.max_sessions,
             max_frame_bytes=int(args.max_frame_mb * (1 << 20)),
+            request_timeout_s=args.request_timeout_s,
+            max_connections_per_ip=args.max_connections_per_ip,
         )
         settings.check_bind_safety()
         from oasis_server.server.app import bind_socket, run_server  # imports torch: after the cheap checks

@@ -21,6 +21,7 @@ from oasis_client import wire
 from oasis_server import __version__
 from oasis_server.policy import PolicyLike, PolicyMetadata
 from oasis_server.server.config import ServerSettings
+from oasis_server.server.limits import guarded_protocols
 from oasis_server.server.openpi import serve_openpi
 from oasis_server.server.session import ServingContext, ServingCounters, SessionTable, serve_native
 from oasis_server.server.worker import InferenceWorker
@@ -253,9 +254,13 @@ def bind_socket(host: str, port: int) -> socket.socket:
 
 
 def uvicorn_config(app: FastAPI, settings: ServerSettings) -> uvicorn.Config:
+    # h11 and websockets-sansio (REFERENCE §11: fastest, not deprecated), with the request deadline and the
+    # per-address connection cap that uvicorn lacks
+    http, ws = guarded_protocols(settings.request_timeout_s, settings.max_connections_per_ip)
     return uvicorn.Config(
         app,
-        ws="websockets-sansio",  # REFERENCE §11: fastest, not deprecated
+        http=http,
+        ws=ws,
         ws_per_message_deflate=False,  # deflate costs 17-28 ms per 300 KB frame
         ws_max_size=settings.max_frame_bytes,  # a larger frame is closed with 1009
         lifespan="on",

@@ -36,6 +36,8 @@ class ServerSettings:
     max_image_side: int = 4096  # pixels; a JPEG claiming more is refused before it is decoded
     max_sync_pending: int = 8  # sync frames of one session waiting for their replies
     drain_timeout_s: float = 10.0  # SIGTERM: how long the sessions get to close
+    request_timeout_s: float = 10.0  # a connection's request (or WebSocket upgrade) must be complete by then
+    max_connections_per_ip: int = 32  # open connections from one client address; robots behind a NAT share one
     openpi: OpenpiKeys = field(default_factory=OpenpiKeys)
 
     def __post_init__(self) -> None:
@@ -46,6 +48,10 @@ class ServerSettings:
         for name in ("max_sessions", "max_batch", "max_frame_bytes", "max_image_side", "max_sync_pending"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not self.request_timeout_s > 0:
+            raise ValueError(f"request_timeout_s must be positive, got {self.request_timeout_s}")
+        if self.max_connections_per_ip < 1:
+            raise ValueError(f"max_connections_per_ip must be at least 1, got {self.max_connections_per_ip}")
         if self.token is not None and not self.token:
             raise ValueError("token must not be empty (leave it unset for no auth)")
 
