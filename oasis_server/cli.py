@@ -7,7 +7,7 @@ import json
 import sys
 from typing import TYPE_CHECKING, Any
 
-from oasis_client.viz import RerunSink, add_rerun_argument, parse_rerun_spec
+from oasis_client.viz import RerunSink, add_rerun_argument, rerun_sink
 from oasis_server import checkpoint_to_load
 
 if TYPE_CHECKING:
@@ -138,25 +138,12 @@ def _serve_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _check_ports_free(sink: RerunSink) -> None:
-    """``--rerun serve``: Rerun only logs (and carries on) when its ports are taken, so refuse up front."""
-    import socket
-
-    for port, what in ((sink.grpc_port, "gRPC server"), (sink.web_port, "web viewer")):
-        try:
-            socket.create_server(("0.0.0.0", port)).close()
-        except OSError as exc:
-            raise OSError(f"--rerun serve: port {port} for Rerun's {what} is not free: {exc.strerror}") from None
-
-
 def _open_viz(sink: RerunSink) -> InferenceViz:
     """One visualiser for the whole process, in a fresh recording whose id every hello announces."""
     from oasis_client.viz import new_recording_id
 
     from oasis_server.viz import InferenceViz
 
-    if sink.mode == "serve":
-        _check_ports_free(sink)
     try:
         return InferenceViz(sink, new_recording_id())
     except RuntimeError as exc:  # rerun-sdk's error for a sink it cannot open (e.g. an unwritable file)
@@ -186,7 +173,7 @@ def serve_main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     try:
-        sink = parse_rerun_spec(args.rerun)
+        sink = rerun_sink(args)
     except ValueError as exc:
         parser.error(str(exc))
 
@@ -214,12 +201,6 @@ def serve_main(argv: list[str] | None = None) -> int:
     except (ImportError, ValueError, OSError) as exc:
         print(f"oasis-serve: error: {exc}", file=sys.stderr)
         return 2
-    if sink.mode == "serve":
-        log.warning(
-            "--rerun serve: Rerun binds 0.0.0.0 (ports %d and %d) without auth: anyone who can reach this host sees "
-            "the cameras; firewall those ports or reach them through an SSH tunnel",
-            sink.grpc_port, sink.web_port,
-        )  # fmt: skip
     host, port = sock.getsockname()[:2]
     base = f"{host}:{port}" if ":" not in host else f"[{host}]:{port}"
     log.info("oasis-serve: listening on http://%s, loading %s", base, args.ckpt)

@@ -6,11 +6,12 @@
 #   OASIS_DEMO_EPISODES  mock episodes to run (default 3)
 #   OASIS_DEMO_MAX_STEPS control ticks per episode at most (default: the mock's episode length, 15 s)
 #   OASIS_DEMO_RERUN     serve (default: the web viewer) or off
+#   OASIS_DEMO_RERUN_PORT, OASIS_DEMO_RERUN_WEB_PORT   Rerun's gRPC and web viewer ports (default 9876 and 9090)
 #   OASIS_DEMO_CKPT      checkpoint to serve (default: the bundled one, else a random tiny one made once)
 #   OASIS_DEMO_DIR       scratch directory for the server log and the random checkpoint (default .demo)
 #   OASIS_DEMO_READY_S   seconds to wait for the server to be ready (default 180: torch loads slowly on small CPUs)
 #   VENV                 the virtual environment (default .venv; `make demo` builds it)
-# Rerun's own ports are oasis-serve's: 9876 (gRPC) and 9090 (web viewer).
+# Rerun is served by oasis-serve (its gRPC server on loopback); the robot logs into it with --rerun connect.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -22,6 +23,8 @@ MAX_STEPS=${OASIS_DEMO_MAX_STEPS:-}
 RERUN=${OASIS_DEMO_RERUN:-serve}
 DEMO_DIR=${OASIS_DEMO_DIR:-.demo}
 READY_S=${OASIS_DEMO_READY_S:-180}
+RERUN_PORT=${OASIS_DEMO_RERUN_PORT:-9876}
+RERUN_WEB_PORT=${OASIS_DEMO_RERUN_WEB_PORT:-9090}
 BUNDLED=oasis_server/assets/oasis-tiny-mock.safetensors
 STOP_S=20  # oasis-serve finishes its sessions and flushes Rerun on SIGTERM; past this it is killed
 
@@ -93,6 +96,7 @@ fi
 
 # One torch thread: the tiny model gains nothing from more, and the robot loop needs the other core.
 serve_args=(--ckpt "$ckpt" --host 127.0.0.1 --port "$PORT" --rerun "$RERUN" --threads 1)
+[[ $RERUN != serve ]] || serve_args+=(--rerun-port "$RERUN_PORT" --rerun-web-port "$RERUN_WEB_PORT")
 echo "demo: starting oasis-serve ${serve_args[*]} (log: $SERVER_LOG)" >&2
 : >"$SERVER_LOG"  # there before the loop below reads it: the background server opens it only once forked
 "$VENV/bin/oasis-serve" "${serve_args[@]}" >>"$SERVER_LOG" 2>&1 </dev/null &

@@ -1,12 +1,13 @@
 """``scripts/demo.sh`` (``make demo``) end to end: a real oasis-serve and a real mock-robot run, on a free port.
 
-Rerun stays off here: ``--rerun serve`` binds fixed ports (9876, 9090) that another run on this machine may hold.
+Rerun stays off here but in one test, which serves it on free ports (OASIS_DEMO_RERUN_PORT, _WEB_PORT).
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -141,3 +142,16 @@ def test_bad_setting_is_refused_before_anything_starts(start_demo: StartDemo, de
     assert run.wait(30.0) == 2
     assert "OASIS_DEMO_RERUN must be 'serve' or 'off', got 'maybe'" in run.output
     assert not (Path(demo_env["OASIS_DEMO_DIR"]) / "server.log").exists()
+
+
+def test_demo_serves_rerun_on_the_ports_it_is_given(start_demo: StartDemo, demo_env: dict[str, str]) -> None:
+    with socket.create_server(("0.0.0.0", 0)) as a, socket.create_server(("0.0.0.0", 0)) as b:
+        grpc_port, web_port = a.getsockname()[1], b.getsockname()[1]
+    env = {**demo_env, "OASIS_DEMO_RERUN": "serve", "OASIS_DEMO_EPISODES": "1", "OASIS_DEMO_MAX_STEPS": "10"}
+    run = start_demo({**env, "OASIS_DEMO_RERUN_PORT": str(grpc_port), "OASIS_DEMO_RERUN_WEB_PORT": str(web_port)})
+    code = run.wait(RUN_TIMEOUT_S)
+    out = run.output
+    assert code == 0, out
+    assert f"Rerun web viewer:  http://127.0.0.1:{web_port}/?url=" in out
+    assert f"--rerun connect rerun+http://127.0.0.1:{grpc_port}/proxy" in out  # the robot joins the server's recording
+    assert "episode 1/1: success=" in out

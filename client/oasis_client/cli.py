@@ -29,7 +29,7 @@ from oasis_client.robots.base import Robot, RobotConfig
 from oasis_client.robots.mock_scene import FAMILIES
 from oasis_client.runner import EpisodeRunner, EpisodeSummary, StatusLine
 from oasis_client.safety import Safety
-from oasis_client.viz import ExecutionViz, add_rerun_argument, new_recording_id, parse_rerun_spec
+from oasis_client.viz import ExecutionViz, add_rerun_argument, new_recording_id, rerun_sink
 
 log = logging.getLogger("oasis_client.cli")
 
@@ -308,7 +308,7 @@ def run_command(args: argparse.Namespace) -> int:
     elif not args.instruction:
         raise CliError(f"--instruction is required for --robot {args.robot}")
     try:
-        sink = parse_rerun_spec(args.rerun)
+        sink = rerun_sink(args)
     except ValueError as e:
         raise CliError(str(e)) from None
     if args.jpeg:

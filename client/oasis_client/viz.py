@@ -1,6 +1,7 @@
 """Rerun visualisation shared by both sides: the ``--rerun`` sink spec, and a logger that never blocks its caller.
 
-``--rerun off|serve|connect URL|save FILE.rrd`` becomes a :class:`RerunSink`. Each side logs through a private
+``--rerun off|serve|connect URL|save FILE.rrd`` (with ``serve``'s ``--rerun-port``, ``--rerun-web-port`` and
+``--rerun-bind``) becomes a :class:`RerunSink`. Each side logs through a private
 ``rr.RecordingStream`` with an explicit recording id (the server announces its id in the hello, so server and
 robot log into one recording). Every ``log`` call only enqueues into a bounded queue; a worker thread builds
 the archetypes and sends them. When the queue is full the entry is dropped and counted (``dropped``): a slow
@@ -13,9 +14,12 @@ The robot side's :class:`ExecutionViz` lives here; the server side's ``Inference
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import ipaddress
 import logging
 import os
 import queue
+import socket
 import sys
 import threading
 import uuid
@@ -44,18 +48,44 @@ _EXAMPLE_URL = "rerun+http://127.0.0.1:9876/proxy"
 
 @dataclass(frozen=True)
 class RerunSink:
-    """Where a recording goes. ``target`` is the URL (``connect``) or the file (``save``)."""
+    """Where a recording goes. ``target`` is the URL (``connect``) or the file (``save``).
+
+    ``serve`` binds its gRPC server (the data) to ``bind`` and its web viewer (a static page; Rerun's SDK binds it
+    on every interface) to ``web_port``.
+    """
 
     mode: SinkMode = "off"
     target: str | None = None
     grpc_port: int = 9876
     web_port: int = 9090
-    # serve_grpc buffers everything for late viewers; the default 1 GiB is ~2 min of raw images.
+    bind: str = "127.0.0.1"
+    # the gRPC server buffers everything for late viewers; Rerun's default 1 GiB is ~2 min of raw images.
     server_memory_limit: str = "256MiB"
+
+    def __post_init__(self) -> None:
+        for flag, port in (("--rerun-port", self.grpc_port), ("--rerun-web-port", self.web_port)):
+            if not 1 <= port <= 65535:
+                raise ValueError(f"{flag} {port} is not in 1..65535")
+        if self.grpc_port == self.web_port:
+            raise ValueError(f"--rerun-port and --rerun-web-port must differ, both are {self.grpc_port}")
+        try:
+            ipaddress.IPv4Address(self.bind)
+        except ValueError:
+            raise ValueError(f"--rerun-bind {self.bind!r} is not an IPv4 address (e.g. 127.0.0.1)") from None
 
     @property
     def enabled(self) -> bool:
         return self.mode != "off"
+
+    @property
+    def grpc_host(self) -> str:
+        """Where a viewer on this machine reaches ``serve``'s gRPC server."""
+        return "127.0.0.1" if self.bind == "0.0.0.0" else self.bind
+
+    @property
+    def grpc_url(self) -> str:
+        """``serve``'s gRPC server for a viewer on this machine, or for ``--rerun connect``."""
+        return f"rerun+http://{self.grpc_host}:{self.grpc_port}/proxy"
 
 
 def parse_rerun_spec(args: str | Sequence[str] | None) -> RerunSink:
@@ -94,7 +124,7 @@ def parse_rerun_spec(args: str | Sequence[str] | None) -> RerunSink:
 
 
 def add_rerun_argument(parser: argparse.ArgumentParser) -> None:
-    """Adds ``--rerun MODE [ARG]`` (off by default); turn the value into a sink with :func:`parse_rerun_spec`."""
+    """Adds ``--rerun MODE [ARG]`` (off by default) and the ports of ``serve``; :func:`rerun_sink` reads them."""
     parser.add_argument(
         "--rerun",
         nargs="+",
@@ -102,6 +132,41 @@ def add_rerun_argument(parser: argparse.ArgumentParser) -> None:
         metavar="MODE",
         help=f"Rerun visualisation: {RERUN_USAGE} (default: off)",
     )
+    parser.add_argument(
+        "--rerun-port", type=int, metavar="PORT",
+        help=f"--rerun serve: port of Rerun's gRPC server, which carries the data (default {RerunSink.grpc_port})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--rerun-web-port", type=int, metavar="PORT",
+        help=f"--rerun serve: port of Rerun's web viewer, on every interface (default {RerunSink.web_port})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--rerun-bind", metavar="ADDRESS",
+        help=f"--rerun serve: IPv4 address the gRPC server binds (default {RerunSink.bind}; it has no auth)",
+    )  # fmt: skip
+
+
+def rerun_sink(args: argparse.Namespace) -> RerunSink:
+    """The sink that :func:`add_rerun_argument`'s options describe; ValueError names what is wrong."""
+    sink = parse_rerun_spec(args.rerun)
+    serve_options = {"grpc_port": args.rerun_port, "web_port": args.rerun_web_port, "bind": args.rerun_bind}
+    given = {name: value for name, value in serve_options.items() if value is not None}
+    if given and sink.mode != "serve":
+        raise ValueError(f"--rerun-port, --rerun-web-port and --rerun-bind apply to --rerun serve, not {sink.mode}")
+    return dataclasses.replace(sink, **given)
+
+
+def check_serve_ports(sink: RerunSink) -> None:
+    """OSError naming the way out when ``serve``'s ports are taken: Rerun itself only logs errors and carries on."""
+    for host, port, what in ((sink.bind, sink.grpc_port, "gRPC server"), ("0.0.0.0", sink.web_port, "web viewer")):
+        try:
+            socket.create_server((host, port)).close()
+        except OSError as exc:
+            raise OSError(
+                f"--rerun serve: port {port} on {host} for Rerun's {what} is taken ({os.strerror(exc.errno or 0)}): "
+                f"to log into the Rerun served there use --rerun connect {sink.grpc_url}, or serve on other ports with "
+                "--rerun-port and --rerun-web-port"
+            ) from None
 
 
 def new_recording_id() -> str:
@@ -135,13 +200,20 @@ def open_stream(rec: rr.RecordingStream, sink: RerunSink) -> str | None:
         rec.connect_grpc(sink.target)
         return None
     if sink.mode == "serve":
-        grpc_url = rec.serve_grpc(grpc_port=sink.grpc_port, server_memory_limit=sink.server_memory_limit)
-        rr.serve_web_viewer(web_port=sink.web_port, open_browser=False, connect_to=grpc_url)
-        viewer_url = f"http://127.0.0.1:{sink.web_port}/?url={quote(grpc_url, safe='')}"
-        # Both servers bind every interface; a remote browser needs this host's address in both places.
+        check_serve_ports(sink)
+        rec.set_sinks(rr.GrpcServerSink(sink.bind, sink.grpc_port, server_memory_limit=sink.server_memory_limit))
+        rr.serve_web_viewer(web_port=sink.web_port, open_browser=False, connect_to=sink.grpc_url)
+        viewer_url = f"http://127.0.0.1:{sink.web_port}/?url={quote(sink.grpc_url, safe='')}"
+        if not ipaddress.IPv4Address(sink.bind).is_loopback:
+            log.warning(
+                "--rerun serve: Rerun's gRPC server binds %s:%d without auth: anyone who can reach it sees the "
+                "cameras; firewall the port or keep the default 127.0.0.1 and use an SSH tunnel",
+                sink.bind, sink.grpc_port,
+            )  # fmt: skip
+        # A browser elsewhere reaches both ports through a tunnel (the gRPC one only that way on loopback).
         print(
             f"Rerun viewer: {viewer_url}\n  (from another machine: ssh -L {sink.web_port}:localhost:{sink.web_port} "
-            f"-L {sink.grpc_port}:localhost:{sink.grpc_port} HOST, then open the URL above)",
+            f"-L {sink.grpc_port}:{sink.grpc_host}:{sink.grpc_port} HOST, then open the URL above)",
             file=sys.stderr,
             flush=True,
         )
