@@ -3,8 +3,6 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
-# What this machine installs; pyproject.toml declares ranges (bring your own CUDA build of torch).
-TORCH_PIN := torch==2.14.1 torchvision==0.29.1
 OPENPI_VENV ?= .venv-openpi
 
 .PHONY: help venv demo test test-fast bench clean
@@ -13,10 +11,12 @@ help:
 	@echo "make demo   start the server and the mock robot together"
 	@echo "make test   install everything and run the test suite"
 
-$(VENV)/.installed: pyproject.toml client/pyproject.toml requirements-test.txt
+# Exact versions: requirements-torch.txt (which the server image installs too), then requirements-test.txt;
+# pyproject.toml declares ranges (bring your own CUDA build of torch).
+$(VENV)/.installed: pyproject.toml client/pyproject.toml requirements-torch.txt requirements-test.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
-	$(PIP) install -q $(TORCH_PIN)
+	$(PIP) install -q -r requirements-torch.txt
 	$(PIP) install -q -r requirements-test.txt
 	$(PIP) install -q -e ./client -e .
 	touch $@

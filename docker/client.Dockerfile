@@ -1,5 +1,5 @@
 # oasis-robot, the thin robot-side client (numpy, websockets, msgpack; no torch). Build from the repository root:
-#   docker build -f docker/client.Dockerfile -t oasis-robot .
+#   docker build -f docker/client.Dockerfile -t oasis-robot .      (podman / buildah: the same; no healthcheck here)
 # Run the mock robot against a server (host networking keeps the loopback / LAN latency of the bare metal):
 #   docker run --rm --network host -e OASIS_TOKEN=... oasis-robot run --server ws://GPU_HOST:8000 --robot mock
 # A real arm with its own config and cameras (franky needs the 'franka' extra and a PREEMPT_RT host kernel):
@@ -20,10 +20,12 @@ ENV PYTHONUNBUFFERED=1 \
 
 WORKDIR /opt/oasis
 # The client package only; the robot configs so `--robot NAME` finds configs/robot/<file> without --config.
+# The versions the project is tested with (requirements-test.txt), as in the server image.
+COPY requirements-test.txt ./
 COPY client/pyproject.toml client/
 COPY client/oasis_client client/oasis_client
 COPY configs/robot configs/robot
-RUN pip install "./client[${EXTRAS}]" \
+RUN pip install -c requirements-test.txt "./client[${EXTRAS}]" \
     && useradd --create-home --uid 10001 --shell /usr/sbin/nologin --groups video oasis
 
 USER oasis
