@@ -91,11 +91,23 @@ def ckpt_main(argv: list[str] | None = None) -> int:
             )
             print(report.summary())
     except (checkpoint.CheckpointError, FileNotFoundError, ValueError, yaml.YAMLError) as exc:
-        # open()'s own message reads "[Errno 2] No such file or directory: ..."; say it plainly.
-        message = f"no such file: {exc.filename}" if isinstance(exc, FileNotFoundError) and exc.filename else exc
-        print(f"oasis-ckpt {args.command}: error: {message}", file=sys.stderr)
-        return 2
+        return _fail(f"oasis-ckpt {args.command}", exc)
     return 0
+
+
+def _fail(prog: str, exc: Exception) -> int:
+    """A user's mistake (a file, a config value, a dataset) as one line on stderr; exit status 2."""
+    import yaml
+    from oasis_client.config_types import yaml_error_line
+
+    if isinstance(exc, FileNotFoundError) and exc.filename:
+        message = f"no such file: {exc.filename}"  # open()'s own reads "[Errno 2] No such file or directory: ..."
+    elif isinstance(exc, yaml.YAMLError):
+        message = yaml_error_line(exc)
+    else:
+        message = " ".join(str(exc).splitlines())
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return 2
 
 
 # --- oasis-serve ------------------------------------------------------------------------------------------
@@ -278,8 +290,13 @@ def _train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--pose-source", choices=["state", "action"],
                         help="poses the actions are derived from: measured state (default) or the action column")
     parser.add_argument("--camera-map", nargs="+", metavar="MODEL=DATASET",
-                        help="dataset camera for each model camera when their names differ")
-    parser.add_argument("--extrinsic", help="JSON 4x4 base_from_camera of the trajectory camera (datasets without one)")
+                        help="the dataset camera that feeds a model camera of another name, e.g. "
+                        "--camera-map third_person=front wrist=hand (default: the same names)")
+    parser.add_argument("--extrinsic", metavar="FILE",
+                        help="JSON file with the trajectory camera's pose in the robot base frame (base_from_camera: "
+                        "metres, OpenCV camera axes x right, y down, z forward), a 4x4 matrix row by row, "
+                        "[[r11, r12, r13, tx], [r21, r22, r23, ty], [r31, r32, r33, tz], [0, 0, 0, 1]], or "
+                        "{\"extrinsic\": that matrix}; for datasets without camera.extrinsic, and over it")
     parser.add_argument("--init", help="checkpoint to fine-tune (e.g. from oasis-ckpt import): LoRA on the VLM")
     parser.add_argument("--lora-rank", type=int, help="LoRA rank with --init (default 16)")
     parser.add_argument("--threads", type=int, help="torch CPU threads")
@@ -288,7 +305,9 @@ def _train_parser() -> argparse.ArgumentParser:
 
 
 def train_main(argv: list[str] | None = None) -> int:
+    """oasis-train: record what the recipe records, train, export. Problems print one line and exit with status 2."""
     import torch.distributed as dist
+    import yaml
 
     from oasis_server.train.recipe import load_recipe, prepare_datasets
     from oasis_server.train.trainer import distributed, train
@@ -301,16 +320,14 @@ def train_main(argv: list[str] | None = None) -> int:
         if any(len(p) != 2 for p in pairs):
             parser.error("--camera-map takes MODEL=DATASET pairs")
         overrides["camera_map"] = dict(pairs)
+    mistakes = (OSError, ValueError, yaml.YAMLError)  # in a recipe, config or dataset: one line, exit status 2
     try:
         cfg, record, pretrain_record = load_recipe(args.recipe, overrides)
-    except (OSError, ValueError) as exc:
-        parser.error(str(exc))
-    rank, _, world = distributed()  # under torchrun: rank 0 records, the others wait for its dataset
-    try:
+        rank, _, world = distributed()  # under torchrun: rank 0 records, the others wait for its dataset
         if rank == 0:
             prepare_datasets(cfg, record, pretrain_record, progress=not args.quiet)
-    except ValueError as exc:  # a dataset already there that the recipe would not have recorded
-        parser.error(str(exc))
+    except mistakes as exc:
+        return _fail("oasis-train", exc)
     if world > 1:
         dist.barrier()
     try:
@@ -319,6 +336,8 @@ def train_main(argv: list[str] | None = None) -> int:
         print("oasis-train: interrupted (the last saved training state is beside --out: continue with --resume)",
               file=sys.stderr)  # fmt: skip
         return 130
+    except mistakes as exc:
+        return _fail("oasis-train", exc)
     if result.out is not None:  # rank 0 writes the checkpoint; under torchrun the other ranks stay quiet
         print(f"wrote {result.out} ({result.steps} steps, loss {result.final_loss:.4f}, {result.wall_s:.0f} s)")
     return 0

@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -87,3 +88,49 @@ def test_import_of_missing_files_exits_2(tmp_path: Path, capsys: pytest.CaptureF
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no such directory" in err and str(tmp_path / "no-such-vlm") in err
     assert not (tmp_path / "out.safetensors").exists()
+
+
+def _one_error_line(stderr: str, prefix: str) -> str:
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(prefix) and "Traceback" not in stderr, stderr
+    return lines[0]
+
+
+def test_a_wrong_typed_config_value_is_one_line_naming_file_key_and_type(tmp_path: Path) -> None:
+    import yaml
+
+    data = yaml.safe_load(TINY_CONFIG.read_text())
+    data["featurizer"]["embed_dim"] = "32"
+    quoted = tmp_path / "quoted.yaml"
+    quoted.write_text(yaml.safe_dump(data))
+    result = oasis_ckpt("init", "--config", quoted, "--out", tmp_path / "m.safetensors")
+    assert result.returncode == 2 and not (tmp_path / "m.safetensors").exists()
+    line = _one_error_line(result.stderr, "oasis-ckpt init: error: ")
+    assert f"{quoted}: featurizer.embed_dim: expected an integer, got '32'" in line
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("name: x\nheads: [1\n")
+    result = oasis_ckpt("params", "--config", broken)
+    assert result.returncode == 2
+    assert f"{broken}: not valid YAML: " in _one_error_line(result.stderr, "oasis-ckpt params: error: ")
+
+
+def test_a_checkpoint_whose_config_has_a_wrong_typed_value_is_refused_in_one_line(
+    initialised: Path, tmp_path: Path, launch_serve: Any
+) -> None:
+    import safetensors
+    import safetensors.torch
+
+    with safetensors.safe_open(str(initialised), "pt") as f:
+        metadata = f.metadata()
+    tensors = safetensors.torch.load_file(initialised)
+    config = json.loads(metadata["oasis.config"])
+    config["heads"]["chunk_size"] = "8"
+    bad = tmp_path / "bad.safetensors"
+    safetensors.torch.save_file(tensors, bad, {**metadata, "oasis.config": json.dumps(config)})
+    result = oasis_ckpt("inspect", bad)
+    assert result.returncode == 2
+    assert "heads.chunk_size: expected an integer, got '8'" in _one_error_line(result.stderr, "oasis-ckpt inspect: ")
+    served = launch_serve("--ckpt", str(bad))
+    assert served.proc.wait(120) == 1  # oasis-serve binds first, so a model it cannot load is its exit status 1
+    served.wait_for_log(r"could not load the model: .*heads\.chunk_size: expected an integer, got '8'", 10)
+    assert "Traceback" not in served.log()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -163,6 +164,50 @@ def test_reader_names_what_is_wrong(tmp_path: Path) -> None:
     (root / "meta/info.json").write_text(json.dumps({**info, "codebase_version": "v2.1"}))
     with pytest.raises(DatasetError, match="is not LeRobot v3"):
         DemonstrationDataset(root)
+
+
+def _rename(root: Path, key: str, names: object) -> None:
+    """Give ``key`` other value names in meta/info.json, as another recorder would have written them."""
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"][key]["names"] = names
+    (root / "meta/info.json").write_text(json.dumps(info))
+
+
+def test_state_and_action_are_read_by_their_names(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    written = _write(root, [4])
+    state = np.stack(written["state"])
+    for names in (["ee.x", "ee.y", "ee.z", "ee.wx", "ee.wy", "ee.wz", "ee.gripper_pos"],  # LeRobot's EE processors
+                  ["eef_pos_0", "eef_pos_1", "eef_pos_2", "eef_axis_angle_0", "eef_axis_angle_1", "eef_axis_angle_2",
+                   "gripper"],
+                  {"motors": ["x", "y", "z", "rx", "ry", "rz", "gripper"]}):  # fmt: skip
+        _rename(root, "observation.state", names)
+        assert np.allclose(DemonstrationDataset(root, load_images=False).states, state, atol=1e-6), names
+    # By name, not by position: a gripper stored first is still the gripper.
+    _rename(root, "observation.state", ["gripper", "x", "y", "z", "rx", "ry", "rz"])
+    permuted = DemonstrationDataset(root, load_images=False).states
+    assert np.allclose(permuted, state[:, [1, 2, 3, 4, 5, 6, 0]], atol=1e-6)
+
+
+@pytest.mark.parametrize(("key", "names"), [
+    ("observation.state", ["joint_0", "joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "gripper"]),
+    ("observation.state", ["x", "y", "z", "qx", "qy", "qz", "qw"]),
+    ("observation.state", ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]),
+    ("action", ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos", "wrist_roll.pos",
+                "elbow_roll.pos", "gripper.pos"]),
+])  # fmt: skip
+def test_a_state_or_action_of_another_layout_is_refused_naming_what_it_holds(tmp_path: Path, key: str,
+                                                                             names: list[str]) -> None:  # fmt: skip
+    root = tmp_path / "ds"
+    _write(root, [3])
+    _rename(root, key, names)
+    message = (rf"meta/info.json: {re.escape(key)} names {re.escape(str(names))}: expected an end-effector pose "
+               r"named \['x', 'y', 'z', 'rx', 'ry', 'rz', 'gripper'\]")  # fmt: skip
+    with pytest.raises(DatasetError, match=message):
+        DemonstrationDataset(root, load_images=False)
+    _rename(root, key, None)  # no names at all: nothing says what the numbers are
+    with pytest.raises(DatasetError, match=rf"{re.escape(key)} names None do not name its 7 values"):
+        DemonstrationDataset(root, load_images=False)
 
 
 def _small_mock_config() -> RobotConfig:

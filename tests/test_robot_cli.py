@@ -204,10 +204,22 @@ def test_bad_configs_and_arguments_are_one_line_and_exit_2(tmp_path: Path) -> No
     typo.write_text(MOCK_CONFIG.read_text() + "\ncontrol_rate: 30\n")
     assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(typo)),
                        r"bad robot config: .*unknown keys \['control_rate'\]")  # fmt: skip
+    for key, value, expected in [("control_hz: 10.0", "control_hz: fast", "control_hz: expected a number, got 'fast'"),
+                                 ("    width: 112", "    width: '112'", "cameras[0].width: expected an integer, got '112'"),
+                                 ("  watchdog_s: 0.5", "  watchdog_s: soon",
+                                  "safety.watchdog_s: expected a number, got 'soon'")]:  # fmt: skip
+        wrong = tmp_path / "wrong.yaml"
+        wrong.write_text(MOCK_CONFIG.read_text().replace(key, value, 1))
+        for command in (["run", "--server", unreachable, "--robot", "mock"], ["record", "--expert", "--out",
+                                                                              str(tmp_path / "never")]):  # fmt: skip
+            result = run_cli(*command, "--config", str(wrong))
+            assert_clean_error(result, rf"bad robot config: {re.escape(f'{wrong}: {expected}')}$")
+            assert len(result.stderr.splitlines()) == 1, result.stderr
     broken = tmp_path / "broken.yaml"
     broken.write_text("robot: mock\ncameras: [\n")
-    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(broken)),
-                       r"not valid YAML")  # fmt: skip
+    result = run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(broken))
+    assert_clean_error(result, rf"{re.escape(str(broken))}: not valid YAML: .* \(line 3, column 1\)$")
+    assert len(result.stderr.splitlines()) == 1, result.stderr
     assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(FRANKA_CONFIG)),
                        r"configures robot 'franka', not --robot mock")  # fmt: skip
     missing = tmp_path / "missing.yaml"

@@ -459,9 +459,9 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
 
     recipe["record"]["robot"] = str(tmp_path / "mock20.yaml")
     path.write_text(yaml.safe_dump(recipe))
-    with pytest.raises(SystemExit) as exit_info:
-        train_main(["--recipe", str(path), "--quiet"])
-    assert exit_info.value.code == 2 and "recorded at 10 fps" in capsys.readouterr().err
+    assert train_main(["--recipe", str(path), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "recorded at 10 fps" in err
     for key, value, message in [("tasks_per_scene", 0, "tasks_per_scene must be at least 1, got 0"),
                                 ("noise_m", -0.01, "noise_m must be zero or positive"),
                                 ("hover_noise_m", -0.01, "hover_noise_m must be zero or positive"),
@@ -542,9 +542,8 @@ def test_ctrl_c_stops_oasis_train_with_a_resume_hint(synthetic_dataset: Path, ti
 def test_oasis_train_cli_names_missing_options(capsys: pytest.CaptureFixture[str]) -> None:
     from oasis_server.cli import train_main
 
-    with pytest.raises(SystemExit) as exit_info:
-        train_main(["--dataset", "somewhere"])
-    assert exit_info.value.code == 2 and "missing --config, --out" in capsys.readouterr().err
+    assert train_main(["--dataset", "somewhere"]) == 2
+    assert capsys.readouterr().err == "oasis-train: error: missing --config, --out (on the command line or in the recipe)\n"
 
 
 def test_a_model_trained_from_scratch_reads_its_tasks_word_by_word() -> None:
@@ -812,3 +811,118 @@ def test_a_steps_batch_is_split_evenly_across_torchruns_processes(monkeypatch: p
     assert trainer.process_batch(32) == 16
     with pytest.raises(ValueError, match="batch_size 33 does not split evenly across 2 processes"):
         trainer.process_batch(33)
+
+
+def _front_and_wrist_dataset(root: Path) -> None:
+    """A dataset shaped like ``LeRobotDataset.create(..., use_videos=True)`` output: MP4 cameras named front and
+    wrist, the front one without a recorded extrinsic (LeRobot records none)."""
+    cams = [CameraConfig("front", 28, 28, [[30, 0, 14], [0, 30, 14], [0, 0, 1]]), CameraConfig("wrist", 28, 28)]
+    with DatasetWriter(root, 20, cams, "test", video=True) as writer:
+        for state in _states(12, 0.0):
+            level = int(40 + 10 * state[0] * 100) % 256
+            writer.add_frame({c.name: np.full((28, 28, 3), level, np.uint8) for c in cams}, state, state)
+        writer.save_episode("put the red block in the bowl")
+
+
+def test_oasis_train_feeds_the_model_dataset_cameras_of_other_names_through_camera_map_and_extrinsic(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from oasis_server.cli import train_main
+
+    _front_and_wrist_dataset(tmp_path / "ds")
+    data = yaml.safe_load((REPO / "configs/model/oasis-tiny.yaml").read_text())  # cameras third_person, wrist
+    data.update(name="oasis-tiny-test", image_size=28)
+    (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(data))
+    (tmp_path / "extrinsic.json").write_text(json.dumps({"extrinsic": _extrinsic().tolist()}))
+    out = tmp_path / "m.safetensors"
+    base = ["--dataset", str(tmp_path / "ds"), "--config", str(tmp_path / "tiny.yaml"), "--out", str(out),
+            "--steps", "2", "--batch-size", "4", "--threads", "1", "--quiet"]  # fmt: skip
+
+    # Without the map the model's third_person is not in the dataset; the map written the wrong way round, and
+    # no extrinsic for a dataset that has none: each one line, exit 2.
+    for extra, message in [([], r"camera\(s\) \['third_person'\] not in the dataset \(it has \['front', 'wrist'\]\)"),
+                           (["--camera-map", "front=third_person"], r"names \['front'\], which are not cameras of "
+                                                                     r"the model \(it takes \['third_person', 'wrist'\]\)"),
+                           (["--camera-map", "third_person=front"], r"camera 'front' has no recorded extrinsic: "
+                                                                     r"pass one \(--extrinsic FILE\)")]:  # fmt: skip
+        assert train_main(base + extra) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and re.search(message, err), err
+
+    exe = Path(sys.executable).with_name("oasis-train")
+    result = subprocess.run([str(exe), *base, "--camera-map", "third_person=front", "wrist=wrist", "--extrinsic",
+                             str(tmp_path / "extrinsic.json")], capture_output=True, text=True, timeout=180,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert f"wrote {out} (2 steps" in result.stdout
+    ckpt = load_checkpoint(out)
+    assert ckpt.cameras["names"] == ["third_person", "wrist"] and ckpt.cameras["trajectory_frame"] == "third_person"
+    assert np.allclose(ckpt.cameras["extrinsics"]["third_person"], _extrinsic())  # the file's, under the model's name
+    assert np.allclose(ckpt.cameras["intrinsics"]["third_person"], [[30, 0, 14], [0, 30, 14], [0, 0, 1]])
+
+
+def test_an_extrinsic_file_is_a_4x4_matrix_bare_or_under_extrinsic(tmp_path: Path) -> None:
+    from oasis_server.train.dataset import DatasetError, load_extrinsic
+
+    scaled = _extrinsic()
+    scaled[:3, :3] *= 2.0
+    bare, keyed = tmp_path / "bare.json", tmp_path / "keyed.json"
+    bare.write_text(json.dumps(_extrinsic().tolist()))
+    keyed.write_text(json.dumps({"extrinsic": _extrinsic().tolist()}))
+    assert np.allclose(load_extrinsic(bare), _extrinsic()) and np.allclose(load_extrinsic(keyed), _extrinsic())
+    for content, message in [({"pose": _extrinsic().tolist()}, "must be a 4x4 homogeneous matrix"),
+                             ([["a"] * 4] * 4, "must be a 4x4 homogeneous matrix"),
+                             (scaled.tolist(), "not a rotation matrix")]:  # fmt: skip
+        bare.write_text(json.dumps(content))
+        with pytest.raises(DatasetError, match=rf"bare.json: .*{message}"):
+            load_extrinsic(bare)
+
+
+def _assert_one_line_error(result: subprocess.CompletedProcess[str], prog: str, *needles: str) -> None:
+    """Exit status 2 and stderr one line ``PROG: error: ...`` holding every needle, no traceback."""
+    assert result.returncode == 2, f"exit {result.returncode}: {result.stderr}"
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"{prog}: error: "), result.stderr
+    assert all(needle in lines[0] for needle in needles), (needles, lines[0])
+
+
+def test_oasis_train_names_a_wrong_typed_config_value_and_a_dataset_it_cannot_read_in_one_line(
+    synthetic_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from oasis_server.cli import train_main
+
+    data = yaml.safe_load((REPO / "configs/model/oasis-tiny.yaml").read_text())
+    data["featurizer"]["embed_dim"] = "32"
+    (tmp_path / "quoted.yaml").write_text(yaml.safe_dump(data))
+    exe = Path(sys.executable).with_name("oasis-train")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+    def oasis_train(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([str(exe), "--out", str(tmp_path / "m.safetensors"), "--steps", "1", "--quiet", *args],
+                              capture_output=True, text=True, timeout=180, env=env)  # fmt: skip
+
+    result = oasis_train("--dataset", str(synthetic_dataset), "--config", str(tmp_path / "quoted.yaml"))
+    _assert_one_line_error(result, "oasis-train", "quoted.yaml: featurizer.embed_dim: expected an integer, got '32'")
+    joints = tmp_path / "joints"
+    joints.mkdir()
+    for part in ("meta", "data"):
+        subprocess.run(["cp", "-r", str(synthetic_dataset / part), str(joints)], check=True)
+    info = json.loads((joints / "meta/info.json").read_text())
+    info["features"]["observation.state"]["names"] = [f"joint_{i}" for i in range(6)] + ["gripper"]
+    (joints / "meta/info.json").write_text(json.dumps(info))
+    result = oasis_train("--dataset", str(joints), "--config", str(REPO / "configs/model/oasis-tiny.yaml"))
+    _assert_one_line_error(result, "oasis-train", "joints/meta/info.json: observation.state names ['joint_0'",
+                           "expected an end-effector pose named ['x', 'y', 'z', 'rx', 'ry', 'rz', 'gripper']")
+
+    # A recipe's values are checked the same way (in-process: one torch import per test is enough).
+    recipe = tmp_path / "recipe.yaml"
+    for content, needle in [({"batch_size": "32"}, "recipe.yaml: batch_size: expected an integer, got '32'"),
+                            ({"record": {"robot": "mock.yaml", "episodes": "ten"}},
+                             "recipe.yaml: record.episodes: expected an integer, got 'ten'"),
+                            ({"camera_map": ["front"]}, "recipe.yaml: camera_map: expected a mapping, got ['front']"),
+                            ("steps: [1\n", "recipe.yaml: not valid YAML: ")]:  # fmt: skip
+        recipe.write_text(content if isinstance(content, str) else yaml.safe_dump(content))
+        argv = ["--recipe", str(recipe), "--dataset", "d", "--config", "c.yaml", "--out", "m.safetensors"]
+        assert train_main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("oasis-train: error: ") and needle in err, err

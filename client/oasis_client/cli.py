@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 
 from oasis_client import __version__, wire
+from oasis_client.config_types import yaml_error_line
 from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, StreamClient, stream_url
 from oasis_client.executor import MODES, ChunkExecutor
 from oasis_client.robots.base import Robot, RobotConfig
@@ -161,7 +162,7 @@ def load_config(robot: str, path: str | None) -> RobotConfig:
     except (ValueError, TypeError, OSError) as e:
         raise CliError(f"bad robot config: {e}") from None
     except yaml.YAMLError as e:
-        raise CliError(f"bad robot config {config_path}: not valid YAML: {e}") from None
+        raise CliError(f"bad robot config: {yaml_error_line(e)}") from None
     if config.robot != robot:
         raise CliError(f"{config_path} configures robot {config.robot!r}, not --robot {robot}")
     if config.control_hz <= 0:

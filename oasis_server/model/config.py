@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from oasis_client.config_types import check_value
+
 # Prismatic reads these from preprocessor_config.json (tvf_normalize_params): ImageNet's mean/std rounded to
 # bf16. The processor re-applies them after __init__, so they, not the exact ImageNet values, were used.
 DINO_MEAN_BF16 = [0.484375, 0.455078125, 0.40625]
@@ -257,6 +259,7 @@ def _build(cls: type, data: Any, path: str) -> Any:
         if dataclasses.is_dataclass(kind):
             kwargs[key] = _build(kind, value, f"{path}.{key}" if path else key)
         else:
+            check_value(value, kind, f"{path}.{key}" if path else key)
             kwargs[key] = value
     try:
         return cls(**kwargs)

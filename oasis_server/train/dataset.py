@@ -2,7 +2,8 @@
 
 Reads ``meta/info.json``, ``meta/tasks.parquet``, ``meta/episodes/*/*.parquet`` and the data parquet files; image
 features come from PNG/JPEG structs in parquet, video features from MP4 files (decoded with OpenCV). Everything is
-decoded once at load and resized to the model's image size, so ``__getitem__`` is an array lookup.
+decoded once at load and resized to the model's image size, so ``__getitem__`` is an array lookup. The state and
+action vectors are read by their value names (:func:`pose_columns`), never by their shape alone.
 
 Each sample at frame t of an episode carries (H = chunk size, indices past the episode's end clamp to its last
 frame, so the arm holds still there):
@@ -17,6 +18,7 @@ frame, so the arm holds still there):
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +47,55 @@ def _quantile_bounds(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class DatasetError(ValueError):
     """The directory is not a LeRobot v3 dataset this reader can train from; the message says why."""
+
+
+POSE_LAYOUT = ("x", "y", "z", "rx", "ry", "rz", "gripper")  # what the model's state and actions are made of
+# The names LeRobot datasets give the parts of that pose, once a prefix naming the end effector (ee., eef_, tcp_)
+# and a ".pos" suffix are dropped: LeRobot's own end-effector processors write ee.x .. ee.wz (a rotation vector)
+# and ee.gripper_pos; robomimic-style converters eef_pos_0 .. and eef_axis_angle_0 ...
+_POSE_ALIASES = {
+    "x": ("x", "pos_x", "position_x", "pos_0", "position_0"),
+    "y": ("y", "pos_y", "position_y", "pos_1", "position_1"),
+    "z": ("z", "pos_z", "position_z", "pos_2", "position_2"),
+    "rx": ("rx", "wx", "rotvec_x", "axis_angle_x", "rotvec_0", "axis_angle_0"),
+    "ry": ("ry", "wy", "rotvec_y", "axis_angle_y", "rotvec_1", "axis_angle_1"),
+    "rz": ("rz", "wz", "rotvec_z", "axis_angle_z", "rotvec_2", "axis_angle_2"),
+    "gripper": ("gripper", "gripper_pos", "gripper_position", "gripper_state", "gripper_cmd", "gripper_command"),
+}
+_POSE_ROLE = {alias: role for role, aliases in _POSE_ALIASES.items() for alias in aliases}
+_EE_PREFIX = re.compile(r"^(robot0_eef|end_effector|eef|ee|tcp)[._]")
+
+
+def _pose_role(name: str) -> str | None:
+    """Which part of [x, y, z, rx, ry, rz, gripper] a feature's value name is, if any."""
+    plain = _EE_PREFIX.sub("", re.sub(r"[\s-]+", "_", name.strip().lower())).removesuffix(".pos")
+    return _POSE_ROLE.get(plain)
+
+
+def pose_columns(feature: dict[str, Any], key: str, where: str) -> list[int]:
+    """The columns of ``feature`` that hold x, y, z, rx, ry, rz, gripper, in that order, found by their names.
+
+    A dataset whose vector holds something else (joint positions, a quaternion, Euler angles, deltas) is refused:
+    read by shape alone it would train without a word, on numbers that mean something else.
+    """
+    names = feature.get("names")
+    if isinstance(names, dict):  # LeRobot v2-style {"motors": [...]}
+        names = [name for group in names.values() for name in (group if isinstance(group, list) else [group])]
+    width = int(np.prod(feature.get("shape") or [0]))
+    expected = (f"expected an end-effector pose named {list(POSE_LAYOUT)} (metres, an axis-angle rotation, the "
+                "gripper 0 open .. 1 closed; ee.x .. ee.wz, eef_pos_0 .., eef_axis_angle_0 .. read as those)")
+    if not isinstance(names, list) or len(names) != width or not all(isinstance(n, str) for n in names):
+        raise DatasetError(f"{where}: {key} names {names!r} do not name its {width} values: {expected}")
+    columns: dict[str, int] = {}
+    for i, name in enumerate(names):
+        role = _pose_role(name)
+        if role is not None:
+            columns.setdefault(role, i)  # a second "gripper" (the other finger) is the same command
+    missing = [role for role in POSE_LAYOUT if role not in columns]
+    if missing:
+        raise DatasetError(f"{where}: {key} names {names}: {expected}; {missing} not found (joint positions, "
+                           "quaternions and Euler angles are not read)")  # fmt: skip
+    return [columns[role] for role in POSE_LAYOUT]
 
 
 @dataclass(frozen=True)
@@ -78,11 +129,14 @@ def _load_json(path: Path) -> Any:
 
 
 def load_extrinsic(path: str | Path) -> np.ndarray:
-    """A 4x4 base_from_camera from a JSON file: a bare 4x4 list, or ``{"extrinsic": 4x4}``."""
+    """A 4x4 base_from_camera from a JSON file: a bare 4x4 list of rows, or ``{"extrinsic": 4x4}``."""
     data = _load_json(Path(path))
     if isinstance(data, dict):
         data = data.get("extrinsic", data.get("base_from_camera"))
-    matrix = np.asarray(data, dtype=np.float64)
+    try:
+        matrix = np.asarray(data, dtype=np.float64)
+    except (TypeError, ValueError):
+        matrix = np.zeros(0)  # not numbers: refused below
     if matrix.shape != (4, 4) or not np.allclose(matrix[3], [0, 0, 0, 1]):
         raise DatasetError(f"{path}: the extrinsic must be a 4x4 homogeneous matrix (base_from_camera)")
     rot = matrix[:3, :3]
@@ -152,8 +206,9 @@ class DemonstrationDataset:
         for key in (state_key, action_key):
             if key not in features:
                 raise DatasetError(f"{self.root}: info.json has no feature {key!r} (features: {sorted(features)})")
-        if features[state_key]["shape"][-1] < 7:
-            raise DatasetError(f"{state_key} must be at least [x, y, z, rx, ry, rz, gripper] (7 values)")
+        info_path = self.root / "meta" / "info.json"
+        self._state_columns = pose_columns(features[state_key], state_key, str(info_path))
+        self._action_columns = pose_columns(features[action_key], action_key, str(info_path))
         self.cameras = self._select_cameras(features, cameras)
         self.trajectory_camera = trajectory_camera or self.cameras[0].name
         names = [c.name for c in self.cameras]
@@ -269,8 +324,10 @@ class DemonstrationDataset:
                         f"its metadata says {ep['length']}"
                     )
                 part = table.take(rows)
-                states.append(np.asarray(part.column(state_key).to_pylist(), dtype=np.float64))
-                actions.append(np.asarray(part.column(action_key).to_pylist(), dtype=np.float64))
+                state = np.asarray(part.column(state_key).to_pylist(), dtype=np.float64)
+                action = np.asarray(part.column(action_key).to_pylist(), dtype=np.float64)
+                states.append(state[:, self._state_columns])
+                actions.append(action[:, self._action_columns])
                 episode_ids.append(np.full(len(rows), ep["episode_index"]))
                 frame_ids.append(np.arange(len(rows)))
                 task_ids.append(np.asarray(part.column("task_index").to_numpy()))
@@ -365,7 +422,7 @@ class DemonstrationDataset:
         """
         flat_actions = self.actions.reshape(-1, self.actions.shape[-1]).astype(np.float64)
         action_low, action_high = _quantile_bounds(flat_actions)
-        state_low, state_high = _quantile_bounds(model_state(self.states[:, :7]))
+        state_low, state_high = _quantile_bounds(model_state(self.states))
         return {
             "action": {
                 "q01": action_low.tolist(),
@@ -388,7 +445,7 @@ class DemonstrationDataset:
             raise IndexError(f"sample {i} out of range for a dataset of {len(self)} frames")
         return {
             "images": {name: frames[i] for name, frames in self.images.items()},
-            "state": self.states[i, :7].astype(np.float32),
+            "state": self.states[i].astype(np.float32),
             "instruction": self.instruction(i),
             "actions": self.actions[i],
             "trajectory": self.trajectories[i],

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from oasis_client.config_types import check_types
 from oasis_server.train.export import scale_intrinsics
 from oasis_server.train.trainer import TrainConfig
 
@@ -75,18 +76,16 @@ def _record_spec(block: Any, where: str) -> RecordSpec:
     missing = sorted({"robot", "episodes"} - set(block))
     if missing:
         raise ValueError(f"{where}: record: needs {' and '.join(missing)}")
-    size, workers = block.get("image_size"), block.get("workers")
     adapter = block.get("adapter") or {}
     if not isinstance(adapter, dict):
         raise ValueError(f"{where}: record: adapter must be a mapping of the robot's adapter settings")
     weights = block.get("family_weights") or {}
     if not isinstance(weights, dict):
         raise ValueError(f"{where}: record: family_weights must be a mapping of task family to a whole number")
+    spec = {"seed": 0, **block, "adapter": dict(adapter), "family_weights": dict(weights)}
     try:
-        return RecordSpec(str(block["robot"]), int(block["episodes"]), int(block.get("seed", 0)),
-                          None if size is None else int(size), float(block.get("noise_m", 0.0)),
-                          float(block.get("hover_noise_m", 0.0)), int(block.get("tasks_per_scene", 1)),
-                          dict(weights), dict(adapter), None if workers is None else int(workers))  # fmt: skip
+        check_types(RecordSpec, spec, "record")
+        return RecordSpec(**spec)
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
 
@@ -113,7 +112,7 @@ def load_recipe(path: str | None, overrides: dict[str, Any],
             if not isinstance(pretrain, dict) or set(pretrain) - {"dataset", "steps", "record"}:
                 raise ValueError(f"{path}: pretrain: a mapping of dataset, steps and record, got {pretrain!r}")
             data["pretrain_dataset"] = pretrain.get("dataset")
-            data["pretrain_steps"] = int(pretrain.get("steps", 0))
+            data["pretrain_steps"] = pretrain.get("steps", 0)
             if pretrain.get("record") is not None:
                 pretrain_record = _record_spec(pretrain["record"], f"{path}: pretrain")
         stage = data.pop("pointing", None)
@@ -122,11 +121,11 @@ def load_recipe(path: str | None, overrides: dict[str, Any],
             if not isinstance(stage, dict) or set(stage) - known or "robot" not in stage:
                 raise ValueError(f"{path}: pointing: a mapping of robot, steps, scenes and until, got {stage!r}")
             data["pointing_robot"] = stage["robot"]
-            data["pointing_steps"] = int(stage.get("steps", 0))
+            data["pointing_steps"] = stage.get("steps", 0)
             if "scenes" in stage:
-                data["pointing_scenes"] = int(stage["scenes"])
+                data["pointing_scenes"] = stage["scenes"]
             if "until" in stage:
-                data["pointing_until"] = float(stage["until"])
+                data["pointing_until"] = stage["until"]
     data.update(overrides)
     missing = [key for key in ("dataset", "model_config", "out") if not data.get(key)]
     if missing:
@@ -134,8 +133,8 @@ def load_recipe(path: str | None, overrides: dict[str, Any],
         raise ValueError(f"missing {', '.join(flags[k] for k in missing)} (on the command line or in the recipe)")
     try:
         return TrainConfig.from_dict(data), record, pretrain_record
-    except TypeError as exc:
-        raise ValueError(f"training recipe: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path or 'training recipe'}: {exc}") from None
 
 
 def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = True) -> Path:

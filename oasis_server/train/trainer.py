@@ -31,6 +31,7 @@ from torch import nn
 from torch.utils.data import DistributedSampler
 from tqdm import tqdm
 
+from oasis_client.config_types import check_types
 from oasis_server.checkpoint import (
     Normalization,
     build_random_model,
@@ -110,6 +111,7 @@ class TrainConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"train config: unknown keys {unknown}")
+        check_types(cls, data)
         return cls(**data)
 
     def __post_init__(self) -> None:
@@ -210,7 +212,7 @@ class BatchMaker:
         pad = tokenizer.token_to_id(END_OF_TEXT)
         self.pad_id = 0 if pad is None else pad
         self.prompts = {i: prompt_ids(tokenizer, text, config.prompt) for i, text in dataset.tasks.items()}
-        self.states = torch.from_numpy(normalization.normalize_state(dataset.states[:, :7].astype(np.float32)))
+        self.states = torch.from_numpy(normalization.normalize_state(dataset.states.astype(np.float32)))
         actions = dataset.actions.astype(np.float64)
         low, high = normalization.action_q01, normalization.action_q99
         scaled = 2.0 * (actions - low) / (high - low + _NORM_EPS) - 1.0
@@ -249,7 +251,12 @@ def _random_shift(pixels: torch.Tensor, pad: int, generator: torch.Generator | N
 
 
 def load_dataset(cfg: TrainConfig, config: OasisConfig) -> tuple[DemonstrationDataset, list[str]]:
-    """The dataset with the model's cameras (renamed through ``camera_map``), resized to the model's size."""
+    """The dataset with the model's cameras (renamed through ``camera_map``), resized to the model's size; and
+    the dataset's names of the model's cameras, in the model's order."""
+    strangers = sorted(set(cfg.camera_map) - set(config.cameras))
+    if strangers:
+        raise ValueError(f"camera_map (--camera-map MODEL=DATASET) names {strangers}, which are not cameras of the "
+                         f"model (it takes {list(config.cameras)})")  # fmt: skip
     dataset_cameras = [cfg.camera_map.get(name, name) for name in config.cameras]
     extrinsic = load_extrinsic(cfg.extrinsic) if cfg.extrinsic else None
     dataset = DemonstrationDataset(
@@ -507,7 +514,8 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
     normalization = Normalization.from_stats(stats)
 
     def batch_maker(data: DemonstrationDataset) -> BatchMaker:
-        return BatchMaker(data, config, tokenizer, normalization, list(config.cameras), device, cfg.shift_pixels)
+        # The dataset's names for the model's cameras, in the model's order (--camera-map renames them).
+        return BatchMaker(data, config, tokenizer, normalization, dataset_cameras, device, cfg.shift_pixels)
 
     make_batch = batch_maker(dataset)
     traj_weight = 0.0 if cfg.variant == "no_traj" else cfg.traj_weight

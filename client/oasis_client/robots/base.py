@@ -10,6 +10,7 @@ from typing import Any, Protocol, TypeVar
 import numpy as np
 
 from oasis_client.cameras import Frame
+from oasis_client.config_types import check_types
 
 
 _Settings = TypeVar("_Settings")
@@ -21,6 +22,7 @@ def adapter_settings(cls: type[_Settings], adapter: Mapping[str, Any], robot: st
     unknown = set(adapter) - known
     if unknown:
         raise ValueError(f"{robot} adapter: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+    check_types(cls, adapter, "adapter")
     return cls(**adapter)
 
 
@@ -66,6 +68,7 @@ class RobotConfig:
             raise ValueError(f"robot config: unknown keys {sorted(unknown)}")
         if "robot" not in d:
             raise ValueError("robot config: missing key 'robot'")
+        check_types(cls, d)  # every field, cameras' and safety's too, against its annotation
         cams = [CameraConfig(**c) for c in d.pop("cameras", [])]
         safety = SafetyConfig(**d.pop("safety", {}))
         return cls(cameras=cams, safety=safety, **d)

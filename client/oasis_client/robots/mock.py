@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from oasis_client import se3
+from oasis_client.config_types import check_types
 from oasis_client.robots.base import CameraConfig, RobotConfig, RobotObservation
 from oasis_client.robots.mock_expert import ScriptedExpert
 from oasis_client.robots.mock_render import Camera, render_view
@@ -88,6 +89,7 @@ class MockSettings:
         unknown = set(adapter) - known
         if unknown:
             raise ValueError(f"mock robot: unknown adapter keys {sorted(unknown)}; known: {sorted(known)}")
+        check_types(cls, adapter, "adapter")
         return cls(**adapter)
 
 

@@ -1,0 +1,121 @@
+"""Type checks for config files: each value of a YAML / JSON mapping against its dataclass field's annotation.
+
+One checker for every config (robot, model, training), driven by the dataclasses' own type hints, so a field added
+to a config is checked without more code. A mistake reads ``cameras[0].width: expected an integer, got '224'``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Mapping
+from typing import Any
+
+
+def check_types(cls: type, data: Mapping[str, Any], where: str = "") -> None:
+    """Raise ValueError naming the first value of ``data`` that does not fit its field of dataclass ``cls``.
+
+    Keys that are not fields are left to the caller (each config names its unknown keys its own way); nested
+    dataclasses, lists and mappings are checked all the way down. ``where`` prefixes the key in the message.
+    """
+    _raise(_field_mismatch(cls, data, where))
+
+
+def check_value(value: Any, hint: Any, key: str) -> None:
+    """Raise ValueError ``key: expected <hint>, got <value>`` unless ``value`` fits the annotation ``hint``."""
+    _raise(_mismatch(value, hint, key))
+
+
+def _raise(problem: tuple[str, str, Any] | None) -> None:
+    if problem is not None:
+        key, expected, got = problem
+        raise ValueError(f"{key}: expected {expected}, got {got!r}")
+
+
+def _field_mismatch(cls: type, data: Mapping[str, Any], where: str) -> tuple[str, str, Any] | None:
+    hints = typing.get_type_hints(cls)
+    for field in dataclasses.fields(cls):
+        if field.name in data:
+            problem = _mismatch(data[field.name], hints[field.name], f"{where}.{field.name}" if where else field.name)
+            if problem is not None:
+                return problem
+    return None
+
+
+def _mismatch(value: Any, hint: Any, key: str) -> tuple[str, str, Any] | None:
+    """(key, what was expected, the value) of the first mismatch inside ``value``, or None when it fits."""
+    if hint is Any:
+        return None
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union or origin is types.UnionType:
+        if any(_mismatch(value, arg, key) is None for arg in args):
+            return None
+        # One wrong element inside a list of the only non-None member is worth naming precisely.
+        members = [arg for arg in args if arg is not type(None)]
+        if len(members) == 1 and value is not None:
+            inner = _mismatch(value, members[0], key)
+            if inner is not None and inner[0] != key:
+                return inner
+        return key, describe(hint), value
+    if origin is typing.Literal:
+        return None if value in args else (key, describe(hint), value)
+    if dataclasses.is_dataclass(hint):
+        return _field_mismatch(hint, value, key) if isinstance(value, Mapping) else (key, describe(hint), value)
+    if origin is list:
+        if not isinstance(value, list):
+            return key, describe(hint), value
+        for i, item in enumerate(value):
+            inner = _mismatch(item, args[0], f"{key}[{i}]") if args else None
+            if inner is not None:
+                return inner
+        return None
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            return key, describe(hint), value
+        for name, item in value.items():
+            if args:
+                inner = _mismatch(name, args[0], f"{key} key") or _mismatch(item, args[1], f"{key}.{name}")
+                if inner is not None:
+                    return inner
+        return None
+    if hint is float:
+        fits = isinstance(value, (int, float)) and not isinstance(value, bool)
+    elif hint is int:
+        fits = isinstance(value, int) and not isinstance(value, bool)
+    elif hint is type(None):
+        fits = value is None
+    else:
+        fits = isinstance(value, hint)
+    return None if fits else (key, describe(hint), value)
+
+
+def describe(hint: Any) -> str:
+    """An annotation in words: ``int | None`` -> ``an integer or null``."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union or origin is types.UnionType:
+        return " or ".join(describe(arg) for arg in args)
+    if origin is typing.Literal:
+        return f"one of {list(args)}"
+    if origin is list:
+        return f"a list of {_plural(args[0])}" if args else "a list"
+    if origin is dict or dataclasses.is_dataclass(hint):
+        return "a mapping"
+    names = {int: "an integer", float: "a number", bool: "true or false", str: "a string", type(None): "null"}
+    return names.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+def _plural(hint: Any) -> str:
+    words = {int: "integers", float: "numbers", bool: "booleans (true or false)", str: "strings"}
+    if hint in words:
+        return words[hint]
+    return f"({describe(hint)})"
+
+
+def yaml_error_line(error: Exception) -> str:
+    """A YAML parse error in one line: ``FILE: not valid YAML: <problem> (line L, column C)``."""
+    mark = getattr(error, "problem_mark", None)
+    problem = getattr(error, "problem", None) or " ".join(str(error).split())
+    if mark is None:
+        return f"not valid YAML: {problem}"
+    return f"{mark.name}: not valid YAML: {problem} (line {mark.line + 1}, column {mark.column + 1})"
