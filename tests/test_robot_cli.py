@@ -264,3 +264,30 @@ def test_record_writes_a_dataset_and_refuses_to_overwrite_it(tmp_path: Path) -> 
     assert_clean_error(unweighed, r"--family-weight takes FAMILY=N with N a whole number, got 'stack'")
     unknown = run_cli("record", "--expert", "--out", str(tmp_path / "w"), "--family-weight", "stak=2", "--quiet")
     assert_clean_error(unknown, r"family weights name \['stak'\], which this robot does not pose")
+
+
+def test_record_logs_progress_without_carriage_returns_and_stores_video_the_trainer_reads(tmp_path: Path) -> None:
+    import numpy as np
+
+    from oasis_server.train.dataset import DemonstrationDataset
+
+    # stderr is a pipe here, as in a log file: progress lines, each on its own, no "\r" redraws.
+    runs = {}
+    for name, extra in (("png", []), ("video", ["--video"])):
+        runs[name] = run_cli("record", "--expert", "--out", str(tmp_path / name), "--episodes", "2", "--seed", "3",
+                             *extra)  # fmt: skip
+        assert runs[name].returncode == 0, runs[name].stderr
+        assert "\r" not in runs[name].stderr and "\x1b" not in runs[name].stderr
+        assert re.search(r"^record 2/2 episodes, \d+ frames", runs[name].stderr, re.M), runs[name].stderr
+    info = json.loads((tmp_path / "video/meta/info.json").read_text())
+    feature = info["features"]["observation.images.cam_high"]
+    assert feature["dtype"] == "video" and feature["info"]["video.codec"] == "mpeg4"
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    assert (tmp_path / "video/videos/observation.images.cam_wrist/chunk-000/file-000.mp4").is_file()
+    lossless, lossy = DemonstrationDataset(tmp_path / "png"), DemonstrationDataset(tmp_path / "video")
+    assert np.array_equal(lossless.states, lossy.states) and len(lossy) == len(lossless)
+    for camera in ("cam_high", "cam_wrist"):
+        error = lossy.images[camera].astype(np.float64) - lossless.images[camera]
+        psnr = 10 * np.log10(255.0**2 / np.mean(error**2, axis=(1, 2, 3)))
+        # 31-34 dB here; a frame off by one tick is below 21 dB at some frame of either camera.
+        assert psnr.min() > 28.0, (camera, psnr.min())

@@ -112,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="record N scenes of FAMILY per scene of each other family (repeatable; default 1 each)")
     record.add_argument("--workers", type=int, default=1,
                         help="record scenes in this many processes; the dataset is the same (default 1)")
+    record.add_argument("--video", action="store_true",
+                        help="store the cameras as MP4 video features (LeRobot's usual layout; lossy, smaller) "
+                        "instead of lossless PNG images in the parquet files")
     record.set_defaults(func=record_command)
     return parser
 
@@ -511,9 +514,9 @@ def record_command(args: argparse.Namespace) -> int:
         summary = record_episodes(
             robot, args.episodes, args.out, args.seed, fps=args.fps, progress=not args.quiet, noise_m=args.noise,
             hover_noise_m=args.hover_noise, tasks_per_scene=args.tasks_per_scene, family_weights=weights,
-            workers=args.workers,
+            workers=args.workers, video=args.video,
         )
-    except (FileExistsError, ValueError, ImportError) as e:
+    except (FileExistsError, ValueError, ImportError, RuntimeError) as e:  # RuntimeError: no MP4 writer here
         raise CliError(str(e)) from None
     families = ", ".join(f"{name} {n}" for name, n in summary.per_family.items())
     print(

@@ -285,6 +285,21 @@ def family_cycle(families: Sequence[str], weights: Mapping[str, int]) -> tuple[s
     return tuple(f for f in families for _ in range(weights.get(f, 1)))
 
 
+def _report(summary: RecordSummary, episodes: int, started: float, stream: TextIO) -> None:
+    """The progress line: redrawn in place on a terminal; in a log (not a terminal), a line at each tenth."""
+    terminal = stream.isatty()
+    done = summary.episodes
+    if not terminal and done < episodes and done * 10 // episodes == (done - 1) * 10 // episodes:
+        return
+    rate = done / (time.perf_counter() - started)
+    line = (f"record {done}/{episodes} episodes, {summary.frames} frames, {summary.failed} failed, "
+            f"{rate:.2f} ep/s, ETA {(episodes - done) / rate:.0f}s")  # fmt: skip
+    if terminal:
+        print(f"\r{line}", end="" if done < episodes else "\n", file=stream, flush=True)
+    else:
+        print(line, file=stream, flush=True)
+
+
 def record_episodes(
     robot: MockRobot,
     episodes: int,
@@ -299,6 +314,7 @@ def record_episodes(
     tasks_per_scene: int = 1,
     family_weights: Mapping[str, int] | None = None,
     workers: int = 1,
+    video: bool = False,
     stream: TextIO = sys.stderr,
 ) -> RecordSummary:
     """Record ``episodes`` successful expert episodes from ``robot`` into a new dataset at ``out_dir``.
@@ -306,7 +322,8 @@ def record_episodes(
     ``fps`` defaults to the robot's control rate; ``noise_m`` > 0 perturbs the arm (:class:`Perturbation`, drawn
     from the episode's seed); ``tasks_per_scene`` records each scene with that many different tasks (fewer where
     the scene admits fewer); ``family_weights`` records that many scenes of a family per turn of the others' one.
-    ``workers`` > 1 records scenes in that many processes; the dataset is the same.
+    ``workers`` > 1 records scenes in that many processes; the dataset is the same. ``video`` stores the cameras as
+    MP4 video features (LeRobot's usual layout) instead of PNG images in the parquet files.
     Gives up (RuntimeError) after ``max_attempts_factor * episodes`` tries, which only happens if the expert itself
     is broken.
     """
@@ -331,7 +348,7 @@ def record_episodes(
                  "family_weights": dict(family_weights or {}), "recorder": RECORDER_VERSION}  # fmt: skip
     jobs = (SceneJob(seed + j, families[j % len(families)], tasks_per_scene, noise_m, hover_noise_m)
             for j in itertools.count())  # fmt: skip
-    with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot,
+    with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot, video=video,
                        robot_settings=robot.config.adapter, recording=recording) as writer:  # fmt: skip
         results = _scene_results(robot, jobs, workers)
         while summary.episodes < episodes:
@@ -359,15 +376,7 @@ def record_episodes(
                 summary.frames += len(ticks)
                 summary.per_family[job.family] += 1
                 if progress:
-                    rate = summary.episodes / (time.perf_counter() - started)
-                    eta = (episodes - summary.episodes) / rate
-                    print(
-                        f"\rrecord {summary.episodes}/{episodes} episodes, {summary.frames} frames, "
-                        f"{summary.failed} failed, {rate:.2f} ep/s, ETA {eta:.0f}s",
-                        end="" if summary.episodes < episodes else "\n",
-                        file=stream,
-                        flush=True,
-                    )
+                    _report(summary, episodes, started, stream)
             summary.scenes += saved > 0
         results.close()  # ends the workers' pool
     summary.seeds = (seed, seed + scenes_tried - 1)

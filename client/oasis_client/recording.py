@@ -444,7 +444,7 @@ class DatasetWriter:
                 info.update(
                     {
                         "video.fps": self.fps,
-                        "video.codec": "mp4v",
+                        "video.codec": "mpeg4",  # as LeRobot names it (ffmpeg's name) for OpenCV's fourcc mp4v
                         "video.pix_fmt": "yuv420p",
                         "video.height": cam.height,
                         "video.width": cam.width,
