@@ -54,11 +54,14 @@ def test_the_mock_tools_name_a_bad_checkpoint_robot_or_count(tmp_path: Path, cap
     not_a_checkpoint = tmp_path / "notes.safetensors"
     not_a_checkpoint.write_text("not weights")
     ckpt = init_checkpoint(REPO / "configs/model/oasis-tiny-mock.yaml", tmp_path / "random.safetensors", seed=0)
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("robot: mock\ncameras: [\n")
     cases = [
         (main, ["--ckpt", str(tmp_path / "missing.safetensors")], "missing.safetensors: no such file"),
-        (main, ["--ckpt", str(not_a_checkpoint)], "notes.safetensors: "),
+        (main, ["--ckpt", str(not_a_checkpoint)], "notes.safetensors is not a safetensors file"),
         (main, ["--ckpt", str(not_a_checkpoint), "--scenes", "0"], "--scenes must be at least 1"),
         (evaluate.main, ["--ckpt", str(ckpt), "--robot", str(tmp_path / "no.yaml")], "--robot " + str(tmp_path / "no.yaml")),
+        (main, ["--ckpt", str(ckpt), "--robot", str(broken)], f"{broken}: not valid YAML: "),
         (evaluate.main, ["--episodes", "0"], "--episodes must be at least 1, got 0"),
     ]
     for tool, argv, message in cases:
@@ -66,3 +69,17 @@ def test_the_mock_tools_name_a_bad_checkpoint_robot_or_count(tmp_path: Path, cap
             tool(argv)
         assert stop.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_the_mock_tools_name_a_wrong_typed_value_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from oasis_server.train import evaluate
+
+    ckpt = init_checkpoint(REPO / "configs/model/oasis-tiny-mock.yaml", tmp_path / "random.safetensors", seed=0)
+    wrong = tmp_path / "wrong.yaml"
+    wrong.write_text((REPO / "configs/robot/mock.yaml").read_text().replace("control_hz: 10.0", "control_hz: fast", 1))
+    for tool in (evaluate.main, main):
+        with pytest.raises(SystemExit) as stop:
+            tool(["--ckpt", str(ckpt), "--robot", str(wrong)])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err  # one line, no usage block: "PROG: error: FILE: key: expected ..., got ..."
+        assert err.count("\n") == 1 and err.endswith(f": error: {wrong}: control_hz: expected a number, got 'fast'\n")

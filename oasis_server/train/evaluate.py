@@ -16,8 +16,11 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TextIO
+from typing import NoReturn, TextIO
 
+import yaml
+
+from oasis_client.config_types import yaml_error_line
 from oasis_client.executor import MODES, Chunk, ChunkExecutor, Command, Mode
 from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
@@ -120,19 +123,27 @@ def mock_policy_parser(description: str) -> argparse.ArgumentParser:
 
 
 def load_policy_and_robot(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[Policy, RobotConfig]:
-    """The policy of ``--ckpt`` on the CPU and the ``--robot`` config; a bad path or file is a usage error."""
+    """The policy of ``--ckpt`` on the CPU and the ``--robot`` config; a bad path or file is one line, exit 2."""
+
+    def refuse(message: str) -> NoReturn:
+        parser.exit(2, f"{parser.prog}: error: {message}\n")  # no usage block: the arguments parsed
+
     try:
         ckpt = checkpoint_to_load(args.ckpt)
     except ValueError as exc:
-        parser.error(str(exc))
+        refuse(str(exc))
     try:
         policy = Policy.from_checkpoint(ckpt, device="cpu", dtype="float32")
     except (CheckpointError, ValueError) as e:
-        parser.error(f"--ckpt {ckpt}: {e}")
+        refuse(str(e) if str(ckpt) in str(e) else f"--ckpt {ckpt}: {e}")
     try:
         config = RobotConfig.from_yaml(args.robot)
-    except (OSError, ValueError) as e:
-        parser.error(f"--robot {args.robot}: {e}")
+    except FileNotFoundError:
+        refuse(f"--robot {args.robot}: no such file")
+    except (OSError, ValueError) as e:  # from_yaml's messages name the file
+        refuse(str(e) if str(args.robot) in str(e) else f"--robot {args.robot}: {e}")
+    except yaml.YAMLError as e:
+        refuse(yaml_error_line(e))
     return policy, config
 
 
