@@ -309,6 +309,7 @@ def train_main(argv: list[str] | None = None) -> int:
     import torch.distributed as dist
     import yaml
 
+    from oasis_server.checkpoint import CheckpointError
     from oasis_server.train.recipe import load_recipe, prepare_datasets
     from oasis_server.train.trainer import distributed, train
 
@@ -320,7 +321,8 @@ def train_main(argv: list[str] | None = None) -> int:
         if any(len(p) != 2 for p in pairs):
             parser.error("--camera-map takes MODEL=DATASET pairs")
         overrides["camera_map"] = dict(pairs)
-    mistakes = (OSError, ValueError, yaml.YAMLError)  # in a recipe, config or dataset: one line, exit status 2
+    # In a recipe, config, dataset or --init checkpoint: one line, exit status 2.
+    mistakes = (OSError, ValueError, yaml.YAMLError, CheckpointError)
     try:
         cfg, record, pretrain_record = load_recipe(args.recipe, overrides)
         rank, _, world = distributed()  # under torchrun: rank 0 records, the others wait for its dataset

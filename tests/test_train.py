@@ -910,11 +910,15 @@ def test_oasis_train_names_a_wrong_typed_config_value_and_a_dataset_it_cannot_re
     info = json.loads((joints / "meta/info.json").read_text())
     info["features"]["observation.state"]["names"] = [f"joint_{i}" for i in range(6)] + ["gripper"]
     (joints / "meta/info.json").write_text(json.dumps(info))
-    result = oasis_train("--dataset", str(joints), "--config", str(REPO / "configs/model/oasis-tiny.yaml"))
-    _assert_one_line_error(result, "oasis-train", "joints/meta/info.json: observation.state names ['joint_0'",
-                           "expected an end-effector pose named ['x', 'y', 'z', 'rx', 'ry', 'rz', 'gripper']")
+    # In-process from here on (the same entry point; one torch import per test is enough).
+    assert train_main(["--dataset", str(joints), "--config", str(REPO / "configs/model/oasis-tiny.yaml"),
+                       "--out", str(tmp_path / "m.safetensors"), "--quiet"]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("oasis-train: error: "), err
+    assert "joints/meta/info.json: observation.state names ['joint_0'" in err
+    assert "expected an end-effector pose named ['x', 'y', 'z', 'rx', 'ry', 'rz', 'gripper']" in err
 
-    # A recipe's values are checked the same way (in-process: one torch import per test is enough).
+    # A recipe's values are checked the same way.
     recipe = tmp_path / "recipe.yaml"
     for content, needle in [({"batch_size": "32"}, "recipe.yaml: batch_size: expected an integer, got '32'"),
                             ({"record": {"robot": "mock.yaml", "episodes": "ten"}},
@@ -926,3 +930,9 @@ def test_oasis_train_names_a_wrong_typed_config_value_and_a_dataset_it_cannot_re
         assert train_main(argv) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("oasis-train: error: ") and needle in err, err
+    notes = tmp_path / "notes.safetensors"  # --init of a file that is not a checkpoint
+    notes.write_text("not weights")
+    assert train_main(["--dataset", str(synthetic_dataset), "--config", str(REPO / "configs/model/oasis-tiny.yaml"),
+                       "--out", str(tmp_path / "m.safetensors"), "--init", str(notes), "--quiet"]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"oasis-train: error: {notes} is not a safetensors file: "), err
