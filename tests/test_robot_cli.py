@@ -207,7 +207,9 @@ def test_bad_configs_and_arguments_are_one_line_and_exit_2(tmp_path: Path) -> No
     for key, value, expected in [("control_hz: 10.0", "control_hz: fast", "control_hz: expected a number, got 'fast'"),
                                  ("    width: 112", "    width: '112'", "cameras[0].width: expected an integer, got '112'"),
                                  ("  watchdog_s: 0.5", "  watchdog_s: soon",
-                                  "safety.watchdog_s: expected a number, got 'soon'")]:  # fmt: skip
+                                  "safety.watchdog_s: expected a number, got 'soon'"),
+                                 ("  advance_on_command: true", "  advance_on_command: sure",
+                                  "adapter.advance_on_command: expected true or false, got 'sure'")]:  # fmt: skip
         wrong = tmp_path / "wrong.yaml"
         wrong.write_text(MOCK_CONFIG.read_text().replace(key, value, 1))
         for command in (["run", "--server", unreachable, "--robot", "mock"], ["record", "--expert", "--out",

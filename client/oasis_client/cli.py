@@ -170,7 +170,23 @@ def load_config(robot: str, path: str | None) -> RobotConfig:
         raise CliError(f"{config_path} configures robot {config.robot!r}, not --robot {robot}")
     if config.control_hz <= 0:
         raise CliError(f"{config_path}: control_hz must be positive, got {config.control_hz}")
+    try:
+        check_adapter(config)
+    except ValueError as e:
+        raise CliError(f"bad robot config: {config_path}: {e}") from None
     return config
+
+
+def check_adapter(config: RobotConfig) -> None:
+    """The adapter block against its robot's settings, here where the file is known, so its mistakes name it."""
+    settings: Any
+    if config.robot == "mock":
+        from oasis_client.robots.mock import MockSettings as settings
+    elif config.robot == "franka":
+        from oasis_client.robots.franka import FrankaSettings as settings
+    else:
+        from oasis_client.robots.kinova import KinovaSettings as settings
+    settings.from_adapter(config.adapter)
 
 
 def map_cameras(server: Sequence[str], robot: Sequence[str], overrides: Sequence[str] = ()) -> dict[str, str]:
