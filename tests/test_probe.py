@@ -71,7 +71,8 @@ def test_the_mock_tools_name_a_bad_checkpoint_robot_or_count(tmp_path: Path, cap
         assert message in capsys.readouterr().err
 
 
-def test_the_mock_tools_name_a_wrong_typed_value_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_mock_tools_name_a_wrong_typed_value_in_one_line(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
     from oasis_server.train import evaluate
 
     ckpt = init_checkpoint(REPO / "configs/model/oasis-tiny-mock.yaml", tmp_path / "random.safetensors", seed=0)

@@ -205,7 +205,8 @@ def test_bad_configs_and_arguments_are_one_line_and_exit_2(tmp_path: Path) -> No
     assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(typo)),
                        r"bad robot config: .*unknown keys \['control_rate'\]")  # fmt: skip
     for key, value, expected in [("control_hz: 10.0", "control_hz: fast", "control_hz: expected a number, got 'fast'"),
-                                 ("    width: 112", "    width: '112'", "cameras[0].width: expected an integer, got '112'"),
+                                 ("    width: 112", "    width: '112'",
+                                  "cameras[0].width: expected an integer, got '112'"),
                                  ("  watchdog_s: 0.5", "  watchdog_s: soon",
                                   "safety.watchdog_s: expected a number, got 'soon'"),
                                  ("  advance_on_command: true", "  advance_on_command: sure",
