@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import re
 from pathlib import Path
@@ -362,3 +363,21 @@ def test_tasks_per_scene_records_each_scene_with_different_instructions_from_one
 def test_record_rejects_fewer_than_one_task_per_scene(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="tasks_per_scene"):
         record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "d", seed=0, tasks_per_scene=0)
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_is_redrawn_on_a_terminal_and_a_line_per_tenth_in_a_log(tmp_path: Path) -> None:
+    log, terminal = io.StringIO(), _Terminal()
+    record_episodes(MockRobot(_small_mock_config(), seed=3), 12, tmp_path / "log", seed=500, stream=log)
+    lines = log.getvalue().splitlines()
+    assert "\r" not in log.getvalue() and len(lines) == 10, lines  # one per tenth of 12: not 12, not one long line
+    assert [int(re.match(r"record (\d+)/12 episodes, \d+ frames", line)[1]) for line in lines] == [
+        2, 3, 4, 5, 6, 8, 9, 10, 11, 12]  # fmt: skip
+    record_episodes(MockRobot(_small_mock_config(), seed=3), 2, tmp_path / "tty", seed=500, stream=terminal)
+    redraws = terminal.getvalue()
+    assert redraws.startswith("\rrecord 1/2 episodes") and "\rrecord 2/2 episodes" in redraws
+    assert redraws.count("\n") == 1 and redraws.endswith("\n")
