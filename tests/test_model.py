@@ -80,7 +80,7 @@ def test_config_rejects_inconsistent_settings() -> None:
         OasisConfig.from_dict({"depth": {"views": ["nope"]}})
     with pytest.raises(ValueError, match="depth.taps"):
         OasisConfig.from_dict({"depth": {"taps": "T9"}})
-    with pytest.raises(ValueError, match="prompt must be one of \\['prismatic', 'instruction'\\], got 'chat'"):
+    with pytest.raises(ValueError, match="prompt: expected one of \\['prismatic', 'instruction'\\], got 'chat'"):
         OasisConfig.from_dict({"prompt": "chat"})
     with pytest.raises(ValueError, match="llm.embedding_init_std must be positive, got 0"):
         OasisConfig.from_dict({"llm": {"embedding_init_std": 0}})
