@@ -924,6 +924,8 @@ def test_oasis_train_names_a_wrong_typed_config_value_and_a_dataset_it_cannot_re
                             ({"record": {"robot": "mock.yaml", "episodes": "ten"}},
                              "recipe.yaml: record.episodes: expected an integer, got 'ten'"),
                             ({"camera_map": ["front"]}, "recipe.yaml: camera_map: expected a mapping, got ['front']"),
+                            ("lr: 3e-4\n", "recipe.yaml: lr: expected a number, got '3e-4' (YAML reads 3e-4 as "
+                                            "text: write 3.0e-4)"),
                             ("steps: [1\n", "recipe.yaml: not valid YAML: ")]:  # fmt: skip
         recipe.write_text(content if isinstance(content, str) else yaml.safe_dump(content))
         argv = ["--recipe", str(recipe), "--dataset", "d", "--config", "c.yaml", "--out", "m.safetensors"]

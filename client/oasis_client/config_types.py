@@ -7,6 +7,7 @@ to a config is checked without more code. A mistake reads ``cameras[0].width: ex
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Mapping
@@ -30,7 +31,16 @@ def check_value(value: Any, hint: Any, key: str) -> None:
 def _raise(problem: tuple[str, str, Any] | None) -> None:
     if problem is not None:
         key, expected, got = problem
-        raise ValueError(f"{key}: expected {expected}, got {got!r}")
+        raise ValueError(f"{key}: expected {expected}, got {got!r}{_yaml_hint(expected, got)}")
+
+
+def _yaml_hint(expected: str, got: Any) -> str:
+    """YAML 1.1 (PyYAML) reads ``3e-4`` as a string, which looks like a number to whoever wrote it."""
+    match = re.fullmatch(r"([-+]?\d+)(\.\d*)?e([-+]?)(\d+)", got, re.I) if isinstance(got, str) else None
+    if "a number" not in expected or match is None:
+        return ""
+    whole, fraction, sign, exponent = match.groups()
+    return f" (YAML reads {got} as text: write {whole}{fraction or '.0'}e{sign or '+'}{exponent})"
 
 
 def _field_mismatch(cls: type, data: Mapping[str, Any], where: str) -> tuple[str, str, Any] | None:
