@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 
 from oasis_client import __version__, wire
+from oasis_client.config_types import yaml_error_line
 from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, StreamClient, stream_url
 from oasis_client.executor import MODES, ChunkExecutor
 from oasis_client.robots.base import Robot, RobotConfig, RobotError
@@ -116,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="record N scenes of FAMILY per scene of each other family (repeatable; default 1 each)")
     record.add_argument("--workers", type=int, default=1,
                         help="record scenes in this many processes; the dataset is the same (default 1)")
+    record.add_argument("--video", action="store_true",
+                        help="store the cameras as MP4 video features (LeRobot's usual layout; lossy, smaller) "
+                        "instead of lossless PNG images in the parquet files")
     record.set_defaults(func=record_command)
     return parser
 
@@ -166,12 +170,28 @@ def load_config(robot: str, path: str | None) -> RobotConfig:
     except (ValueError, TypeError, OSError) as e:
         raise CliError(f"bad robot config: {e}") from None
     except yaml.YAMLError as e:
-        raise CliError(f"bad robot config {config_path}: not valid YAML: {e}") from None
+        raise CliError(f"bad robot config: {yaml_error_line(e)}") from None
     if config.robot != robot:
         raise CliError(f"{config_path} configures robot {config.robot!r}, not --robot {robot}")
     if config.control_hz <= 0:
         raise CliError(f"{config_path}: control_hz must be positive, got {config.control_hz}")
+    try:
+        check_adapter(config)
+    except ValueError as e:
+        raise CliError(f"bad robot config: {config_path}: {e}") from None
     return config
+
+
+def check_adapter(config: RobotConfig) -> None:
+    """The adapter block against its robot's settings, here where the file is known, so its mistakes name it."""
+    settings: Any
+    if config.robot == "mock":
+        from oasis_client.robots.mock import MockSettings as settings
+    elif config.robot == "franka":
+        from oasis_client.robots.franka import FrankaSettings as settings
+    else:
+        from oasis_client.robots.kinova import KinovaSettings as settings
+    settings.from_adapter(config.adapter)
 
 
 def map_cameras(server: Sequence[str], robot: Sequence[str], overrides: Sequence[str] = ()) -> dict[str, str]:
@@ -518,9 +538,9 @@ def record_command(args: argparse.Namespace) -> int:
         summary = record_episodes(
             robot, args.episodes, args.out, args.seed, fps=args.fps, progress=not args.quiet, noise_m=args.noise,
             hover_noise_m=args.hover_noise, tasks_per_scene=args.tasks_per_scene, family_weights=weights,
-            workers=args.workers,
+            workers=args.workers, video=args.video,
         )
-    except (FileExistsError, ValueError, ImportError) as e:
+    except (FileExistsError, ValueError, ImportError, RuntimeError) as e:  # RuntimeError: no MP4 writer here
         raise CliError(str(e)) from None
     families = ", ".join(f"{name} {n}" for name, n in summary.per_family.items())
     print(
