@@ -100,13 +100,15 @@ def test_rendered_frames_are_captured_with_the_state_and_a_source_keeps_its_own_
 def test_bad_camera_settings_in_a_robot_config_name_file_and_key(tmp_path):
     text = CONFIG_PATH.read_text()
     path = tmp_path / "mock.yaml"
-    for value, shown in (("0", "0"), ("soon", "'soon'")):
+    for value, message in (
+        ("0", "robot config: safety.max_frame_age_s must be a positive number of seconds, got 0"),
+        ("soon", "safety.max_frame_age_s: expected a number, got 'soon'"),
+    ):
         path.write_text(text.replace("  max_frame_age_s: 0.1", f"  max_frame_age_s: {value}"))
-        with pytest.raises(ValueError, match=f"mock.yaml: robot config: safety.max_frame_age_s must be a positive "
-                                             f"number of seconds, got {shown}"):  # fmt: skip
+        with pytest.raises(ValueError, match=f"mock.yaml: {message}"):
             RobotConfig.from_yaml(path)
     path.write_text(text.replace("    width: 112\n", "    width: 112\n    reconnect: maybe\n", 1))
-    with pytest.raises(ValueError, match="camera 'cam_high': reconnect must be true or false, got 'maybe'"):
+    with pytest.raises(ValueError, match=r"mock.yaml: cameras\[0\].reconnect: expected true or false, got 'maybe'"):
         RobotConfig.from_yaml(path)
 
 

@@ -74,13 +74,8 @@ class RobotConfig:
         check_types(cls, d)  # every field, cameras' and safety's too, against its annotation
         cams = [CameraConfig(**c) for c in d.pop("cameras", [])]
         safety = SafetyConfig(**d.pop("safety", {}))
-        for cam in cams:
-            if not isinstance(cam.reconnect, bool):
-                raise ValueError(
-                    f"robot config: camera {cam.name!r}: reconnect must be true or false, got {cam.reconnect!r}"
-                )
-        age = safety.max_frame_age_s
-        if isinstance(age, bool) or not isinstance(age, (int, float)) or not age > 0:
+        age = safety.max_frame_age_s  # a number, by check_types
+        if not age > 0:
             raise ValueError(f"robot config: safety.max_frame_age_s must be a positive number of seconds, got {age!r}")
         return cls(cameras=cams, safety=safety, **d)
 

@@ -86,7 +86,8 @@ class FrankaSettings:
 
     host: str
     sim: bool = False  # true for franky-sim: no real-time kernel needed (RealtimeConfig.Ignore)
-    dynamics_factor: DynamicsFactor = DEFAULT_DYNAMICS  # a number or {velocity, acceleration, jerk} in the config
+    # In the config a number (all three alike) or {velocity, acceleration, jerk}; a DynamicsFactor once parsed.
+    dynamics_factor: DynamicsFactor | float = DEFAULT_DYNAMICS
     gripper: bool = True
     gripper_speed_m_s: float = 0.05
     gripper_force_n: float = 20.0
