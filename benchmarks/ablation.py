@@ -28,7 +28,7 @@ from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
 from oasis_client.robots.mock_eval import format_table
 
-from oasis_server.checkpoint import load_checkpoint
+from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.policy import Policy
 from oasis_server.train.evaluate import evaluate_with_baselines
 from oasis_server.train.recipe import load_recipe, prepare_datasets

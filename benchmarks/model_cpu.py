@@ -25,7 +25,7 @@ from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
-from oasis_server.checkpoint import Normalization
+from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
 from oasis_server.model.params import build_on_meta, format_breakdown, param_breakdown

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from oasis_server.checkpoint import Normalization
+from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
 from oasis_server.policy import Observation, Policy

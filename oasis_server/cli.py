@@ -69,28 +69,31 @@ def ckpt_main(argv: list[str] | None = None) -> int:
     # Imported here so the other entry points do not pay for (or depend on) the model stack.
     import yaml
 
-    from oasis_server import checkpoint
+    from oasis_server.checkpoint.errors import CheckpointError
+    from oasis_server.checkpoint.inspect import format_inspection, inspect_checkpoint
+    from oasis_server.checkpoint.random_init import init_checkpoint
+    from oasis_server.checkpoint.upstream import import_upstream
 
     try:
         if args.command == "init":
-            out = checkpoint.init_checkpoint(args.config, args.out, seed=args.seed)
+            out = init_checkpoint(args.config, args.out, seed=args.seed)
             print(f"wrote {out} (random weights, seed {args.seed})")
         elif args.command == "inspect":
-            info = checkpoint.inspect_checkpoint(args.file)
-            print(json.dumps(info, indent=2) if args.json else checkpoint.format_inspection(info))
+            info = inspect_checkpoint(args.file)
+            print(json.dumps(info, indent=2) if args.json else format_inspection(info))
         elif args.command == "params":
             from oasis_server.model.config import OasisConfig
             from oasis_server.model.params import format_breakdown, param_breakdown
 
             print(format_breakdown(param_breakdown(OasisConfig.from_yaml(args.config))))
         elif args.command == "import":
-            report = checkpoint.import_upstream(
+            report = import_upstream(
                 args.config, args.out, vlm=args.vlm, da3=args.da3, dino=args.dino, siglip=args.siglip,
                 tokenizer=args.tokenizer, lora=args.lora, heads=args.heads, stats=args.stats,
                 dataset=args.dataset, seed=args.seed,
             )
             print(report.summary())
-    except (checkpoint.CheckpointError, FileNotFoundError, ValueError, yaml.YAMLError) as exc:
+    except (CheckpointError, FileNotFoundError, ValueError, yaml.YAMLError) as exc:
         return _fail(f"oasis-ckpt {args.command}", exc)
     return 0
 
@@ -314,7 +317,7 @@ def train_main(argv: list[str] | None = None) -> int:
     import torch.distributed as dist
     import yaml
 
-    from oasis_server.checkpoint import CheckpointError
+    from oasis_server.checkpoint.errors import CheckpointError
     from oasis_server.train.recipe import load_recipe, prepare_datasets
     from oasis_server.train.trainer import distributed, train
 

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from oasis_client import se3
 from tokenizers import Tokenizer
 
-from oasis_server.checkpoint import load_checkpoint
+from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
 from oasis_server.tokenizer import END_OF_TEXT, pad_prompts, prompt_ids, tokenizer_from_json
@@ -219,7 +219,7 @@ class Policy:
     @classmethod
     def from_checkpoint(cls, path: str | PathLike[str], device: str | torch.device = "auto",
                         dtype: str | torch.dtype = "auto", compile_mode: str | None = None) -> Policy:
-        """Load and validate a checkpoint (oasis_server.checkpoint), then serve it on `device` in `dtype`."""
+        """Load and validate a checkpoint (oasis_server.checkpoint.format), then serve it on `device` in `dtype`."""
         resolved = resolve_device(device)
         ckpt = load_checkpoint(path, device=resolved)
         return cls(

@@ -52,7 +52,7 @@ def http_get(url: str, headers: dict[str, str] | None = None, timeout_s: float =
 
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from oasis_server.checkpoint import init_checkpoint
+    from oasis_server.checkpoint.random_init import init_checkpoint
 
     return init_checkpoint(TINY_CONFIG, tmp_path_factory.mktemp("tiny-ckpt") / "oasis-tiny.safetensors", seed=0)
 

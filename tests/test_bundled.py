@@ -16,7 +16,7 @@ from typing import Any, Callable
 import pytest
 
 from oasis_server import BUNDLED_CHECKPOINT, checkpoint_to_load
-from oasis_server.checkpoint import load_checkpoint
+from oasis_server.checkpoint.format import load_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT_CLI = Path(sys.executable).with_name("oasis-robot")

@@ -15,8 +15,14 @@ import safetensors.torch
 import torch
 from torch import nn
 
-from oasis_server import checkpoint as ckpt
-from oasis_server.checkpoint import CheckpointError, Normalization
+from oasis_server.checkpoint.errors import CheckpointError
+from oasis_server.checkpoint.format import load_checkpoint, save_checkpoint
+from oasis_server.checkpoint.inspect import format_inspection, inspect_checkpoint
+from oasis_server.checkpoint.metadata import _check_rigid, default_action_space
+from oasis_server.checkpoint.mock_cameras import default_cameras
+from oasis_server.checkpoint.normalization import Normalization
+from oasis_server.checkpoint.random_init import build_random_model, init_checkpoint
+from oasis_server.checkpoint.tensors import _parameters_on_meta, assign_weights, storable_state_dict
 from oasis_server.model import oasis as oasis_module
 from oasis_server.model.config import OasisConfig
 from oasis_server.tokenizer import build_byte_tokenizer, prompt_ids
@@ -26,7 +32,7 @@ TINY_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "model" / "oasis
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return ckpt.init_checkpoint(TINY_CONFIG, tmp_path_factory.mktemp("ckpt") / "tiny.safetensors", seed=3)
+    return init_checkpoint(TINY_CONFIG, tmp_path_factory.mktemp("ckpt") / "tiny.safetensors", seed=3)
 
 
 def read_raw(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -111,8 +117,8 @@ def test_normalization_rejects_bad_stats() -> None:
 
 
 def test_round_trip_restores_weights_and_metadata(tiny_ckpt: Path) -> None:
-    loaded = ckpt.load_checkpoint(tiny_ckpt)
-    reference = ckpt.build_random_model(OasisConfig.from_yaml(TINY_CONFIG), seed=3)
+    loaded = load_checkpoint(tiny_ckpt)
+    reference = build_random_model(OasisConfig.from_yaml(TINY_CONFIG), seed=3)
     expected = reference.state_dict()
     got = loaded.model.state_dict()
     assert got.keys() == expected.keys()
@@ -134,9 +140,9 @@ def test_round_trip_restores_weights_and_metadata(tiny_ckpt: Path) -> None:
 
 
 def test_loaded_model_computes_what_the_saved_one_did(tiny_ckpt: Path) -> None:
-    loaded = ckpt.load_checkpoint(tiny_ckpt)
+    loaded = load_checkpoint(tiny_ckpt)
     config = loaded.config
-    reference = ckpt.build_random_model(config, seed=3)
+    reference = build_random_model(config, seed=3)
     generator = torch.Generator().manual_seed(0)
     views, size = len(config.cameras), config.image_size
     inputs = (
@@ -154,8 +160,8 @@ def test_loaded_model_computes_what_the_saved_one_did(tiny_ckpt: Path) -> None:
 
 def test_non_persistent_buffers_survive_the_empty_build(tiny_ckpt: Path) -> None:
     # RoPE frequencies are not in the file; an empty build must still compute them.
-    loaded = ckpt.load_checkpoint(tiny_ckpt)
-    reference = ckpt.build_random_model(loaded.config, seed=3)
+    loaded = load_checkpoint(tiny_ckpt)
+    reference = build_random_model(loaded.config, seed=3)
     got = dict(loaded.model.named_buffers())
     want = dict(reference.named_buffers())
     assert got.keys() == want.keys() and got
@@ -164,8 +170,8 @@ def test_non_persistent_buffers_survive_the_empty_build(tiny_ckpt: Path) -> None
 
 
 def test_init_is_deterministic_per_seed(tiny_ckpt: Path, tmp_path: Path) -> None:
-    same = ckpt.init_checkpoint(TINY_CONFIG, tmp_path / "same.safetensors", seed=3)
-    other = ckpt.init_checkpoint(TINY_CONFIG, tmp_path / "other.safetensors", seed=4)
+    same = init_checkpoint(TINY_CONFIG, tmp_path / "same.safetensors", seed=3)
+    other = init_checkpoint(TINY_CONFIG, tmp_path / "other.safetensors", seed=4)
     # Compared by content: safetensors writes the metadata map in no fixed order, so bytes may differ.
     (tensors, metadata), (again, metadata_again) = read_raw(tiny_ckpt), read_raw(same)
     assert metadata == metadata_again and tensors.keys() == again.keys()
@@ -179,17 +185,17 @@ def test_a_saved_checkpoint_is_as_readable_as_any_new_file(tmp_path: Path) -> No
     # safetensors creates its files owner-only; a server in a container running as another user could not read them.
     previous = os.umask(0o027)
     try:
-        path = ckpt.init_checkpoint(TINY_CONFIG, tmp_path / "model.safetensors", seed=3)
+        path = init_checkpoint(TINY_CONFIG, tmp_path / "model.safetensors", seed=3)
     finally:
         os.umask(previous)
     assert stat.S_IMODE(path.stat().st_mode) == 0o640
-    assert ckpt.load_checkpoint(path).config.cameras
+    assert load_checkpoint(path).config.cameras
 
 
 def test_default_cameras_are_rigid_and_look_at_the_workspace() -> None:
-    cameras = ckpt.default_cameras(OasisConfig.from_yaml(TINY_CONFIG))
+    cameras = default_cameras(OasisConfig.from_yaml(TINY_CONFIG))
     pose = np.asarray(cameras["extrinsics"][cameras["trajectory_frame"]])
-    ckpt._check_rigid(pose, "front")
+    _check_rigid(pose, "front")
     workspace_in_camera = np.linalg.inv(pose) @ np.array([0.45, 0.0, 0.1, 1.0])
     assert workspace_in_camera[2] > 0.3 and np.allclose(workspace_in_camera[:2], 0, atol=1e-9)  # dead ahead
     base_up_in_camera = pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
@@ -209,13 +215,13 @@ class TiedToy(nn.Module):
 
 def test_tied_weights_are_stored_once_and_re_tied() -> None:
     source = TiedToy()
-    stored = ckpt.storable_state_dict(source)
+    stored = storable_state_dict(source)
     assert set(stored) == {"embed.weight"}
     safetensors.torch.save(stored)  # raises on shared tensors; stored once it must not
-    with ckpt._parameters_on_meta():
+    with _parameters_on_meta():
         target = TiedToy()
     assert target.embed.weight.device.type == "meta"
-    ckpt.assign_weights(target, stored)
+    assign_weights(target, stored)
     assert target.head.weight is target.embed.weight
     assert torch.equal(target.embed.weight, source.embed.weight)
 
@@ -227,13 +233,13 @@ def test_not_a_safetensors_file(tmp_path: Path) -> None:
     text = tmp_path / "notes.safetensors"
     text.write_bytes(b"this is a text file that someone renamed, not weights\n" * 4)
     with pytest.raises(CheckpointError, match="not a safetensors file"):
-        ckpt.load_checkpoint(text)
+        load_checkpoint(text)
     tiny = tmp_path / "tiny.safetensors"
     tiny.write_bytes(b"abc")
     with pytest.raises(CheckpointError, match="not a safetensors file: only 3 bytes"):
-        ckpt.load_checkpoint(tiny)
+        load_checkpoint(tiny)
     with pytest.raises(FileNotFoundError, match="no such file"):
-        ckpt.load_checkpoint(tmp_path / "absent.safetensors")
+        load_checkpoint(tmp_path / "absent.safetensors")
 
 
 def test_truncated_file(tiny_ckpt: Path, tmp_path: Path) -> None:
@@ -242,15 +248,15 @@ def test_truncated_file(tiny_ckpt: Path, tmp_path: Path) -> None:
         short = tmp_path / f"cut{cut}.safetensors"
         short.write_bytes(data[:cut])
         with pytest.raises(CheckpointError, match="truncated"):
-            ckpt.load_checkpoint(short)
+            load_checkpoint(short)
 
 
 def test_missing_or_wrong_format_version(tiny_ckpt: Path, tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="format '2'; this build reads '1'"):
-        ckpt.load_checkpoint(with_metadata(tiny_ckpt, tmp_path / "v2.safetensors", oasis__format="2"))
+        load_checkpoint(with_metadata(tiny_ckpt, tmp_path / "v2.safetensors", oasis__format="2"))
     plain = write_raw(tmp_path / "plain.safetensors", {"w": torch.zeros(2)}, {})
     with pytest.raises(CheckpointError, match="not an OASIS checkpoint"):
-        ckpt.load_checkpoint(plain)
+        load_checkpoint(plain)
 
 
 def test_missing_tensors_are_named_and_counted(tiny_ckpt: Path, tmp_path: Path) -> None:
@@ -260,7 +266,7 @@ def test_missing_tensors_are_named_and_counted(tiny_ckpt: Path, tmp_path: Path) 
         del tensors[name]
     bad = write_raw(tmp_path / "missing.safetensors", tensors, metadata)
     with pytest.raises(CheckpointError, match=r"missing 3 of the \d+ tensors") as info:
-        ckpt.load_checkpoint(bad)
+        load_checkpoint(bad)
     assert all(name in str(info.value) for name in dropped)
 
 
@@ -269,7 +275,7 @@ def test_unexpected_tensors_are_named(tiny_ckpt: Path, tmp_path: Path) -> None:
     tensors["predictor.extra_head.weight"] = torch.zeros(3, 3)
     bad = write_raw(tmp_path / "extra.safetensors", tensors, metadata)
     with pytest.raises(CheckpointError, match=r"1 unexpected tensors .*predictor\.extra_head\.weight"):
-        ckpt.load_checkpoint(bad)
+        load_checkpoint(bad)
 
 
 def test_mis_shaped_tensor_names_expected_and_found(tiny_ckpt: Path, tmp_path: Path) -> None:
@@ -279,7 +285,7 @@ def test_mis_shaped_tensor_names_expected_and_found(tiny_ckpt: Path, tmp_path: P
     tensors[name] = torch.zeros(expected[0] + 1)
     bad = write_raw(tmp_path / "shape.safetensors", tensors, metadata)
     with pytest.raises(CheckpointError) as info:
-        ckpt.load_checkpoint(bad)
+        load_checkpoint(bad)
     message = str(info.value)
     assert name in message and f"[{expected[0] + 1}] in the file" in message and f"expects {expected}" in message
 
@@ -290,7 +296,7 @@ def test_config_that_disagrees_with_the_weights(tiny_ckpt: Path, tmp_path: Path)
     config["heads"]["hidden_dim"] *= 2  # the tensors still hold the original width
     bad = with_metadata(tiny_ckpt, tmp_path / "wide.safetensors", oasis__config=json.dumps(config))
     with pytest.raises(CheckpointError, match=r"the weights disagree with the config in oasis\.config"):
-        ckpt.load_checkpoint(bad)
+        load_checkpoint(bad)
 
 
 def test_bad_json_and_invalid_fields(tiny_ckpt: Path, tmp_path: Path) -> None:
@@ -303,7 +309,7 @@ def test_bad_json_and_invalid_fields(tiny_ckpt: Path, tmp_path: Path) -> None:
     for key, (value, pattern) in cases.items():
         bad = with_metadata(tiny_ckpt, tmp_path / f"{key}.safetensors", **{key.replace(".", "__"): value})
         with pytest.raises(CheckpointError, match=pattern):
-            ckpt.load_checkpoint(bad)
+            load_checkpoint(bad)
 
 
 def test_cameras_must_match_the_config_and_be_rigid(tiny_ckpt: Path, tmp_path: Path) -> None:
@@ -311,18 +317,18 @@ def test_cameras_must_match_the_config_and_be_rigid(tiny_ckpt: Path, tmp_path: P
     cameras = json.loads(metadata["oasis.cameras"])
     renamed = dict(cameras, names=["left", "right"])
     with pytest.raises(CheckpointError, match="disagree with the config's cameras"):
-        ckpt.load_checkpoint(with_metadata(tiny_ckpt, tmp_path / "n.safetensors", oasis__cameras=json.dumps(renamed)))
+        load_checkpoint(with_metadata(tiny_ckpt, tmp_path / "n.safetensors", oasis__cameras=json.dumps(renamed)))
     skewed = json.loads(metadata["oasis.cameras"])
     skewed["extrinsics"][cameras["trajectory_frame"]][0][0] = 3.0
     with pytest.raises(CheckpointError, match="not a rigid transform"):
-        ckpt.load_checkpoint(with_metadata(tiny_ckpt, tmp_path / "s.safetensors", oasis__cameras=json.dumps(skewed)))
+        load_checkpoint(with_metadata(tiny_ckpt, tmp_path / "s.safetensors", oasis__cameras=json.dumps(skewed)))
 
 
 def test_missing_tokenizer(tiny_ckpt: Path, tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="has no tokenizer"):
-        ckpt.load_checkpoint(with_metadata(tiny_ckpt, tmp_path / "notok.safetensors", oasis__tokenizer=None))
+        load_checkpoint(with_metadata(tiny_ckpt, tmp_path / "notok.safetensors", oasis__tokenizer=None))
     with pytest.raises(CheckpointError, match=r"not a valid tokenizer\.json"):
-        ckpt.load_checkpoint(with_metadata(tiny_ckpt, tmp_path / "badtok.safetensors", oasis__tokenizer="{}"))
+        load_checkpoint(with_metadata(tiny_ckpt, tmp_path / "badtok.safetensors", oasis__tokenizer="{}"))
 
 
 def test_tokenizer_larger_than_the_embedding(tiny_ckpt: Path, tmp_path: Path) -> None:
@@ -331,36 +337,36 @@ def test_tokenizer_larger_than_the_embedding(tiny_ckpt: Path, tmp_path: Path) ->
     tokenizer.add_special_tokens([f"<|extra_{i}|>" for i in range(vocab)])
     bad = with_metadata(tiny_ckpt, tmp_path / "bigtok.safetensors", oasis__tokenizer=tokenizer.to_str())
     with pytest.raises(CheckpointError, match=rf"token ids but the model embeds only {vocab}"):
-        ckpt.load_checkpoint(bad)
+        load_checkpoint(bad)
 
 
 def test_save_refuses_an_invalid_description(tmp_path: Path) -> None:
     config = OasisConfig.from_yaml(TINY_CONFIG)
-    model = ckpt.build_random_model(config, seed=0)
+    model = build_random_model(config, seed=0)
     out = tmp_path / "never.safetensors"
     with pytest.raises(CheckpointError, match="trajectory_frame 'nowhere'"):
-        ckpt.save_checkpoint(
+        save_checkpoint(
             out,
             model,
             config,
             tokenizer_json=build_byte_tokenizer().to_str(),
             normalization=Normalization.identity(),
-            action_space=ckpt.default_action_space(),
-            cameras=dict(ckpt.default_cameras(config), trajectory_frame="nowhere"),
+            action_space=default_action_space(),
+            cameras=dict(default_cameras(config), trajectory_frame="nowhere"),
             train={},
         )
     assert not out.exists() and not list(tmp_path.iterdir())
 
     wider = OasisConfig.from_dict({**config.to_dict(), "heads": {**config.to_dict()["heads"], "hidden_dim": 128}})
     with pytest.raises(CheckpointError, match="the weights disagree with the config"):
-        ckpt.save_checkpoint(
+        save_checkpoint(
             out,
             model,
             wider,
             tokenizer_json=build_byte_tokenizer().to_str(),
             normalization=Normalization.identity(),
-            action_space=ckpt.default_action_space(),
-            cameras=ckpt.default_cameras(wider),
+            action_space=default_action_space(),
+            cameras=default_cameras(wider),
             train={},
         )
     assert not list(tmp_path.iterdir())
@@ -374,7 +380,7 @@ def test_inspect_reads_only_the_header(tiny_ckpt: Path, monkeypatch: pytest.Monk
         raise AssertionError("inspect must not build a model")
 
     monkeypatch.setattr(oasis_module, "OASIS", no_model)
-    info = ckpt.inspect_checkpoint(tiny_ckpt)
+    info = inspect_checkpoint(tiny_ckpt)
     tensors, _ = read_raw(tiny_ckpt)
     assert info["num_params"] == sum(t.numel() for t in tensors.values())
     assert sum(info["params_by_part"].values()) == info["num_params"]
@@ -388,6 +394,6 @@ def test_inspect_reads_only_the_header(tiny_ckpt: Path, monkeypatch: pytest.Monk
     assert info["train"] == {"kind": "random-init", "seed": 3}
     json.dumps(info)  # the CLI prints it as JSON
 
-    text = ckpt.format_inspection(info)
+    text = format_inspection(info)
     for needle in (info["sha256"], info["model"], "trajectory frame", "action mask", "random-init", "frame=ee"):
         assert needle in text

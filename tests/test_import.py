@@ -15,8 +15,19 @@ import safetensors.torch
 import torch
 from timm.layers import resample_abs_pos_embed
 
-from oasis_server import checkpoint as ckpt
-from oasis_server.checkpoint import CheckpointError
+from oasis_server.checkpoint.errors import CheckpointError
+from oasis_server.checkpoint.format import load_checkpoint
+from oasis_server.checkpoint.inspect import inspect_checkpoint
+from oasis_server.checkpoint.random_init import build_random_model, init_checkpoint
+from oasis_server.checkpoint.tensors import build_empty_model
+from oasis_server.checkpoint.upstream import (
+    DA3_PREFIXES,
+    UPSTREAM_PREFIXES,
+    VLM_PREFIXES,
+    import_upstream,
+    map_da3_key,
+    map_prismatic_key,
+)
 from oasis_server.model.config import IMAGENET_MEAN, IMAGENET_STD, OasisConfig
 from oasis_server.tokenizer import build_byte_tokenizer
 
@@ -27,12 +38,12 @@ DINO_BF16 = {"mean": [0.484375, 0.455078125, 0.40625], "std": [0.228515625, 0.22
 @pytest.fixture(scope="module")
 def source(tmp_path_factory: pytest.TempPathFactory) -> dict[str, torch.Tensor]:
     """The tiny model every upstream file is cut from (seed 11, unlike the import's default heads seed)."""
-    return ckpt.build_random_model(OasisConfig.from_yaml(TINY_CONFIG), seed=11).state_dict()
+    return build_random_model(OasisConfig.from_yaml(TINY_CONFIG), seed=11).state_dict()
 
 
 @pytest.fixture(scope="module")
 def heads_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return ckpt.init_checkpoint(TINY_CONFIG, tmp_path_factory.mktemp("heads") / "heads.safetensors", seed=11)
+    return init_checkpoint(TINY_CONFIG, tmp_path_factory.mktemp("heads") / "heads.safetensors", seed=11)
 
 
 def part(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
@@ -121,7 +132,7 @@ def write_da3(folder: Path, state: dict[str, torch.Tensor], drop: str | None = N
 
 
 def assert_same_weights(path: Path, expected: dict[str, torch.Tensor]) -> None:
-    loaded = ckpt.load_checkpoint(path)
+    loaded = load_checkpoint(path)
     got = loaded.model.state_dict()
     assert got.keys() == expected.keys()
     different = [name for name, tensor in expected.items() if not torch.equal(got[name], tensor)]
@@ -131,7 +142,7 @@ def assert_same_weights(path: Path, expected: dict[str, torch.Tensor]) -> None:
 def test_hf_layout_round_trip(tmp_path: Path, source: dict[str, torch.Tensor], heads_ckpt: Path) -> None:
     vlm = write_hf_vlm(tmp_path / "prism-hf", source)
     da3 = write_da3(tmp_path / "DA3METRIC-LARGE", source)
-    report = ckpt.import_upstream(TINY_CONFIG, tmp_path / "out.safetensors", vlm=vlm, da3=da3, heads=heads_ckpt)
+    report = import_upstream(TINY_CONFIG, tmp_path / "out.safetensors", vlm=vlm, da3=da3, heads=heads_ckpt)
 
     assert report.missing == [] and report.unexpected == []
     vlm_report, da3_report = report.sources
@@ -140,11 +151,11 @@ def test_hf_layout_round_trip(tmp_path: Path, source: dict[str, torch.Tensor], h
     assert da3_report.mapped == sum(k.startswith("depth.") for k in source) and da3_report.ignored == []
     assert_same_weights(report.out, source)
 
-    info = ckpt.inspect_checkpoint(report.out)
+    info = inspect_checkpoint(report.out)
     assert info["train"]["kind"] == "upstream-import"
     assert info["train"]["vlm"]["layout"] == "hf"
     assert info["train"]["heads"]["file"] == heads_ckpt.name
-    loaded = ckpt.load_checkpoint(report.out)
+    loaded = load_checkpoint(report.out)
     assert loaded.config.featurizer.mean == DINO_BF16["mean"] and loaded.config.featurizer.std == DINO_BF16["std"]
     assert "heads.safetensors" in report.summary()
 
@@ -154,7 +165,7 @@ def test_native_layout_round_trip(tmp_path: Path, source: dict[str, torch.Tensor
     dino, siglip = write_timm_towers(tmp_path / "timm", source)
     tokenizer = tmp_path / "tokenizer.json"
     tokenizer.write_text(build_byte_tokenizer().to_str())
-    report = ckpt.import_upstream(
+    report = import_upstream(
         TINY_CONFIG,
         tmp_path / "out.safetensors",
         vlm=vlm,
@@ -167,7 +178,7 @@ def test_native_layout_round_trip(tmp_path: Path, source: dict[str, torch.Tensor
     assert report.missing == [] and report.unexpected == []
     assert report.sources[0].ignored == ["llm.lm_head.weight"]
     assert_same_weights(report.out, source)
-    loaded = ckpt.load_checkpoint(report.out)
+    loaded = load_checkpoint(report.out)
     assert loaded.train["vlm"]["layout"] == "prismatic"
     assert loaded.train["vlm"]["dino_featurizer"]["file"] == dino.name
     assert loaded.train["vlm"]["siglip_featurizer"]["file"] == siglip.name
@@ -188,7 +199,7 @@ def test_native_dino_pos_embed_is_resampled_to_the_model_grid(
     safetensors.torch.save_file(tensors, dino)
     tokenizer = tmp_path / "tokenizer.json"
     tokenizer.write_text(build_byte_tokenizer().to_str())
-    report = ckpt.import_upstream(
+    report = import_upstream(
         TINY_CONFIG,
         tmp_path / "out.safetensors",
         vlm=write_native_vlm(tmp_path / "vlm", source),
@@ -225,7 +236,7 @@ def test_lora_adapter_is_merged(tmp_path: Path, source: dict[str, torch.Tensor],
     safetensors.torch.save_file(adapter, lora_dir / "adapter_model.safetensors")
     (lora_dir / "adapter_config.json").write_text(json.dumps({"r": rank, "lora_alpha": alpha, "peft_type": "LORA"}))
 
-    report = ckpt.import_upstream(
+    report = import_upstream(
         TINY_CONFIG,
         tmp_path / "out.safetensors",
         vlm=write_hf_vlm(tmp_path / "vlm", source),
@@ -241,21 +252,21 @@ def test_lora_adapter_is_merged(tmp_path: Path, source: dict[str, torch.Tensor],
 
 
 def test_random_heads_are_deterministic_per_seed(tmp_path: Path, source: dict[str, torch.Tensor]) -> None:
-    report = ckpt.import_upstream(
+    report = import_upstream(
         TINY_CONFIG,
         tmp_path / "out.safetensors",
         vlm=write_hf_vlm(tmp_path / "vlm", source),
         da3=write_da3(tmp_path / "da3", source),
         seed=5,
     )
-    fresh = ckpt.build_random_model(OasisConfig.from_yaml(TINY_CONFIG), seed=5).state_dict()
+    fresh = build_random_model(OasisConfig.from_yaml(TINY_CONFIG), seed=5).state_dict()
     imported = safetensors.torch.load_file(report.out)
-    heads = [n for n in source if not n.startswith(ckpt.UPSTREAM_PREFIXES)]
+    heads = [n for n in source if not n.startswith(UPSTREAM_PREFIXES)]
     assert heads and {n.split(".")[0] for n in heads} >= {"predictor", "decoder", "depth_proj"}
     for name in heads:
         assert torch.equal(imported[name], fresh[name]), name
     for name in source:
-        if name.startswith(ckpt.UPSTREAM_PREFIXES):
+        if name.startswith(UPSTREAM_PREFIXES):
             assert torch.equal(imported[name], source[name]), name
     assert report.heads == "random-init (seed 5)"
 
@@ -265,7 +276,7 @@ def test_unknown_upstream_key_fails_and_is_named(tmp_path: Path, source: dict[st
     vlm = write_hf_vlm(tmp_path / "vlm", source, extra={typo: torch.zeros(2, 2)})
     out = tmp_path / "out.safetensors"
     with pytest.raises(CheckpointError, match=r"1 unexpected keys: " + re.escape(typo)):
-        ckpt.import_upstream(TINY_CONFIG, out, vlm=vlm, da3=write_da3(tmp_path / "da3", source))
+        import_upstream(TINY_CONFIG, out, vlm=vlm, da3=write_da3(tmp_path / "da3", source))
     assert not out.exists()
 
 
@@ -273,14 +284,14 @@ def test_missing_upstream_key_fails_and_is_named(tmp_path: Path, source: dict[st
     da3 = write_da3(tmp_path / "da3", source, drop="model.head.scratch.output_conv1.weight")
     vlm = write_hf_vlm(tmp_path / "vlm", source)
     with pytest.raises(CheckpointError, match=r"DA3 .*1 missing OASIS tensors: depth\.head\.scratch\.output_conv1\."):
-        ckpt.import_upstream(TINY_CONFIG, tmp_path / "o.safetensors", vlm=vlm, da3=da3)
+        import_upstream(TINY_CONFIG, tmp_path / "o.safetensors", vlm=vlm, da3=da3)
 
 
 def test_misshaped_upstream_tensor_fails_naming_it(tmp_path: Path, source: dict[str, torch.Tensor]) -> None:
     wrong = dict(source)
     wrong["vlm.projector.fc3.bias"] = torch.zeros(3)
     with pytest.raises(CheckpointError, match=r"'vlm\.projector\.fc3\.bias' has shape \[3\] in the file"):
-        ckpt.import_upstream(
+        import_upstream(
             TINY_CONFIG,
             tmp_path / "o.safetensors",
             vlm=write_hf_vlm(tmp_path / "vlm", wrong),
@@ -300,7 +311,7 @@ def test_native_pt_is_read_weights_only(tmp_path: Path, source: dict[str, torch.
     tokenizer = tmp_path / "tokenizer.json"
     tokenizer.write_text(build_byte_tokenizer().to_str())
     with pytest.raises(CheckpointError, match="not a loadable weights-only torch checkpoint"):
-        ckpt.import_upstream(
+        import_upstream(
             TINY_CONFIG,
             tmp_path / "o.safetensors",
             vlm=vlm,
@@ -315,7 +326,7 @@ def test_native_layout_without_tower_files_says_what_to_pass(tmp_path: Path, sou
     tokenizer = tmp_path / "tokenizer.json"
     tokenizer.write_text(build_byte_tokenizer().to_str())
     with pytest.raises(CheckpointError, match="pass --dino and --siglip"):
-        ckpt.import_upstream(
+        import_upstream(
             TINY_CONFIG,
             tmp_path / "o.safetensors",
             vlm=write_native_vlm(tmp_path / "vlm", source),
@@ -369,15 +380,15 @@ def published_da3_keys(blocks: int) -> list[str]:
 def test_published_key_names_map_exactly_onto_oasis_base() -> None:
     """At full size, by name only: every published key has one OASIS place and every upstream part is covered."""
     config = OasisConfig.from_yaml(TINY_CONFIG.with_name("oasis-base.yaml"))
-    expected = set(ckpt.build_empty_model(config).state_dict())
+    expected = set(build_empty_model(config).state_dict())
     hf = published_prismatic_hf_keys(
         config.featurizer.depth, config.fused_featurizer.depth, config.llm.num_hidden_layers
     )
     da3 = published_da3_keys(config.depth.depth)
     assert len(da3) == 406
-    mapped_vlm = [ckpt.map_prismatic_key(k) for k in hf]
-    mapped_da3 = [ckpt.map_da3_key(k) for k in da3]
+    mapped_vlm = [map_prismatic_key(k) for k in hf]
+    mapped_da3 = [map_da3_key(k) for k in da3]
     assert None not in mapped_vlm and None not in mapped_da3
     assert len(set(mapped_vlm)) == len(hf) and len(set(mapped_da3)) == len(da3)  # no two keys collide
-    assert set(mapped_vlm) == {k for k in expected if k.startswith(ckpt.VLM_PREFIXES)}
-    assert set(mapped_da3) == {k for k in expected if k.startswith(ckpt.DA3_PREFIXES)}
+    assert set(mapped_vlm) == {k for k in expected if k.startswith(VLM_PREFIXES)}
+    assert set(mapped_da3) == {k for k in expected if k.startswith(DA3_PREFIXES)}

@@ -10,7 +10,9 @@ import torch
 from oasis_client import se3
 from PIL import Image
 
-from oasis_server.checkpoint import Normalization, file_sha256, init_checkpoint
+from oasis_server.checkpoint.header import file_sha256
+from oasis_server.checkpoint.normalization import Normalization
+from oasis_server.checkpoint.random_init import init_checkpoint
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
 from oasis_server.policy import Observation, Policy, PolicyLike, resize_image
@@ -246,7 +248,7 @@ def test_from_checkpoint_serves_the_saved_weights(cfg: OasisConfig, tmp_path: Pa
     assert set(loaded.metadata.extrinsics) == set(CAMERAS)
     assert np.asarray(loaded.metadata.extrinsics["third_person"]).shape == (4, 4)
     loaded.warmup(iterations=1)
-    from oasis_server.checkpoint import build_random_model
+    from oasis_server.checkpoint.random_init import build_random_model
 
     direct = Policy(build_random_model(cfg, 3), cfg, build_byte_tokenizer(), Normalization.identity(), device="cpu")
     obs = observation(11)

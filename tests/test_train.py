@@ -24,7 +24,7 @@ from oasis_client.robots.base import CameraConfig, RobotConfig
 from oasis_client.robots.mock import MockRobot
 from oasis_client.robots.mock_eval import EXPERT, ZERO, format_table, run_expert_episode, run_zero_action_episode
 
-from oasis_server.checkpoint import load_checkpoint
+from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.policy import Observation, Policy
 from oasis_server.tokenizer import tokenizer_from_json
 from oasis_server.train.dataset import MIN_RANGE, DemonstrationDataset
@@ -341,7 +341,7 @@ def test_train_config_names_a_bad_curriculum() -> None:
 def test_fine_tuning_from_a_checkpoint_adapts_the_vlm_through_low_rank_updates_only(
     synthetic_dataset: Path, tiny_config: Path, tmp_path: Path
 ) -> None:
-    from oasis_server.checkpoint import init_checkpoint
+    from oasis_server.checkpoint.random_init import init_checkpoint
 
     start = init_checkpoint(tiny_config, tmp_path / "start.safetensors", seed=5)
     out = tmp_path / "tuned.safetensors"

@@ -27,7 +27,7 @@ from typing import Any, Literal
 import numpy as np
 
 from oasis_client import se3
-from oasis_server.checkpoint import model_state
+from oasis_server.checkpoint.normalization import model_state
 
 IMAGE_PREFIX = "observation.images."
 PoseSource = Literal["state", "action"]

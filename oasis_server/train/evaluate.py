@@ -37,7 +37,7 @@ from oasis_client.robots.mock_eval import (
 from oasis_client.safety import Safety
 
 from oasis_server import checkpoint_to_load
-from oasis_server.checkpoint import CheckpointError
+from oasis_server.checkpoint.errors import CheckpointError
 from oasis_server.policy import Observation, Policy, PolicyLike
 
 REPO = Path(__file__).resolve().parents[2]

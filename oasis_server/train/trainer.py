@@ -32,14 +32,10 @@ from torch.utils.data import DistributedSampler
 from tqdm import tqdm
 
 from oasis_client.config_types import check_types
-from oasis_server.checkpoint import (
-    Normalization,
-    build_random_model,
-    default_action_space,
-    load_checkpoint,
-    save_checkpoint,
-    write_atomically,
-)
+from oasis_server.checkpoint.format import load_checkpoint, save_checkpoint, write_atomically
+from oasis_server.checkpoint.metadata import default_action_space
+from oasis_server.checkpoint.normalization import Normalization
+from oasis_server.checkpoint.random_init import build_random_model
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.losses import LOSS_KINDS, LossKind, oasis_loss
 from oasis_server.model.oasis import OASIS, OasisOutput
