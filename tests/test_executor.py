@@ -10,9 +10,9 @@ import pytest
 
 from oasis_client import se3
 from oasis_client.executor import Chunk, ChunkExecutor, Command, Contribution, Hold
-from oasis_client.robots.base import RobotConfig, SafetyConfig
+from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
-from oasis_client.safety import Safety
+from oasis_client.safety import Safety, SafetyConfig
 
 HZ = 20.0
 DT = 1.0 / HZ

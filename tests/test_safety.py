@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from oasis_client import se3
-from oasis_client.robots.base import SafetyConfig
+from oasis_client.safety import SafetyConfig
 from oasis_client.safety import Safety, Watchdog
 
 CONFIG = SafetyConfig(

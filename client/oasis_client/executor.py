@@ -12,14 +12,14 @@ actions. Every command passes :meth:`Safety.clamp`; anything doubtful becomes a 
 Camera frames older than ``safety.max_frame_age_s`` hold the arm too (:meth:`ChunkExecutor.stale_frames`): such a
 frame is not sent, and no chunk answering a frame from before that hold is taken.
 
-Runner loop (one tick)::
+Runner loop (one tick; ``runner.EpisodeRunner`` is the real one)::
 
     obs = robot.get_observation(); now = time.monotonic()
     for msg, received_at in new_chunk_messages: executor.add_chunk(Chunk.from_message(msg, received_at), now)
     out = executor.tick(now, obs.pose, obs.gripper, obs.frames_captured_at)
     robot.send_target(out.pose, out.gripper) if isinstance(out, Command) else robot.hold(out.reason)
     if executor.wants_observation(now) and executor.stale_frames(obs.frames_captured_at, now) is None:
-        executor.observation_sent(client.send_obs(obs), now)
+        executor.observation_sent(client.send(obs.images, obs.state, t=obs.timestamp), now)
 """
 
 from __future__ import annotations
@@ -33,8 +33,7 @@ from typing import Any, Literal
 import numpy as np
 
 from oasis_client import se3
-from oasis_client.robots.base import SafetyConfig
-from oasis_client.safety import Safety, SafetyEvent, Watchdog
+from oasis_client.safety import Safety, SafetyConfig, SafetyEvent, Watchdog
 
 Mode = Literal["stream", "sync", "ensemble"]
 MODES: tuple[str, ...] = ("stream", "sync", "ensemble")

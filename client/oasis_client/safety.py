@@ -7,17 +7,30 @@ so the log (and Rerun) can say why the arm did not do what the policy asked.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
 from oasis_client import se3
-from oasis_client.robots.base import SafetyConfig
 
 # Gripper commands are binarised here: 0 = open, 1 = closed; anything at or above this counts as "close".
 GRIPPER_CLOSE_THRESHOLD = 0.5
 TRAJECTORY_DIM = 6
+
+
+@dataclass
+class SafetyConfig:
+    """Limits applied to every command before it reaches the arm."""
+
+    max_step_translation_m: float = 0.02  # per control tick
+    max_step_rotation_rad: float = 0.15  # per control tick
+    workspace_min: list[float] = field(default_factory=lambda: [-1.0, -1.0, 0.0])  # base frame, metres
+    workspace_max: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
+    gripper_debounce_ticks: int = 3  # a gripper change must persist this many ticks
+    watchdog_s: float = 0.5  # no fresh chunk within this window -> hold
+    # A camera frame older than this holds the arm and is not sent: two periods of a 30 fps camera, plus read jitter.
+    max_frame_age_s: float = 0.1
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ from typing import Any, Protocol, TypeVar
 import numpy as np
 
 from oasis_client.cameras import Frame
+from oasis_client.safety import SafetyConfig
 from oasis_client.config_types import check_types
 
 
@@ -37,20 +38,6 @@ class CameraConfig:
     extrinsic: list[list[float]] | None = None  # 4x4 base_from_camera (OpenCV camera axes: x right, y down, z forward)
     device: str | int | None = None  # OpenCV index / path for real cameras; None for simulated ones
     reconnect: bool = False  # reopen the device when it stops delivering (the arm holds meanwhile)
-
-
-@dataclass
-class SafetyConfig:
-    """Limits applied to every command before it reaches the arm."""
-
-    max_step_translation_m: float = 0.02  # per control tick
-    max_step_rotation_rad: float = 0.15  # per control tick
-    workspace_min: list[float] = field(default_factory=lambda: [-1.0, -1.0, 0.0])  # base frame, metres
-    workspace_max: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
-    gripper_debounce_ticks: int = 3  # a gripper change must persist this many ticks
-    watchdog_s: float = 0.5  # no fresh chunk within this window -> hold
-    # A camera frame older than this holds the arm and is not sent: two periods of a 30 fps camera, plus read jitter.
-    max_frame_age_s: float = 0.1
 
 
 @dataclass
