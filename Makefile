@@ -5,11 +5,12 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 OPENPI_VENV ?= .venv-openpi
 
-.PHONY: help venv demo test test-fast bench clean
+.PHONY: help venv demo lint test clean
 
 help:
 	@echo "make demo   start the server and the mock robot together"
 	@echo "make test   install everything and run the test suite"
+	@echo "make lint   ruff: lint and format check (configured in pyproject.toml)"
 
 # Exact versions: requirements-torch.txt (which the server image installs too), then requirements-test.txt;
 # pyproject.toml declares ranges (bring your own CUDA build of torch).
@@ -28,6 +29,10 @@ $(OPENPI_VENV)/.installed:
 	$(PYTHON) -m venv $(OPENPI_VENV)
 	$(OPENPI_VENV)/bin/python -m pip install -q openpi-client==0.1.2 typing_extensions
 	touch $@
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 test: $(VENV)/.installed $(OPENPI_VENV)/.installed
 	OASIS_OPENPI_PYTHON=$(OPENPI_VENV)/bin/python $(PY) -m pytest -q

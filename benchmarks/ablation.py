@@ -23,11 +23,11 @@ import tempfile
 from pathlib import Path
 
 import torch
+
 from oasis_client.executor import MODES
 from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
 from oasis_client.robots.mock_eval import format_table
-
 from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.policy import Policy
 from oasis_server.train.evaluate import evaluate_with_baselines
@@ -45,11 +45,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=30, help="closed-loop episodes per policy")
     parser.add_argument("--seed", type=int, default=900_000, help="first evaluation scene seed (unseen in training)")
     parser.add_argument("--robot", default=str(REPO / "configs/robot/mock.yaml"), help="robot config to evaluate on")
-    parser.add_argument("--mode", choices=MODES, default="stream",
-                        help="chunk execution: stream (a chunk every tick, like oasis-robot run), sync or ensemble "
-                             "(default stream)")
+    parser.add_argument(
+        "--mode",
+        choices=MODES,
+        default="stream",
+        help="chunk execution: stream (a chunk every tick, like oasis-robot run), sync or ensemble (default stream)",
+    )
     parser.add_argument("--work", help="directory for the training state (default: a temporary one)")
-    parser.add_argument("--oasis", metavar="CKPT", help="OASIS as this checkpoint of the same recipe, not trained again")
+    parser.add_argument(
+        "--oasis", metavar="CKPT", help="OASIS as this checkpoint of the same recipe, not trained again"
+    )
     args = parser.parse_args(argv)
 
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="oasis-ablation-"))
@@ -65,8 +70,10 @@ def main(argv: list[str] | None = None) -> int:
         policies["OASIS"] = Policy.from_checkpoint(args.oasis, device="cpu", dtype="float32")
         train_meta = load_checkpoint(args.oasis).train
         if train_meta.get("dataset") != Path(base.dataset).name or train_meta.get("steps") != base.steps:
-            parser.error(f"--oasis {args.oasis} was not trained by this recipe (dataset {train_meta.get('dataset')}, "
-                         f"{train_meta.get('steps')} steps)")
+            parser.error(
+                f"--oasis {args.oasis} was not trained by this recipe (dataset {train_meta.get('dataset')}, "
+                f"{train_meta.get('steps')} steps)"
+            )
         notes.append(f"OASIS: {args.oasis}, final loss {train_meta.get('final_loss', float('nan')):.4f}")
     for label, variant in VARIANTS.items():
         if label in policies:
@@ -83,9 +90,11 @@ def main(argv: list[str] | None = None) -> int:
 
     robot = MockRobot(RobotConfig.from_yaml(args.robot), seed=args.seed)
     results = evaluate_with_baselines(robot, policies, args.episodes, args.seed, mode=args.mode)
-    print(f"closed-loop success, {args.episodes} unseen episodes from seed {args.seed} ({args.mode} execution), "
-          f"both variants trained {base.pointing_steps + base.steps} steps ({base.pointing_steps} of them "
-          f"OASIS's pointing stage) on {base.dataset}")
+    print(
+        f"closed-loop success, {args.episodes} unseen episodes from seed {args.seed} ({args.mode} execution), "
+        f"both variants trained {base.pointing_steps + base.steps} steps ({base.pointing_steps} of them "
+        f"OASIS's pointing stage) on {base.dataset}"
+    )
     print(format_table(results))
     print("\n".join(notes))
     return 0

@@ -122,7 +122,7 @@ class ChunkFeeder:
         served = 0
         while not self._stop.is_set():
             with self._cond:
-                self._cond.wait_for(lambda: self._stop.is_set() or self._seq > served, timeout=1.0)
+                self._cond.wait_for(lambda: self._stop.is_set() or self._seq > served, timeout=1.0)  # noqa: B023 (called here)
                 obs, seq = self._latest, self._seq
             if self._stop.is_set() or obs is None or seq == served:
                 continue
@@ -223,8 +223,10 @@ def main() -> None:
     config = RobotConfig.from_yaml(args.config)
     hz = config.control_hz
 
-    print(f"executor benchmark: {hz:g} Hz, {args.seconds:g} s per loop, mode {args.mode}, "
-          f"simulated latency {args.latency_ms:g} ms, spin {args.spin_ms:g} ms")
+    print(
+        f"executor benchmark: {hz:g} Hz, {args.seconds:g} s per loop, mode {args.mode}, "
+        f"simulated latency {args.latency_ms:g} ms, spin {args.spin_ms:g} ms"
+    )
     bare = bare_sleep_loop(hz, args.seconds)
     result = executor_loop(config, args.mode, args.seconds, args.latency_ms / 1000, args.spin_ms / 1000)
 
@@ -238,10 +240,14 @@ def main() -> None:
     tracking = np.asarray(result["tracking"]) * 1000
     step_mm = 2 * math.pi * CIRCLE_HZ * CIRCLE_RADIUS / hz * 1000
     if tracking.size:
-        print(f"  command vs reference path        mean {tracking.mean():.2f} mm, "
-              f"p99 {np.percentile(tracking, 99):.2f} mm (one step = {step_mm:.1f} mm)")
-    print(f"  ticks {result['ticks']} (overruns skipped {result['skipped']}), chunks accepted {result['accepted']}, "
-          f"dropped {result['dropped']}, holds {result['holds']}")
+        print(
+            f"  command vs reference path        mean {tracking.mean():.2f} mm, "
+            f"p99 {np.percentile(tracking, 99):.2f} mm (one step = {step_mm:.1f} mm)"
+        )
+    print(
+        f"  ticks {result['ticks']} (overruns skipped {result['skipped']}), chunks accepted {result['accepted']}, "
+        f"dropped {result['dropped']}, holds {result['holds']}"
+    )
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 Latency (random weights built on the fly, batch 1 and batch 4): the bare `OASIS.forward` on ready tensors
 is the baseline measured in the same process, interleaved call by call with `Policy.infer` (which adds
 resize, normalisation, tokenisation and postprocessing), reported as a ratio to it. On a shared machine use
-`--threads 1`: two intra-op threads stall whenever another process holds the second core. Memory: oasis-base built on the meta device (no RAM, no init):
+`--threads 1`: two intra-op threads stall whenever another process holds the second core. Memory: oasis-base
+built on the meta device (no RAM, no init):
 parameters x bytes in fp32 and bf16, plus the peak of live activation tensors during a meta forward pass.
 Not a test: it prints figures and never gates on them.
 
@@ -111,8 +112,10 @@ def latency_table(cfg: OasisConfig, iterations: int, frame: int) -> None:
     torch.manual_seed(0)
     policy = Policy(OASIS(cfg), cfg, build_byte_tokenizer(), Normalization.identity(), device="cpu")
     policy.warmup(iterations=5)
-    print(f"tiny model: {cfg.name}, {policy.metadata.params / 1e6:.2f}M params, {cfg.image_size} px input, "
-          f"{frame}x{frame} camera frames, {torch.get_num_threads()} threads, {iterations} iterations")
+    print(
+        f"tiny model: {cfg.name}, {policy.metadata.params / 1e6:.2f}M params, {cfg.image_size} px input, "
+        f"{frame}x{frame} camera frames, {torch.get_num_threads()} threads, {iterations} iterations"
+    )
     print(f"{'batch':>5s} {'path':38s} {'p50 ms':>8s} {'p90 ms':>8s} {'per item':>9s} {'x forward':>10s}")
     for batch_size in (1, 4):
         batch = observations(cfg, batch_size, frame)
@@ -123,13 +126,17 @@ def latency_table(cfg: OasisConfig, iterations: int, frame: int) -> None:
             with torch.inference_mode():
                 policy.model(*tensors)
 
-        forward, infer = time_interleaved([bare_forward, lambda: policy.infer(batch)], iterations)
+        forward, infer = time_interleaved([bare_forward, lambda: policy.infer(batch)], iterations)  # noqa: B023 (timed here)
         base_p50, base_p90 = percentiles(forward)
         p50, p90 = percentiles(infer)
-        print(f"{batch_size:5d} {'OASIS.forward (baseline)':38s} {base_p50:8.2f} {base_p90:8.2f} "
-              f"{base_p50 / batch_size:9.2f} {1.0:10.2f}")
-        print(f"{batch_size:5d} {'Policy.infer (encode-predict-decode)':38s} {p50:8.2f} {p90:8.2f} "
-              f"{p50 / batch_size:9.2f} {p50 / base_p50:10.2f}")
+        print(
+            f"{batch_size:5d} {'OASIS.forward (baseline)':38s} {base_p50:8.2f} {base_p90:8.2f} "
+            f"{base_p50 / batch_size:9.2f} {1.0:10.2f}"
+        )
+        print(
+            f"{batch_size:5d} {'Policy.infer (encode-predict-decode)':38s} {p50:8.2f} {p90:8.2f} "
+            f"{p50 / batch_size:9.2f} {p50 / base_p50:10.2f}"
+        )
 
 
 def memory_table(cfg: OasisConfig) -> None:
@@ -141,8 +148,10 @@ def memory_table(cfg: OasisConfig) -> None:
     for dtype in (torch.float32, torch.bfloat16):
         weights = params * torch.finfo(dtype).bits // 8
         acts = meta_activation_peak(cfg, dtype)
-        print(f"{str(dtype).removeprefix('torch.'):8s} {weights / 2**30:12.2f} {acts / 2**30:16.3f} "
-              f"{(weights + acts) / 2**30:10.2f}")
+        print(
+            f"{str(dtype).removeprefix('torch.'):8s} {weights / 2**30:12.2f} {acts / 2**30:16.3f} "
+            f"{(weights + acts) / 2**30:10.2f}"
+        )
 
 
 def main() -> None:

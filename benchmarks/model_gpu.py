@@ -58,8 +58,11 @@ def model_inputs(cfg: OasisConfig, batch: int, prompt_tokens: int, dtype: torch.
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=str(CONFIGS / "oasis-base.yaml"))
-    parser.add_argument("--modes", default="eager,max-autotune",
-                        help="comma list: eager and torch.compile modes (reduce-overhead, max-autotune, ...)")
+    parser.add_argument(
+        "--modes",
+        default="eager,max-autotune",
+        help="comma list: eager and torch.compile modes (reduce-overhead, max-autotune, ...)",
+    )
     parser.add_argument("--iterations", type=int, default=100)
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--batch", type=int, default=1)
@@ -76,9 +79,11 @@ def main() -> int:
     policy = Policy(model, cfg, build_byte_tokenizer(), Normalization.identity(), device="cuda", dtype="bfloat16")
     weights_gib = torch.cuda.memory_allocated() / 2**30
     inputs = model_inputs(cfg, args.batch, args.prompt_tokens, policy.dtype)
-    print(f"{torch.cuda.get_device_name()} | torch {torch.__version__} | {cfg.name} "
-          f"{policy.metadata.params / 1e9:.3f}B params, bf16 weights {weights_gib:.2f} GiB | batch {args.batch}, "
-          f"{args.prompt_tokens} prompt tokens, {args.iterations} iterations")
+    print(
+        f"{torch.cuda.get_device_name()} | torch {torch.__version__} | {cfg.name} "
+        f"{policy.metadata.params / 1e9:.3f}B params, bf16 weights {weights_gib:.2f} GiB | batch {args.batch}, "
+        f"{args.prompt_tokens} prompt tokens, {args.iterations} iterations"
+    )
     print(f"{'path':34s} {'compile s':>9s} {'p50 ms':>8s} {'p99 ms':>8s} {'x eager':>8s} {'peak GiB':>9s}")
 
     eager_p50 = None
@@ -117,8 +122,10 @@ def main() -> int:
     p50, p99 = np.percentile(samples, 50), np.percentile(samples, 99)
     ratio = f"{p50 / eager_p50:8.2f}" if eager_p50 else f"{'-':>8s}"
     tokens = len(policy.prompt(obs.instruction))
-    print(f"{'Policy.infer eager':34s} {'-':>9s} {p50:8.2f} {p99:8.2f} {ratio} "
-          f"{torch.cuda.max_memory_allocated() / 2**30:9.2f}")
+    print(
+        f"{'Policy.infer eager':34s} {'-':>9s} {p50:8.2f} {p99:8.2f} {ratio} "
+        f"{torch.cuda.max_memory_allocated() / 2**30:9.2f}"
+    )
     print(f"(Policy.infer uses the byte-level test tokenizer: {tokens} prompt tokens, not Qwen's ~56)")
     return 0
 

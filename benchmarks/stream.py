@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from oasis_client.connection import ChunkArrival, StreamClient
 
 CAMERAS = ["front", "wrist"]

@@ -25,8 +25,9 @@ import urllib.request
 from typing import TYPE_CHECKING
 
 import numpy as np
-from oasis_client.connection import PolicyClient, StreamClient
 from stream import FixedDelayPolicy  # benchmarks/ is this script's directory
+
+from oasis_client.connection import PolicyClient, StreamClient
 
 if TYPE_CHECKING:
     from oasis_server.policy import PolicyLike

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 import websockets.asyncio.server
 import websockets.sync.client
+
 from oasis_client import wire
 
 CAMERAS = ["front", "wrist"]

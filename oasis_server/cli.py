@@ -44,7 +44,8 @@ def _ckpt_parser() -> argparse.ArgumentParser:
     )
     upstream.add_argument("--config", required=True, help="model config YAML, e.g. configs/model/oasis-base.yaml")
     upstream.add_argument(
-        "--vlm", required=True,
+        "--vlm",
+        required=True,
         help="Prismatic prism-qwen25-extra-dinosiglip-224px+0_5b directory: HF layout (model.safetensors) "
         "or native layout (checkpoints/latest-checkpoint.pt)",
     )
@@ -88,9 +89,18 @@ def ckpt_main(argv: list[str] | None = None) -> int:
             print(format_breakdown(param_breakdown(OasisConfig.from_yaml(args.config))))
         elif args.command == "import":
             report = import_upstream(
-                args.config, args.out, vlm=args.vlm, da3=args.da3, dino=args.dino, siglip=args.siglip,
-                tokenizer=args.tokenizer, lora=args.lora, heads=args.heads, stats=args.stats,
-                dataset=args.dataset, seed=args.seed,
+                args.config,
+                args.out,
+                vlm=args.vlm,
+                da3=args.da3,
+                dino=args.dino,
+                siglip=args.siglip,
+                tokenizer=args.tokenizer,
+                lora=args.lora,
+                heads=args.heads,
+                stats=args.stats,
+                dataset=args.dataset,
+                seed=args.seed,
             )
             print(report.summary())
     except (CheckpointError, FileNotFoundError, ValueError, yaml.YAMLError) as exc:
@@ -101,6 +111,7 @@ def ckpt_main(argv: list[str] | None = None) -> int:
 def _fail(prog: str, exc: Exception) -> int:
     """A user's mistake (a file, a config value, a dataset) as one line on stderr; exit status 2."""
     import yaml
+
     from oasis_client.config_types import yaml_error_line
 
     if isinstance(exc, FileNotFoundError) and exc.filename:
@@ -162,7 +173,6 @@ def _serve_parser() -> argparse.ArgumentParser:
 def _open_viz(sink: RerunSink) -> InferenceViz:
     """One visualiser for the whole process, in a fresh recording whose id every hello announces."""
     from oasis_client.viz import new_recording_id
-
     from oasis_server.viz import InferenceViz
 
     try:
@@ -248,8 +258,8 @@ def serve_main(argv: list[str] | None = None) -> int:
         log.info(
             "oasis-serve: ready at ws://%s/v1/stream (openpi: ws://%s/) model %s (%d params, sha256 %s) "
             "device %s dtype %s%s",
-            base, base, meta.name, meta.params, meta.sha256[:12], policy.device, str(policy.dtype).removeprefix("torch."),
-            _describe_viz(viz),
+            base, base, meta.name, meta.params, meta.sha256[:12], policy.device,
+            str(policy.dtype).removeprefix("torch."), _describe_viz(viz),
         )  # fmt: skip
 
     try:
@@ -281,30 +291,44 @@ def _train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--pretrain-dataset", help="dataset the first --pretrain-steps steps sample (a curriculum)")
     parser.add_argument("--pretrain-steps", type=int, help="steps on --pretrain-dataset before --dataset (default 0)")
     parser.add_argument("--pointing-robot", help="mock robot config whose scenes a first pointing stage renders")
-    parser.add_argument("--pointing-steps", type=int,
-                        help="steps of that stage, the trajectory put at the named block, before any other (default 0)")
+    parser.add_argument(
+        "--pointing-steps",
+        type=int,
+        help="steps of that stage, the trajectory put at the named block, before any other (default 0)",
+    )
     parser.add_argument("--pointing-scenes", type=int, help="scenes it renders (default 1500)")
     parser.add_argument("--pointing-until", type=float, metavar="SHARE",
                         help="end that stage early once its held-out scenes are pointed at right this often "
                         "(checked every 250 steps; default 0: all its steps)")  # fmt: skip
     parser.add_argument("--resume", action="store_true", default=None, help="continue from the saved training state")
-    parser.add_argument("--batch-size", type=int,
-                        help="samples per optimizer step, split across torchrun's processes (default 32)")
+    parser.add_argument(
+        "--batch-size", type=int, help="samples per optimizer step, split across torchrun's processes (default 32)"
+    )
     parser.add_argument("--lr", type=float, help="peak learning rate (default 2e-4)")
     parser.add_argument("--warmup-steps", type=int, help="linear warm-up steps (default 5%% of --steps)")
     parser.add_argument("--seed", type=int, help="weight-init and data-order seed (default 0)")
     parser.add_argument("--save-every", type=int, help="save the training state every N steps (default 500)")
     parser.add_argument("--action-frame", choices=["ee", "base"], help="frame of the relative actions (default ee)")
-    parser.add_argument("--pose-source", choices=["state", "action"],
-                        help="poses the actions are derived from: measured state (default) or the action column")
-    parser.add_argument("--camera-map", nargs="+", metavar="MODEL=DATASET",
-                        help="the dataset camera that feeds a model camera of another name, e.g. "
-                        "--camera-map third_person=front wrist=hand (default: the same names)")
-    parser.add_argument("--extrinsic", metavar="FILE",
-                        help="JSON file with the trajectory camera's pose in the robot base frame (base_from_camera: "
-                        "metres, OpenCV camera axes x right, y down, z forward), a 4x4 matrix row by row, "
-                        "[[r11, r12, r13, tx], [r21, r22, r23, ty], [r31, r32, r33, tz], [0, 0, 0, 1]], or "
-                        "{\"extrinsic\": that matrix}; for datasets without camera.extrinsic, and over it")
+    parser.add_argument(
+        "--pose-source",
+        choices=["state", "action"],
+        help="poses the actions are derived from: measured state (default) or the action column",
+    )
+    parser.add_argument(
+        "--camera-map",
+        nargs="+",
+        metavar="MODEL=DATASET",
+        help="the dataset camera that feeds a model camera of another name, e.g. "
+        "--camera-map third_person=front wrist=hand (default: the same names)",
+    )
+    parser.add_argument(
+        "--extrinsic",
+        metavar="FILE",
+        help="JSON file with the trajectory camera's pose in the robot base frame (base_from_camera: "
+        "metres, OpenCV camera axes x right, y down, z forward), a 4x4 matrix row by row, "
+        "[[r11, r12, r13, tx], [r21, r22, r23, ty], [r31, r32, r33, tz], [0, 0, 0, 1]], or "
+        '{"extrinsic": that matrix}; for datasets without camera.extrinsic, and over it',
+    )
     parser.add_argument("--init", help="checkpoint to fine-tune (e.g. from oasis-ckpt import): LoRA on the VLM")
     parser.add_argument("--lora-rank", type=int, help="LoRA rank with --init (default 16)")
     parser.add_argument("--threads", type=int, help="torch CPU threads")

@@ -17,9 +17,9 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 import torch.nn.functional as F
-from oasis_client import se3
 from tokenizers import Tokenizer
 
+from oasis_client import se3
 from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
@@ -108,20 +108,26 @@ class Normalizer(Protocol):
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    """"auto" = the first CUDA device when there is one, else the CPU."""
+    """ "auto" = the first CUDA device when there is one, else the CPU."""
     if str(device) == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
 
 
 def resolve_dtype(dtype: str | torch.dtype, device: torch.device) -> torch.dtype:
-    """"auto" = bf16 on CUDA (as upstream serves), fp32 on CPU (bf16 matmuls are slow there)."""
+    """ "auto" = bf16 on CUDA (as upstream serves), fp32 on CPU (bf16 matmuls are slow there)."""
     if dtype == "auto":
         return torch.bfloat16 if device.type == "cuda" else torch.float32
     if isinstance(dtype, torch.dtype):
         return dtype
-    names = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
-             "float16": torch.float16, "fp16": torch.float16}
+    names = {
+        "float32": torch.float32,
+        "fp32": torch.float32,
+        "bfloat16": torch.bfloat16,
+        "bf16": torch.bfloat16,
+        "float16": torch.float16,
+        "fp16": torch.float16,
+    }
     if dtype not in names:
         raise ValueError(f"unknown dtype {dtype!r}; use one of auto, {', '.join(names)}")
     return names[dtype]
@@ -190,8 +196,9 @@ class Policy:
         self._forward = torch.compile(self.model, mode=compile_mode) if compile_mode else self.model
         self.tokenizer = tokenizer
         self.normalization = normalization
-        self.action_space = dict(action_space or {"frame": "ee", "rotation": "axis_angle",
-                                                  "gripper": {"open": 0.0, "close": 1.0}})
+        self.action_space = dict(
+            action_space or {"frame": "ee", "rotation": "axis_angle", "gripper": {"open": 0.0, "close": 1.0}}
+        )
         if self.action_space.get("frame") not in ("ee", "base"):
             raise ValueError(f"action_space.frame must be 'ee' or 'base', got {self.action_space.get('frame')!r}")
         pad = tokenizer.token_to_id(END_OF_TEXT)
@@ -217,15 +224,28 @@ class Policy:
         )
 
     @classmethod
-    def from_checkpoint(cls, path: str | PathLike[str], device: str | torch.device = "auto",
-                        dtype: str | torch.dtype = "auto", compile_mode: str | None = None) -> Policy:
+    def from_checkpoint(
+        cls,
+        path: str | PathLike[str],
+        device: str | torch.device = "auto",
+        dtype: str | torch.dtype = "auto",
+        compile_mode: str | None = None,
+    ) -> Policy:
         """Load and validate a checkpoint (oasis_server.checkpoint.format), then serve it on `device` in `dtype`."""
         resolved = resolve_device(device)
         ckpt = load_checkpoint(path, device=resolved)
         return cls(
-            ckpt.model, ckpt.config, tokenizer_from_json(ckpt.tokenizer_json), ckpt.normalization,
-            action_space=ckpt.action_space, cameras=ckpt.cameras, sha256=ckpt.sha256, name=ckpt.name,
-            device=resolved, dtype=dtype, compile_mode=compile_mode,
+            ckpt.model,
+            ckpt.config,
+            tokenizer_from_json(ckpt.tokenizer_json),
+            ckpt.normalization,
+            action_space=ckpt.action_space,
+            cameras=ckpt.cameras,
+            sha256=ckpt.sha256,
+            name=ckpt.name,
+            device=resolved,
+            dtype=dtype,
+            compile_mode=compile_mode,
         )
 
     @property
@@ -273,8 +293,14 @@ class Policy:
         end = time.perf_counter()
         pre_ms, model_ms, post_ms = (ready - start) * 1e3, (done - ready) * 1e3, (end - done) * 1e3
         return [
-            PolicyOutput(actions=raw_actions[i], trajectory=trajectory[i].astype(np.float32), targets=targets[i],
-                         preprocess_ms=pre_ms, model_ms=model_ms, postprocess_ms=post_ms)
+            PolicyOutput(
+                actions=raw_actions[i],
+                trajectory=trajectory[i].astype(np.float32),
+                targets=targets[i],
+                preprocess_ms=pre_ms,
+                model_ms=model_ms,
+                postprocess_ms=post_ms,
+            )
             for i in range(len(batch))
         ]
 
@@ -303,10 +329,13 @@ class Policy:
         for i, obs in enumerate(batch):
             missing = [c for c in self.config.cameras if c not in obs.images]
             if missing:
-                raise ValueError(f"observation {i}: missing camera {missing[0]!r} (has {sorted(obs.images)}; "
-                                 f"the model needs {self.config.cameras})")
-            frames.append(torch.stack([resize_image(_check_image(c, obs.images[c], i), size)
-                                       for c in self.config.cameras]))
+                raise ValueError(
+                    f"observation {i}: missing camera {missing[0]!r} (has {sorted(obs.images)}; "
+                    f"the model needs {self.config.cameras})"
+                )
+            frames.append(
+                torch.stack([resize_image(_check_image(c, obs.images[c], i), size) for c in self.config.cameras])
+            )
         pixels = torch.stack(frames).to(self.device, non_blocking=True).float().div_(255.0)  # (B, V, 3, S, S)
         vlm_pixels, depth_pixels = (x.to(self.dtype) for x in self._tower_inputs(pixels))
 

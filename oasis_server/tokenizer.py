@@ -96,8 +96,9 @@ def prompt_ids(tok: Tokenizer, instruction: str, style: str = "prismatic") -> li
     ids = tok.encode(prompt_text(instruction, style), add_special_tokens=True).ids
     start = tok.token_to_id(IM_START)
     if start is None or not ids or ids[0] != start:
-        raise ValueError(f"tokenizer does not start the prompt with {IM_START}: it lacks the Qwen special tokens "
-                         "or adds a BOS token")
+        raise ValueError(
+            f"tokenizer does not start the prompt with {IM_START}: it lacks the Qwen special tokens or adds a BOS token"
+        )
     return ids
 
 

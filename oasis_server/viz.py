@@ -113,9 +113,7 @@ def default_blueprint(image_names: list[str], trajectory_camera: str | None) -> 
 class InferenceViz(BackgroundLogger):
     """Logs one entry per inference into a private recording; ``log`` never blocks (``dropped`` counts refusals)."""
 
-    def __init__(
-        self, sink: RerunSink, recording_id: str, app_id: str = "oasis", *, queue_size: int = 8
-    ) -> None:
+    def __init__(self, sink: RerunSink, recording_id: str, app_id: str = "oasis", *, queue_size: int = 8) -> None:
         self._image_names: list[str] | None = None
         self._camera_transform: bytes | None = None
         self._pinhole: tuple[bytes, int, int] | None = None

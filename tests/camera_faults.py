@@ -11,6 +11,7 @@ import threading
 import time
 
 import numpy as np
+
 from oasis_client.cameras import CameraError, Frame, _ThreadedCamera
 
 FAULTS = {"freeze": {"frozen": True}, "die": {"dead": True}, "late": {"lag_s": 0.5}}

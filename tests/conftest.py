@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import pytest
 import websockets.sync.client
+
 from oasis_client import wire
 
 REPO = Path(__file__).resolve().parents[1]

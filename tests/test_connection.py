@@ -12,11 +12,12 @@ from typing import Any
 import numpy as np
 import pytest
 import websockets.asyncio.server
-from oasis_client import wire
-from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, StreamClient, stream_url
 from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Response
+
+from oasis_client import wire
+from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, StreamClient, stream_url
 
 HELLO = wire.ServerHello(
     server="scripted", model={"name": "m", "sha256": "0" * 64, "params": 0}, chunk_size=8, state_dim=7, action_dim=7,

@@ -491,8 +491,14 @@ def test_stream_gripper_is_the_vote_of_every_live_chunk():
 
 def test_chunk_from_message_and_invalid_settings():
     message = {
-        "type": "chunk", "seq": 4, "t": 1.5, "epoch": 2, "actions": np.zeros((8, 7), np.float32),
-        "trajectory": np.zeros((8, 6), np.float32), "targets": np.ones((8, 7), np.float32), "dropped": 0,
+        "type": "chunk",
+        "seq": 4,
+        "t": 1.5,
+        "epoch": 2,
+        "actions": np.zeros((8, 7), np.float32),
+        "trajectory": np.zeros((8, 6), np.float32),
+        "targets": np.ones((8, 7), np.float32),
+        "dropped": 0,
     }
     chunk = Chunk.from_message(message, received_at=1.6)
     assert (chunk.seq, chunk.epoch, chunk.t, chunk.received_at) == (4, 2, 1.5, 1.6)

@@ -26,6 +26,8 @@ import numpy as np
 import pytest
 from camera_faults import FAULTS, FaultyCamera
 from conftest import StandInPolicy
+from test_runner import ScriptedStream, check_camera_fault, drift_x, run_camera_fault
+
 from oasis_client import cameras
 from oasis_client.connection import StreamClient
 from oasis_client.executor import ChunkExecutor, Command
@@ -34,7 +36,6 @@ from oasis_client.robots.franka import DynamicsFactor, FrankaError, FrankaRobot,
 from oasis_client.runner import EpisodeRunner, TickRecord
 from oasis_client.safety import Safety
 from oasis_client.se3 import pose_to_matrix, rotation_angle
-from test_runner import ScriptedStream, check_camera_fault, drift_x, run_camera_fault
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "franka-fr3.yaml"
 SIM_PORTS = (1337, 1338)  # robot, gripper
@@ -462,7 +463,7 @@ def test_motion_settings_slower_than_the_safety_clamp_are_refused_at_connect(fra
         assert re.search(r"translation speed limit 0\.340 m/s .* below the safety clamp's 0\.400 m/s", message)
         assert re.search(r"rotation speed limit 0\.500 rad/s .* below the safety clamp's 0\.800 rad/s", message)
         with pytest.raises(RuntimeError, match="not connected"):
-            robot.arm
+            _ = robot.arm
     finally:
         # The refused connect let the arm go: the module's robot gets it back at once.
         connect_within(franka, 15.0)
@@ -613,8 +614,13 @@ def test_a_camera_that_stops_delivering_holds_the_arm_through_the_runner(
         camera.wait_for_frame(10.0)
         run = run_camera_fault(
             lambda on_tick, status: EpisodeRunner(
-                at_home, ScriptedStream(drift_x(-0.002)), executor, "camera fault", status=status,
-                max_steps=100_000, on_tick=on_tick,
+                at_home,
+                ScriptedStream(drift_x(-0.002)),
+                executor,
+                "camera fault",
+                status=status,
+                max_steps=100_000,
+                on_tick=on_tick,
             ),  # fmt: skip
             camera,
             fault,

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import re
 
+import frame_fuzz
 import numpy as np
 import pytest
 import websockets.sync.client
-from oasis_client import wire
 
-import frame_fuzz
+from oasis_client import wire
 
 FRAMES_PER_ENDPOINT = 1000  # seeded: the same frames every run
 BATCH = 5  # native frames sent before each ping: back-to-back replies wait ~40 ms for a TCP ACK on loopback

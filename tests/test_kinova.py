@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from camera_faults import FaultyCamera
 from kortex_fake import Base_pb2, FakeClock, FakeKortex, KServerException, euler_to_rotation
+
 from oasis_client.executor import ChunkExecutor
 from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.kinova import (

@@ -10,8 +10,9 @@ from collections.abc import Iterator
 
 import pytest
 import websockets.sync.client
-from oasis_client import wire
 from websockets.exceptions import InvalidStatus
+
+from oasis_client import wire
 
 TIMEOUT_S = 1.0  # the request timeout these tests serve with
 SLACK_S = 5.0  # how much later than the timeout a close may come on a busy 2-core machine

@@ -155,8 +155,9 @@ def _padded_and_alone(model: OASIS, cfg: OasisConfig) -> tuple[OasisOutput, Oasi
 
 @pytest.mark.parametrize("instruction_queries", [False, True])
 def test_right_padding_leaves_each_prompt_unchanged(tiny_cfg: OasisConfig, instruction_queries: bool) -> None:
-    cfg = dataclasses.replace(tiny_cfg, heads=dataclasses.replace(tiny_cfg.heads,
-                                                                  instruction_queries=instruction_queries))
+    cfg = dataclasses.replace(
+        tiny_cfg, heads=dataclasses.replace(tiny_cfg.heads, instruction_queries=instruction_queries)
+    )
     torch.manual_seed(0)
     model = OASIS(cfg).eval()
     batched, alone = _padded_and_alone(model, cfg)
@@ -223,8 +224,9 @@ def test_embedding_init_std_sets_the_word_embeddings_scale(tiny_cfg: OasisConfig
 
 
 def _film_model(tiny_cfg: OasisConfig, seed: int, frozen_depth: bool = False) -> OASIS:
-    cfg = dataclasses.replace(tiny_cfg, instruction_film=True,
-                              depth=dataclasses.replace(tiny_cfg.depth, frozen=frozen_depth))
+    cfg = dataclasses.replace(
+        tiny_cfg, instruction_film=True, depth=dataclasses.replace(tiny_cfg.depth, frozen=frozen_depth)
+    )
     torch.manual_seed(seed)
     return OASIS(cfg).eval()
 
@@ -247,11 +249,14 @@ def test_instruction_film_starts_as_the_plain_model_and_then_conditions_the_patc
         for layer in model.film.maps.values():
             torch.nn.init.normal_(layer.weight, std=0.1)
         cond = [model.instruction_condition(w["input_ids"], None) for w in (x, other_words)]
-        conditioned = [model.vlm(w["vlm_pixels"], w["input_ids"], None, model.film, c)[1]
-                       for w, c in zip((x, other_words), cond)]
+        conditioned = [
+            model.vlm(w["vlm_pixels"], w["input_ids"], None, model.film, c)[1] for w, c in zip((x, other_words), cond)
+        ]
         assert not torch.allclose(conditioned[0], conditioned[1], atol=1e-3)
-        depth = [model.depth.features(x["depth_pixels"], functools.partial(model.film.modulate, "depth", cond=c))[0]
-                 for c in cond]
+        depth = [
+            model.depth.features(x["depth_pixels"], functools.partial(model.film.modulate, "depth", cond=c))[0]
+            for c in cond
+        ]
         assert not torch.allclose(depth[0], depth[1], atol=1e-3)
         # The same words in another order condition the patches otherwise (a mean word embedding would not).
         swapped = x["input_ids"].clone()
@@ -327,11 +332,14 @@ def test_resampled_pos_embed_follows_weight_updates(tiny_cfg: OasisConfig) -> No
         torch.testing.assert_close(fresh.backbone(pixels)[0][0], after)
 
 
-@pytest.mark.parametrize("taps, shapes", [
-    ("T1", [(1, 32, 32)] * 4),
-    ("T2", [(1, 2 * 256, 8), (1, 2 * 64, 16), (1, 2 * 16, 32), (1, 2 * 4, 32)]),
-    ("T3", [(1, 2 * 1024, 16)]),  # refinenet1 upsamples x2: 8x the patch grid
-])
+@pytest.mark.parametrize(
+    "taps, shapes",
+    [
+        ("T1", [(1, 32, 32)] * 4),
+        ("T2", [(1, 2 * 256, 8), (1, 2 * 64, 16), (1, 2 * 16, 32), (1, 2 * 4, 32)]),
+        ("T3", [(1, 2 * 1024, 16)]),  # refinenet1 upsamples x2: 8x the patch grid
+    ],
+)
 def test_da3_feature_taps(tiny_cfg: OasisConfig, taps: str, shapes: list[tuple[int, ...]]) -> None:
     cfg = dataclasses.replace(tiny_cfg.depth, taps=taps)
     da3 = DepthAnything3(cfg).eval()
@@ -420,6 +428,13 @@ def test_gradients_reach_every_trained_part_but_not_frozen_depth(tiny_cfg: Oasis
     out = model(**x)
     oasis_loss(out, torch.zeros(1, 8, 6), torch.zeros(1, 8, 7)).total.backward()
     assert all(p.grad is None for p in model.depth.parameters())
-    for part in (model.vlm.projector, model.vlm.llm.layers[0], model.depth_proj, model.lang_proj,
-                 model.predictor.blocks[0], model.decoder.state_proj, model.decoder.head):
+    for part in (
+        model.vlm.projector,
+        model.vlm.llm.layers[0],
+        model.depth_proj,
+        model.lang_proj,
+        model.predictor.blocks[0],
+        model.decoder.state_proj,
+        model.decoder.head,
+    ):
         assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in part.parameters())

@@ -11,9 +11,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import websockets.sync.client
-from oasis_client import wire
 from websockets.exceptions import InvalidStatus
 
+from oasis_client import wire
 from oasis_server.server.config import DROID_REFUSAL, OpenpiKeys
 
 TOKEN = "openpi-test-token"
@@ -244,8 +244,10 @@ def test_cli_serves_an_openpi_keys_file_with_the_real_model(served, tiny_checkpo
     [
         ("images: [a]\nstate: s\n", "missing 'layout' (expected a map with images (list), state, layout"),
         ("images: [a]\nstate: s\nlayout: oasis\nspeed: 2\n", "unknown key 'speed' (expected a map"),
-        ("- a\n- b\n", "expected a map with images (list), state, layout (oasis|libero) and optionally prompt, "
-                       "got list"),
+        (
+            "- a\n- b\n",
+            "expected a map with images (list), state, layout (oasis|libero) and optionally prompt, got list",
+        ),
         ("images: a\nstate: s\nlayout: oasis\n", "'images' must be a list of keys, got str"),
         ("images: [a]\nstate: s\nlayout: droid\n", "'layout' must be one of ['oasis', 'libero'], got 'droid'"),
         ("images: [a, s]\nstate: s\nlayout: oasis\n", "each key may feed one input only"),

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from oasis_client import se3
 from PIL import Image
 
+from oasis_client import se3
 from oasis_server.checkpoint.header import file_sha256
 from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.checkpoint.random_init import init_checkpoint
@@ -39,8 +39,9 @@ def tiny_model(cfg: OasisConfig, seed: int = 0) -> OASIS:
 
 
 def make_policy(cfg: OasisConfig, normalization: Normalization | None = None, **kwargs: object) -> Policy:
-    return Policy(tiny_model(cfg), cfg, build_byte_tokenizer(), normalization or Normalization.identity(),
-                  device="cpu", **kwargs)
+    return Policy(
+        tiny_model(cfg), cfg, build_byte_tokenizer(), normalization or Normalization.identity(), device="cpu", **kwargs
+    )
 
 
 @pytest.fixture(scope="module")
@@ -103,8 +104,11 @@ def test_outputs_have_the_wire_shapes_and_timings(policy: Policy) -> None:
 
 
 def test_batch_of_n_equals_n_batches_of_one(policy: Policy) -> None:
-    batch = [observation(1), observation(2, instruction="open the top drawer and put the bowl inside"),
-             observation(3, instruction="stack")]
+    batch = [
+        observation(1),
+        observation(2, instruction="open the top drawer and put the bowl inside"),
+        observation(3, instruction="stack"),
+    ]
     together = policy.infer(batch)
     for obs, joint in zip(batch, together):
         (alone,) = policy.infer([obs])
@@ -116,13 +120,17 @@ def test_batch_of_n_equals_n_batches_of_one(policy: Policy) -> None:
 
 def test_camera_frames_of_any_size_are_resized(policy: Policy) -> None:
     big = observation(4, size=(480, 640))
-    small = Observation({c: resize_image(big.images[c], 56).permute(1, 2, 0).numpy() for c in CAMERAS},
-                        big.state, big.instruction)
+    small = Observation(
+        {c: resize_image(big.images[c], 56).permute(1, 2, 0).numpy() for c in CAMERAS}, big.state, big.instruction
+    )
     read_only = {c: img.copy() for c, img in big.images.items()}
     for img in read_only.values():
         img.flags.writeable = False  # decoded wire arrays arrive read-only
-    (a,), (b,), (c,) = policy.infer([big]), policy.infer([small]), policy.infer([Observation(read_only, big.state,
-                                                                                          big.instruction)])
+    (a,), (b,), (c,) = (
+        policy.infer([big]),
+        policy.infer([small]),
+        policy.infer([Observation(read_only, big.state, big.instruction)]),
+    )
     np.testing.assert_array_equal(a.actions, b.actions)
     np.testing.assert_array_equal(a.actions, c.actions)
     flipped_view = Observation({k: v[::-1, ::-1] for k, v in big.images.items()}, big.state, big.instruction)
@@ -186,8 +194,9 @@ def test_gripper_is_clipped_to_its_range(cfg: OasisConfig, gripper: float, clipp
 
 @pytest.mark.parametrize("frame", ["ee", "base"])
 def test_targets_compose_the_state_with_the_actions(cfg: OasisConfig, frame: str) -> None:
-    pol = make_policy(cfg, action_space={"frame": frame, "rotation": "axis_angle",
-                                         "gripper": {"open": 0.0, "close": 1.0}})
+    pol = make_policy(
+        cfg, action_space={"frame": frame, "rotation": "axis_angle", "gripper": {"open": 0.0, "close": 1.0}}
+    )
     set_constant_actions(pol, np.array([0.2, -0.1, 0.3, 0.4, -0.2, 0.1, 1.0]))  # identity stats: raw units
     obs = observation(8)
     (out,) = pol.infer([obs])
@@ -209,8 +218,10 @@ def test_bad_observations_raise_value_errors_that_name_the_problem(policy: Polic
         (Observation({"third_person": obs.images["third_person"]}, obs.state, "x"), "missing camera 'wrist'"),
         (Observation(obs.images, obs.state[:6], "x"), r"state must have shape \(7,\), got \(6,\)"),
         (Observation(obs.images, np.full(7, np.nan, np.float32), "x"), "non-finite"),
-        (Observation({**obs.images, "wrist": obs.images["wrist"].astype(np.float32)}, obs.state, "x"),
-         "image 'wrist' must be an HxWx3 uint8"),
+        (
+            Observation({**obs.images, "wrist": obs.images["wrist"].astype(np.float32)}, obs.state, "x"),
+            "image 'wrist' must be an HxWx3 uint8",
+        ),
         (Observation({**obs.images, "wrist": obs.images["wrist"][..., 0]}, obs.state, "x"), "HxWx3"),
         (Observation(obs.images, obs.state, None), "instruction must be a str"),  # type: ignore[arg-type]
     ]

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from oasis_client.robots.base import RobotConfig
 from oasis_client.robots.mock import MockRobot
-
 from oasis_server.checkpoint.random_init import init_checkpoint
 from oasis_server.policy import Policy
 from oasis_server.train.probe import EXPERT, expert_end_point, format_probe, main, policy_end_point, probe
@@ -48,7 +48,9 @@ def test_a_policy_is_probed_through_inference(tmp_path: Path, capsys: pytest.Cap
     assert "grounding gain" in capsys.readouterr().out
 
 
-def test_the_mock_tools_name_a_bad_checkpoint_robot_or_count(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_mock_tools_name_a_bad_checkpoint_robot_or_count(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from oasis_server.train import evaluate
 
     not_a_checkpoint = tmp_path / "notes.safetensors"
@@ -60,7 +62,11 @@ def test_the_mock_tools_name_a_bad_checkpoint_robot_or_count(tmp_path: Path, cap
         (main, ["--ckpt", str(tmp_path / "missing.safetensors")], "missing.safetensors: no such file"),
         (main, ["--ckpt", str(not_a_checkpoint)], "notes.safetensors is not a safetensors file"),
         (main, ["--ckpt", str(not_a_checkpoint), "--scenes", "0"], "--scenes must be at least 1"),
-        (evaluate.main, ["--ckpt", str(ckpt), "--robot", str(tmp_path / "no.yaml")], "--robot " + str(tmp_path / "no.yaml")),
+        (
+            evaluate.main,
+            ["--ckpt", str(ckpt), "--robot", str(tmp_path / "no.yaml")],
+            "--robot " + str(tmp_path / "no.yaml"),
+        ),
         (main, ["--ckpt", str(ckpt), "--robot", str(broken)], f"{broken}: not valid YAML: "),
         (evaluate.main, ["--episodes", "0"], "--episodes must be at least 1, got 0"),
     ]
@@ -71,8 +77,9 @@ def test_the_mock_tools_name_a_bad_checkpoint_robot_or_count(tmp_path: Path, cap
         assert message in capsys.readouterr().err
 
 
-def test_the_mock_tools_name_a_wrong_typed_value_in_one_line(tmp_path: Path,
-                                                             capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_mock_tools_name_a_wrong_typed_value_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from oasis_server.train import evaluate
 
     ckpt = init_checkpoint(REPO / "configs/model/oasis-tiny-mock.yaml", tmp_path / "random.safetensors", seed=0)

@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+
 from oasis_client import se3
 from oasis_client.record import record_episodes
 from oasis_client.recording import DatasetWriter
 from oasis_client.robots.base import CameraConfig, RobotConfig
 from oasis_client.robots.mock import MockRobot
-
 from oasis_server.train.dataset import DatasetError, DemonstrationDataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -105,7 +105,10 @@ def test_reader_reads_back_exactly_what_the_writer_wrote(tmp_path: Path) -> None
     assert np.allclose(ds.states, np.stack(written["state"]), atol=1e-6)
     assert np.allclose(ds.commanded, np.stack(written["action"]), atol=1e-6)
     assert [ds.instruction(i) for i in (0, 5, 9)] == [
-        "put the red block in the bowl", "push the blue block to the left", "put the red block in the bowl"]
+        "put the red block in the bowl",
+        "push the blue block to the left",
+        "put the red block in the bowl",
+    ]
     assert np.allclose(ds.extrinsic, _extrinsic())
     assert ds.episode_seeds() == [100, 102]
     sample = ds[6]
@@ -354,7 +357,7 @@ def test_tasks_per_scene_records_each_scene_with_different_instructions_from_one
     single = record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "single", seed=500, progress=False)
     assert single.episodes == 1 and list(DemonstrationDataset(tmp_path / "single").tasks.values()) == instructions[:1]
     # ... and the episodes of one scene start from the same frame: only the instruction tells them apart.
-    for name, frames in ds.images.items():
+    for frames in ds.images.values():
         np.testing.assert_array_equal(frames[starts[1]], frames[starts[0]])
         np.testing.assert_array_equal(frames[starts[2]], frames[starts[0]])
     np.testing.assert_array_equal(ds.states[starts[0]], ds.states[starts[1]])

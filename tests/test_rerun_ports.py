@@ -8,6 +8,7 @@ import contextlib
 import socket
 
 import pytest
+
 from oasis_client.viz import ExecutionViz, RerunSink, add_rerun_argument, new_recording_id, rerun_sink
 
 pytest.importorskip("rerun")

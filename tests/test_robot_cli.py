@@ -12,8 +12,9 @@ import sys
 import threading
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -183,7 +184,14 @@ def test_token_from_the_environment_is_sent_and_a_wrong_one_is_a_clean_error(sta
     with standin_server(token="s3cret") as server:
         refused = run_cli("run", "--server", address(server), "--robot", "mock", "--token", "wrong", "--max-steps", "5")
         accepted = run_cli(
-            "run", "--server", address(server), "--robot", "mock", "--max-steps", "10", env=cli_env(OASIS_TOKEN="s3cret")
+            "run",
+            "--server",
+            address(server),
+            "--robot",
+            "mock",
+            "--max-steps",
+            "10",
+            env=cli_env(OASIS_TOKEN="s3cret"),
         )
     assert_clean_error(refused, r"refused the connection: HTTP 40[13].*--token or OASIS_TOKEN")
     assert accepted.returncode == 0, accepted.stderr
@@ -256,7 +264,9 @@ def test_a_server_down_at_the_episode_boundary_is_waited_for_and_the_next_episod
         )  # fmt: skip
         cli.wait_for_line(r"episode 1: first command")
         first.stop(signal.SIGKILL)  # mid-episode 1: the outage runs past its end
-    cli.wait_for_line(r"episode 2: the server is down: the arm holds while the client reconnects \(waiting up to 240 s\)")
+    cli.wait_for_line(
+        r"episode 2: the server is down: the arm holds while the client reconnects \(waiting up to 240 s\)"
+    )
     # Longer than the 10 s that used to end the run here (exit 2, "reset not acknowledged within 10.0 s").
     assert not cli.exits_within(12.0), cli.stderr()
     with served(tiny_checkpoint, "--rate-hz", "10", "--port", str(port)) as second:
@@ -271,7 +281,9 @@ def test_a_server_down_at_the_episode_boundary_is_waited_for_and_the_next_episod
     back = re.search(r"episode 2: the server is back after ([\d.]+) s", stderr)
     assert back and float(back.group(1)) > 12.0, stderr
     # In order: the wait, the server back, then the first command of episode 2 (nothing moved the arm before).
-    order = [stderr.index(text) for text in ("episode 2: the server is down", back.group(0), "episode 2: first command")]
+    order = [
+        stderr.index(text) for text in ("episode 2: the server is down", back.group(0), "episode 2: first command")
+    ]
     assert order == sorted(order), stderr
 
 
@@ -379,7 +391,9 @@ def test_cameras_the_model_cannot_take_are_refused(standin_server: Any) -> None:
 
 def test_record_writes_a_dataset_and_refuses_to_overwrite_it(tmp_path: Path) -> None:
     out = tmp_path / "demos"
-    result = run_cli("record", "--robot", "mock", "--expert", "--out", str(out), "--episodes", "1", "--seed", "0", "--quiet")
+    result = run_cli(
+        "record", "--robot", "mock", "--expert", "--out", str(out), "--episodes", "1", "--seed", "0", "--quiet"
+    )
     assert result.returncode == 0, result.stderr
     assert re.search(r"^recorded 1 episodes on 1 scenes \(\d+ frames", result.stdout, re.M), result.stdout
     info = json.loads((out / "meta" / "info.json").read_text())

@@ -84,7 +84,9 @@ class TickLog:
             self.records.append(record)
             self.cond.notify_all()
 
-    def wait_for(self, predicate: Callable[[list[TickRecord]], bool], what: str, timeout_s: float = DEADLINE_S) -> list[TickRecord]:
+    def wait_for(
+        self, predicate: Callable[[list[TickRecord]], bool], what: str, timeout_s: float = DEADLINE_S
+    ) -> list[TickRecord]:
         with self.cond:
             assert self.cond.wait_for(lambda: predicate(self.records), timeout_s), f"never saw {what}"
             return list(self.records)
@@ -261,7 +263,9 @@ def test_runner_feeds_chunks_commands_every_tick_and_sends_mapped_frames() -> No
     assert stream.instructions == [robot.instruction]
     seq, t, images, state = stream.frames[-1]
     assert set(images) == {"third_person", "wrist"}
-    assert images["third_person"].shape == (112, 112, 3) and images["third_person"].dtype == np.uint8  # the mock renders 112 px
+    assert (
+        images["third_person"].shape == (112, 112, 3) and images["third_person"].dtype == np.uint8
+    )  # the mock renders 112 px
     assert state.dtype == np.float32 and state.shape == (7,)
     # The arm really moved along +x (the sim ran in real time under the commands), and ended holding.
     assert robot.get_observation(render=False).pose[0, 3] > start_x + 0.05
@@ -452,7 +456,9 @@ def watching(logger_name: str) -> Iterator[LogWatch]:
         logger.setLevel(level)
 
 
-def test_a_server_down_as_the_episode_starts_is_waited_for_with_the_arm_still(served: Any, tiny_checkpoint: Path) -> None:
+def test_a_server_down_as_the_episode_starts_is_waited_for_with_the_arm_still(
+    served: Any, tiny_checkpoint: Path
+) -> None:
     port = free_port()  # the server is not up yet: the client keeps trying its port
     robot = RecordingMock(mock_config(), seed=6)
     ticks = TickLog()

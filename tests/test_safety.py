@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from oasis_client import se3
-from oasis_client.safety import SafetyConfig
-from oasis_client.safety import Safety, Watchdog
+from oasis_client.safety import Safety, SafetyConfig, Watchdog
 
 CONFIG = SafetyConfig(
     max_step_translation_m=0.02,

@@ -150,8 +150,9 @@ def test_unwrap_rotvec_leaves_rotations_near_the_center_alone(rotvec: np.ndarray
 
 def test_mean_rotation_of_rotations_about_one_axis_is_their_middle() -> None:
     rots = se3.so3_exp(np.array([[0.0, 0.0, a] for a in (2.6, 3.0, -2.9)]))  # -2.9 is 3.383 the other way
-    np.testing.assert_allclose(se3.rotation_angle(se3.mean_rotation(rots).T @ se3.so3_exp(np.array([0, 0, 2.994]))),
-                               0.0, atol=2e-3)
+    np.testing.assert_allclose(
+        se3.rotation_angle(se3.mean_rotation(rots).T @ se3.so3_exp(np.array([0, 0, 2.994]))), 0.0, atol=2e-3
+    )
 
 
 def test_fold_rotvec_folds_a_half_turn_that_went_through_float32() -> None:
@@ -280,9 +281,7 @@ def test_world_to_camera(base_from_camera: np.ndarray, sequence: np.ndarray) -> 
     rot_bc, t_bc = base_from_camera[:3, :3], base_from_camera[:3, 3]
     np.testing.assert_allclose(in_camera[:, :3, 3], (sequence[:, :3, 3] - t_bc) @ rot_bc, atol=1e-10)
     # End-effector-frame actions do not depend on the frame the poses are expressed in.
-    np.testing.assert_allclose(
-        se3.relative_actions(in_camera, "ee"), se3.relative_actions(sequence, "ee"), atol=1e-8
-    )
+    np.testing.assert_allclose(se3.relative_actions(in_camera, "ee"), se3.relative_actions(sequence, "ee"), atol=1e-8)
 
 
 def test_opencv_camera_axes() -> None:

@@ -19,8 +19,9 @@ import msgpack
 import numpy as np
 import pytest
 import websockets.sync.client
-from oasis_client import wire
 from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+from oasis_client import wire
 
 TOKEN = "s3cret-token"
 

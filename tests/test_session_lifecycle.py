@@ -16,10 +16,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-from oasis_client import wire
 from websockets.client import ClientProtocol
 from websockets.frames import Frame, Opcode
 from websockets.uri import parse_uri
+
+from oasis_client import wire
 
 MAX_SESSIONS = 2  # few slots, so a leaked one shows at once as `busy` for the next client
 BURST = 33  # one more ping than the server queues for a client before it stops reading its frames

@@ -17,19 +17,19 @@ import pytest
 import safetensors.torch
 import torch
 import yaml
+
 from oasis_client import se3
 from oasis_client.record import RECORDER_VERSION
 from oasis_client.recording import DatasetWriter
 from oasis_client.robots.base import CameraConfig, RobotConfig
 from oasis_client.robots.mock import MockRobot
 from oasis_client.robots.mock_eval import EXPERT, ZERO, format_table, run_expert_episode, run_zero_action_episode
-
 from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.policy import Observation, Policy
 from oasis_server.tokenizer import tokenizer_from_json
+from oasis_server.train import trainer
 from oasis_server.train.dataset import MIN_RANGE, DemonstrationDataset
 from oasis_server.train.evaluate import evaluate
-from oasis_server.train import trainer
 from oasis_server.train.lora import LoRALinear, apply_lora, merge_lora
 from oasis_server.train.trainer import (
     OasisWithoutTrajectory,
@@ -273,8 +273,9 @@ def test_resume_from_a_mid_run_state_matches_the_uninterrupted_run(
     train(_config(synthetic_dataset, tiny_config, full, steps=4, shift_pixels=1), progress=False)
 
     cut = tmp_path / "cut" / "model.safetensors"
-    _train_until_a_crash_after_step_2(_config(synthetic_dataset, tiny_config, cut, steps=4, shift_pixels=1),
-                                      monkeypatch)
+    _train_until_a_crash_after_step_2(
+        _config(synthetic_dataset, tiny_config, cut, steps=4, shift_pixels=1), monkeypatch
+    )
     assert json.loads(train_state_paths(cut)[1].read_text())["step"] == 2 and not cut.exists()
     resumed = train(_config(synthetic_dataset, tiny_config, cut, steps=4, shift_pixels=1, resume=True), progress=False)
     assert [h[0] for h in resumed.history] == [1, 2, 3, 4]
@@ -299,7 +300,10 @@ def pretrain_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_a_curriculum_trains_on_the_pretraining_dataset_first_and_resumes_inside_it(
-    synthetic_dataset: Path, pretrain_dataset: Path, tiny_config: Path, tmp_path: Path,
+    synthetic_dataset: Path,
+    pretrain_dataset: Path,
+    tiny_config: Path,
+    tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     kw = dict(steps=5, pretrain_dataset=str(pretrain_dataset), pretrain_steps=3)
@@ -415,8 +419,9 @@ def test_oasis_train_cli_records_trains_and_resumes(tmp_path: Path, tiny_config:
     assert load_checkpoint(out).train["dataset_seeds"] == [77, 78]
 
 
-def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp_path: Path,
-                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from oasis_server.train.recipe import load_recipe, prepare_dataset
 
     recipe = {"dataset": str(tmp_path / "demos"), "model_config": "c.yaml", "out": "m.safetensors",
@@ -438,11 +443,17 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
     two_blocks = yaml.safe_load((REPO / "configs/robot/mock.yaml").read_text())
     two_blocks["adapter"]["blocks_per_scene"] = [2, 2]
     (tmp_path / "mock2.yaml").write_text(yaml.safe_dump(two_blocks))
-    with pytest.raises(ValueError, match=r"demos was recorded with other settings than .*mock2.yaml has "
-                                         r"\(blocks_per_scene\): delete it"):
+    with pytest.raises(
+        ValueError,
+        match=r"demos was recorded with other settings than .*mock2.yaml has "
+        r"\(blocks_per_scene\): delete it",
+    ):
         prepare_dataset(cfg.dataset, dataclasses.replace(record, robot=str(tmp_path / "mock2.yaml")), progress=False)
-    with pytest.raises(ValueError, match=r"demos was recorded with other record: settings than the recipe's "
-                                         r"\(hover_noise_m\): delete it"):
+    with pytest.raises(
+        ValueError,
+        match=r"demos was recorded with other record: settings than the recipe's "
+        r"\(hover_noise_m\): delete it",
+    ):
         prepare_dataset(cfg.dataset, dataclasses.replace(record, hover_noise_m=0.03), progress=False)
     with pytest.raises(ValueError, match=r"other record: settings than the recipe's \(family_weights\)"):
         prepare_dataset(cfg.dataset, dataclasses.replace(record, family_weights={"stack": 2}), progress=False)
@@ -451,8 +462,11 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(tmp
     assert meta["oasis"]["recording"]["recorder"] == RECORDER_VERSION
     meta["oasis"]["recording"].pop("recorder")  # as an older recorder wrote it
     info.write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match=rf"demos was recorded by an older recorder \(version 1, this one is "
-                                         rf"{RECORDER_VERSION}\) .*: delete it"):
+    with pytest.raises(
+        ValueError,
+        match=rf"demos was recorded by an older recorder \(version 1, this one is "
+        rf"{RECORDER_VERSION}\) .*: delete it",
+    ):
         prepare_dataset(cfg.dataset, record, progress=False)
     # oasis-train says so in one line and exits 2, like any other usage error.
     from oasis_server.cli import train_main
@@ -490,7 +504,8 @@ def test_recipe_pretrain_block_records_its_own_dataset_first(tmp_path: Path) -> 
     pre = DemonstrationDataset(cfg.pretrain_dataset, load_images=False)
     assert sorted(t.split()[0] for t in pre.tasks.values()) == ["push", "put"]
     assert json.loads((Path(cfg.pretrain_dataset) / "meta/info.json").read_text())["oasis"]["robot_settings"][
-        "blocks_per_scene"] == [1, 1]
+        "blocks_per_scene"
+    ] == [1, 1]
     assert DemonstrationDataset(cfg.dataset, load_images=False).episode_seeds() == [5, 5]
     path.write_text(yaml.safe_dump({**recipe, "pretrain": {**recipe["pretrain"], "epochs": 2}}))
     with pytest.raises(ValueError, match="pretrain: a mapping of dataset, steps and record"):
@@ -501,9 +516,16 @@ def test_recipe_pretrain_block_records_its_own_dataset_first(tmp_path: Path) -> 
 
 
 def test_a_recipe_under_torchrun_records_once_and_trains_on_both_ranks(tiny_config: Path, tmp_path: Path) -> None:
-    recipe = {"dataset": str(tmp_path / "demos"), "model_config": str(tiny_config), "out": str(tmp_path / "m.safetensors"),
-              "steps": 3, "batch_size": 2, "threads": 1, "save_every": 0,
-              "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 5, "image_size": 28}}
+    recipe = {
+        "dataset": str(tmp_path / "demos"),
+        "model_config": str(tiny_config),
+        "out": str(tmp_path / "m.safetensors"),
+        "steps": 3,
+        "batch_size": 2,
+        "threads": 1,
+        "save_every": 0,
+        "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 5, "image_size": 28},
+    }
     path = tmp_path / "recipe.yaml"
     path.write_text(yaml.safe_dump(recipe))
     torchrun = Path(sys.executable).with_name("torchrun")
@@ -517,7 +539,9 @@ def test_a_recipe_under_torchrun_records_once_and_trains_on_both_ranks(tiny_conf
     assert load_checkpoint(tmp_path / "m.safetensors").train["steps"] == 3
 
 
-def test_ctrl_c_stops_oasis_train_with_a_resume_hint(synthetic_dataset: Path, tiny_config: Path, tmp_path: Path) -> None:
+def test_ctrl_c_stops_oasis_train_with_a_resume_hint(
+    synthetic_dataset: Path, tiny_config: Path, tmp_path: Path
+) -> None:
     exe = Path(sys.executable).with_name("oasis-train")
     cmd = [str(exe), "--dataset", str(synthetic_dataset), "--config", str(tiny_config), "--out",
            str(tmp_path / "m.safetensors"), "--steps", "100000", "--batch-size", "2", "--threads", "1"]  # fmt: skip
@@ -543,7 +567,10 @@ def test_oasis_train_cli_names_missing_options(capsys: pytest.CaptureFixture[str
     from oasis_server.cli import train_main
 
     assert train_main(["--dataset", "somewhere"]) == 2
-    assert capsys.readouterr().err == "oasis-train: error: missing --config, --out (on the command line or in the recipe)\n"
+    assert (
+        capsys.readouterr().err
+        == "oasis-train: error: missing --config, --out (on the command line or in the recipe)\n"
+    )
 
 
 def test_a_model_trained_from_scratch_reads_its_tasks_word_by_word() -> None:
@@ -574,7 +601,6 @@ def test_a_model_trained_from_scratch_reads_its_tasks_word_by_word() -> None:
 
 def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it(tiny_config: Path) -> None:
     from oasis_client.robots.mock_scene import MockTask
-
     from oasis_server.model.config import OasisConfig
     from oasis_server.tokenizer import build_word_tokenizer
     from oasis_server.train import pointing
@@ -619,7 +645,6 @@ def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it
 def test_carry_frames_hold_the_block_to_stack_and_name_the_one_to_stack_it_on(tiny_config: Path) -> None:
     from oasis_client.robots.mock_expert import CARRY_HEIGHT
     from oasis_client.robots.mock_scene import MockTask
-
     from oasis_server.model.config import OasisConfig
     from oasis_server.tokenizer import build_word_tokenizer
     from oasis_server.train import pointing
@@ -654,8 +679,13 @@ def test_carry_frames_hold_the_block_to_stack_and_name_the_one_to_stack_it_on(ti
         robot.reset(task="put_in_bowl", seed=seed)
         camera_from_base = np.linalg.inv(robot.camera_pose("cam_high"))
         for row in range((carried[i - 1] + 1) if i else 0, carried[i] + 1):
-            asked = MockTask.from_instruction(re.search(r"(put|push|stack) the \w+ block (in the bowl|to the \w+|on "
-                                                        r"the \w+ block)", words.decode(samples.prompts[row]))[0])
+            asked = MockTask.from_instruction(
+                re.search(
+                    r"(put|push|stack) the \w+ block (in the bowl|to the \w+|on "
+                    r"the \w+ block)",
+                    words.decode(samples.prompts[row]),
+                )[0]
+            )
             if asked.family != "stack":
                 assert int(samples.target_patch[row]) == -1
                 continue
@@ -840,11 +870,19 @@ def test_oasis_train_feeds_the_model_dataset_cameras_of_other_names_through_came
 
     # Without the map the model's third_person is not in the dataset; the map written the wrong way round, and
     # no extrinsic for a dataset that has none: each one line, exit 2.
-    for extra, message in [([], r"camera\(s\) \['third_person'\] not in the dataset \(it has \['front', 'wrist'\]\)"),
-                           (["--camera-map", "front=third_person"], r"names \['front'\], which are not cameras of "
-                                                                     r"the model \(it takes \['third_person', 'wrist'\]\)"),
-                           (["--camera-map", "third_person=front"], r"camera 'front' has no recorded extrinsic: "
-                                                                     r"pass one \(--extrinsic FILE\)")]:  # fmt: skip
+    for extra, message in [
+        ([], r"camera\(s\) \['third_person'\] not in the dataset \(it has \['front', 'wrist'\]\)"),
+        (
+            ["--camera-map", "front=third_person"],
+            r"names \['front'\], which are not cameras of "
+            r"the model \(it takes \['third_person', 'wrist'\]\)",
+        ),
+        (
+            ["--camera-map", "third_person=front"],
+            r"camera 'front' has no recorded extrinsic: "
+            r"pass one \(--extrinsic FILE\)",
+        ),
+    ]:
         assert train_main(base + extra) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and re.search(message, err), err

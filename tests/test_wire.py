@@ -5,15 +5,15 @@ from __future__ import annotations
 import math
 import tracemalloc
 
+import frame_fuzz
 import msgpack
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
-
-import frame_fuzz
 
 
 def ndarray_map(data: bytes, dtype: str, shape: list[int], key_type: type = bytes) -> dict:

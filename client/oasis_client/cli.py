@@ -67,8 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--server", required=True, metavar="ws://HOST:PORT", help="oasis-serve address")
     run.add_argument("--robot", required=True, choices=ROBOTS)
     run.add_argument("--config", help="robot config YAML (default: configs/robot/<robot's file>)")
-    run.add_argument("--instruction", help="the task (the mock: an instruction or a family; default: the "
-                     "families in turn, each on a fresh scene)")
+    run.add_argument(
+        "--instruction",
+        help="the task (the mock: an instruction or a family; default: the families in turn, each on a fresh scene)",
+    )
     run.add_argument("--mode", choices=MODES, default="stream", help="chunk execution (default stream)")
     run.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
     run.add_argument("--seed", type=int, default=0, help="mock scene seed; episode i uses seed + i (default 0)")
@@ -113,13 +115,25 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--tasks-per-scene", type=int, default=1, metavar="K",
                         help="record each scene K times with K different tasks of its family, from the same start "
                         "pose, so the instruction is what tells them apart (default 1)")  # fmt: skip
-    record.add_argument("--family-weight", action="append", default=[], metavar="FAMILY=N",
-                        help="record N scenes of FAMILY per scene of each other family (repeatable; default 1 each)")
-    record.add_argument("--workers", type=int, default=1,
-                        help="record scenes in this many processes; the dataset is the same (default 1)")
-    record.add_argument("--video", action="store_true",
-                        help="store the cameras as MP4 video features (LeRobot's usual layout; lossy, smaller) "
-                        "instead of lossless PNG images in the parquet files")
+    record.add_argument(
+        "--family-weight",
+        action="append",
+        default=[],
+        metavar="FAMILY=N",
+        help="record N scenes of FAMILY per scene of each other family (repeatable; default 1 each)",
+    )
+    record.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="record scenes in this many processes; the dataset is the same (default 1)",
+    )
+    record.add_argument(
+        "--video",
+        action="store_true",
+        help="store the cameras as MP4 video features (LeRobot's usual layout; lossy, smaller) "
+        "instead of lossless PNG images in the parquet files",
+    )
     record.set_defaults(func=record_command)
     return parser
 
@@ -367,7 +381,9 @@ def run_command(args: argparse.Namespace) -> int:
                 for server_name, robot_name in cameras.items() if robot_name in robot_extrinsics
             },
         )  # fmt: skip
-        stream = StreamClient(args.server, token=token, client_hello=client_hello, connect_timeout_s=args.connect_timeout)
+        stream = StreamClient(
+            args.server, token=token, client_hello=client_hello, connect_timeout_s=args.connect_timeout
+        )
         stack.callback(_close_stream, stream)
         stream.start()
         try:
@@ -472,7 +488,9 @@ def mock_success_table(args: argparse.Namespace, summaries: Sequence[EpisodeSumm
     expert = baselines[EXPERT]
     if [r.instruction for r in expert] != [s.instruction for s in summaries]:
         raise CliError("the baselines drew other tasks than the run did (the mock is not deterministic per seed)")
-    served = [EpisodeResult(r.seed, r.family, r.instruction, bool(s.success), s.steps) for r, s in zip(expert, summaries)]
+    served = [
+        EpisodeResult(r.seed, r.family, r.instruction, bool(s.success), s.steps) for r, s in zip(expert, summaries)
+    ]
     return format_table({policy: served, **baselines})
 
 
@@ -536,9 +554,18 @@ def record_command(args: argparse.Namespace) -> int:
         raise CliError(f"bad mock robot config: {e}") from None
     try:
         summary = record_episodes(
-            robot, args.episodes, args.out, args.seed, fps=args.fps, progress=not args.quiet, noise_m=args.noise,
-            hover_noise_m=args.hover_noise, tasks_per_scene=args.tasks_per_scene, family_weights=weights,
-            workers=args.workers, video=args.video,
+            robot,
+            args.episodes,
+            args.out,
+            args.seed,
+            fps=args.fps,
+            progress=not args.quiet,
+            noise_m=args.noise,
+            hover_noise_m=args.hover_noise,
+            tasks_per_scene=args.tasks_per_scene,
+            family_weights=weights,
+            workers=args.workers,
+            video=args.video,
         )
     except (FileExistsError, ValueError, ImportError, RuntimeError) as e:  # RuntimeError: no MP4 writer here
         raise CliError(str(e)) from None

@@ -247,9 +247,7 @@ class BackgroundLogger:
     Subclasses enqueue ``(kind, args)`` with :meth:`submit` and implement ``_write_<kind>(rec, *args)``.
     """
 
-    def __init__(
-        self, sink: RerunSink, recording_id: str, app_id: str, *, queue_size: int, thread_name: str
-    ) -> None:
+    def __init__(self, sink: RerunSink, recording_id: str, app_id: str, *, queue_size: int, thread_name: str) -> None:
         if not sink.enabled:
             raise ValueError("Rerun sink is 'off': construct no visualiser at all, so logging costs nothing")
         if queue_size < 1:

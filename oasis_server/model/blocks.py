@@ -10,8 +10,9 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def rope_tables(length: int, head_dim: int, theta: float, device: torch.device,
-                dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+def rope_tables(
+    length: int, head_dim: int, theta: float, device: torch.device, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor]:
     """cos, sin of shape (length, head_dim) for positions 0..length-1 (half-split layout, as Llama/Qwen)."""
     inv_freq = 1.0 / theta ** (torch.arange(0, head_dim, 2, device=device, dtype=torch.float32) / head_dim)
     angles = torch.arange(length, device=device, dtype=torch.float32)[:, None] * inv_freq[None]
@@ -59,9 +60,13 @@ class Attention(nn.Module):
         self.kv = nn.Linear(dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
-                context_mask: torch.Tensor | None = None,
-                rope: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        context: torch.Tensor | None = None,
+        context_mask: torch.Tensor | None = None,
+        rope: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         b, n, d = x.shape
         source = x if context is None else context
         q = self.q(x).unflatten(-1, (self.num_heads, -1)).transpose(1, 2)  # (B, h, N, hd)
@@ -95,8 +100,13 @@ class QueryBlock(nn.Module):
         self.norm3 = nn.LayerNorm(dim)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor, context_mask: torch.Tensor | None,
-                rope: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        context: torch.Tensor,
+        context_mask: torch.Tensor | None,
+        rope: tuple[torch.Tensor, torch.Tensor],
+    ) -> torch.Tensor:
         """x (B, H, D) queries; context (B, L, D); context_mask (B, L) bool or None (all valid)."""
         x = x + self.self_attn(self.norm1(x), rope=rope)
         x = x + self.cross_attn(self.norm2(x), self.norm_context(context), context_mask)
@@ -106,8 +116,9 @@ class QueryBlock(nn.Module):
 class QueryTransformer(nn.Module):
     """H learnable queries refined by blocks against a context, then a linear head per query."""
 
-    def __init__(self, num_queries: int, dim: int, num_heads: int, layers: int, mlp_ratio: float,
-                 out_dim: int, rope_theta: float) -> None:
+    def __init__(
+        self, num_queries: int, dim: int, num_heads: int, layers: int, mlp_ratio: float, out_dim: int, rope_theta: float
+    ) -> None:
         super().__init__()
         self.rope_theta = rope_theta
         self.head_dim = dim // num_heads
@@ -116,8 +127,9 @@ class QueryTransformer(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.head = nn.Linear(dim, out_dim)
 
-    def forward(self, context: torch.Tensor, context_mask: torch.Tensor | None = None,
-                query_offset: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, context: torch.Tensor, context_mask: torch.Tensor | None = None, query_offset: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """context (B, L, D) -> (head output (B, H, out_dim), hidden states (B, H, D)).
 
         ``query_offset`` (B, D), if given, is added to every query before the first block."""

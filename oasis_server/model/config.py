@@ -52,16 +52,30 @@ class VisionTowerConfig:
 
 def _dino_l_reg4() -> VisionTowerConfig:
     return VisionTowerConfig(
-        embed_dim=1024, depth=24, num_heads=16, mlp_ratio=4.0, init_values=1e-5, reg_tokens=4,
-        no_embed_class=True, mean=list(DINO_MEAN_BF16), std=list(DINO_STD_BF16),
+        embed_dim=1024,
+        depth=24,
+        num_heads=16,
+        mlp_ratio=4.0,
+        init_values=1e-5,
+        reg_tokens=4,
+        no_embed_class=True,
+        mean=list(DINO_MEAN_BF16),
+        std=list(DINO_STD_BF16),
         timm_id="vit_large_patch14_reg4_dinov2.lvd142m",
     )
 
 
 def _siglip_so400m() -> VisionTowerConfig:
     return VisionTowerConfig(
-        embed_dim=1152, depth=27, num_heads=16, mlp_ratio=3.7362, class_token=False, global_pool="map",
-        mean=[0.5, 0.5, 0.5], std=[0.5, 0.5, 0.5], timm_id="vit_so400m_patch14_siglip_224.webli",
+        embed_dim=1152,
+        depth=27,
+        num_heads=16,
+        mlp_ratio=3.7362,
+        class_token=False,
+        global_pool="map",
+        mean=[0.5, 0.5, 0.5],
+        std=[0.5, 0.5, 0.5],
+        timm_id="vit_so400m_patch14_siglip_224.webli",
     )
 
 

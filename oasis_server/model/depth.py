@@ -168,8 +168,9 @@ class FusionBlock(nn.Module):
         self.resConfUnit2 = ResidualConvUnit(features)
         self.out_conv = nn.Conv2d(features, features, 1)
 
-    def forward(self, top: torch.Tensor, lateral: torch.Tensor | None = None,
-                size: tuple[int, int] | None = None) -> torch.Tensor:
+    def forward(
+        self, top: torch.Tensor, lateral: torch.Tensor | None = None, size: tuple[int, int] | None = None
+    ) -> torch.Tensor:
         if lateral is not None:
             top = top + self.resConfUnit1(lateral)
         top = self.resConfUnit2(top)
@@ -188,12 +189,14 @@ class DPTHead(nn.Module):
         self.patch_size = cfg.patch_size
         c, f = cfg.out_channels, cfg.features
         self.projects = nn.ModuleList(nn.Conv2d(cfg.embed_dim, oc, 1) for oc in c)
-        self.resize_layers = nn.ModuleList([
-            nn.ConvTranspose2d(c[0], c[0], kernel_size=4, stride=4),  # x4
-            nn.ConvTranspose2d(c[1], c[1], kernel_size=2, stride=2),  # x2
-            nn.Identity(),  # x1
-            nn.Conv2d(c[3], c[3], 3, stride=2, padding=1),  # /2
-        ])
+        self.resize_layers = nn.ModuleList(
+            [
+                nn.ConvTranspose2d(c[0], c[0], kernel_size=4, stride=4),  # x4
+                nn.ConvTranspose2d(c[1], c[1], kernel_size=2, stride=2),  # x2
+                nn.Identity(),  # x1
+                nn.Conv2d(c[3], c[3], 3, stride=2, padding=1),  # /2
+            ]
+        )
         scratch = nn.Module()
         for i, oc in enumerate(c, start=1):
             setattr(scratch, f"layer{i}_rn", nn.Conv2d(oc, f, 3, padding=1, bias=False))
@@ -224,8 +227,9 @@ class DPTHead(nn.Module):
     def predict(self, fused: torch.Tensor, grid_h: int, grid_w: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Fused map -> (depth, sky), each (B', H, W) at grid x patch_size."""
         out = self.scratch.output_conv1(fused)
-        out = F.interpolate(out, size=(grid_h * self.patch_size, grid_w * self.patch_size), mode="bilinear",
-                            align_corners=True)
+        out = F.interpolate(
+            out, size=(grid_h * self.patch_size, grid_w * self.patch_size), mode="bilinear", align_corners=True
+        )
         depth = torch.exp(self.scratch.output_conv2(out)).squeeze(1)
         sky = torch.relu(self.scratch.sky_output_conv2(out)).squeeze(1)
         return depth, sky
@@ -242,7 +246,9 @@ class DepthAnything3(nn.Module):
         self.head = DPTHead(cfg)
         # Channel width of each tensor `features` returns.
         self.tap_dims: list[int] = {
-            "T1": [cfg.embed_dim] * len(cfg.out_layers), "T2": list(cfg.out_channels), "T3": [cfg.features],
+            "T1": [cfg.embed_dim] * len(cfg.out_layers),
+            "T2": list(cfg.out_channels),
+            "T3": [cfg.features],
         }[cfg.taps]
 
     def features(self, pixels: torch.Tensor,

@@ -13,7 +13,6 @@ import torch
 
 from .oasis import OasisOutput
 
-
 LossKind = Literal["l1", "mse"]
 LOSS_KINDS: tuple[str, ...] = get_args(LossKind)
 
@@ -24,8 +23,9 @@ class LossParts(NamedTuple):
     actions: torch.Tensor
 
 
-def chunk_loss(pred: torch.Tensor, target: torch.Tensor, kind: LossKind = "l1",
-               scale: torch.Tensor | None = None) -> torch.Tensor:
+def chunk_loss(
+    pred: torch.Tensor, target: torch.Tensor, kind: LossKind = "l1", scale: torch.Tensor | None = None
+) -> torch.Tensor:
     """(1/H) sum_h ||target_h - pred_h||_1 (or its squared L2 norm): summed over a step's dims, averaged over
     steps and batch. ``scale`` (per dim) divides the errors first."""
     if pred.shape != target.shape:
@@ -40,8 +40,14 @@ def chunk_loss(pred: torch.Tensor, target: torch.Tensor, kind: LossKind = "l1",
     raise ValueError(f"loss must be one of {LOSS_KINDS}, got {kind!r}")
 
 
-def oasis_loss(out: OasisOutput, traj_target: torch.Tensor, action_target: torch.Tensor,
-               lam: float = 0.1, kind: LossKind = "l1", traj_scale: torch.Tensor | None = None) -> LossParts:
+def oasis_loss(
+    out: OasisOutput,
+    traj_target: torch.Tensor,
+    action_target: torch.Tensor,
+    lam: float = 0.1,
+    kind: LossKind = "l1",
+    traj_scale: torch.Tensor | None = None,
+) -> LossParts:
     """traj_target (B, H, 6) camera-frame poses; action_target (B, H, 7) normalised actions + gripper.
 
     ``traj_scale`` (6,) puts the trajectory's metres and radians in units like the normalised actions' (the

@@ -51,8 +51,9 @@ class ActionDecoder(QueryTransformer):
 
     def __init__(self, cfg: OasisConfig) -> None:
         h = cfg.heads
-        super().__init__(h.chunk_size, h.hidden_dim, h.num_heads, h.decoder_layers, h.mlp_ratio, h.action_dim,
-                         h.rope_theta)
+        super().__init__(
+            h.chunk_size, h.hidden_dim, h.num_heads, h.decoder_layers, h.mlp_ratio, h.action_dim, h.rope_theta
+        )
         self.state_proj = nn.Linear(h.state_dim, h.hidden_dim)  # the paper's linear state embedding
 
     def decode(self, traj_hidden: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -71,9 +72,7 @@ class OASIS(nn.Module):
         self.depth = DepthAnything3(cfg.depth)
         if cfg.depth.frozen:
             self.depth.requires_grad_(False)
-        self.depth_proj = nn.ModuleList(
-            TokenProjector(c, cfg.depth.proj_hidden or c, d) for c in self.depth.tap_dims
-        )
+        self.depth_proj = nn.ModuleList(TokenProjector(c, cfg.depth.proj_hidden or c, d) for c in self.depth.tap_dims)
         self.film = None
         if cfg.instruction_film:
             dims = {"featurizer": cfg.featurizer.embed_dim, "fused_featurizer": cfg.fused_featurizer.embed_dim}
@@ -83,13 +82,19 @@ class OASIS(nn.Module):
         self.lang_proj = nn.Linear(cfg.llm.hidden_size, d)
         self.vis_proj = nn.Linear(cfg.llm.hidden_size, d)
         h = cfg.heads
-        self.predictor = QueryTransformer(h.chunk_size, d, h.num_heads, h.predictor_layers, h.mlp_ratio,
-                                          TRAJECTORY_DIM, h.rope_theta)
+        self.predictor = QueryTransformer(
+            h.chunk_size, d, h.num_heads, h.predictor_layers, h.mlp_ratio, TRAJECTORY_DIM, h.rope_theta
+        )
         self.predictor_state_proj = nn.Linear(h.state_dim, d) if h.state_queries else None
         self.decoder = ActionDecoder(cfg)
 
-    def encode(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
-               attention_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def encode(
+        self,
+        vlm_pixels: torch.Tensor,
+        depth_pixels: torch.Tensor,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """-> h3D (B, T + V*N + N_d, D) and its key mask (B, L) bool (None when nothing is padded)."""
         cond = None if self.film is None else self.instruction_condition(input_ids, attention_mask)
         h_l, h_v = self.vlm(vlm_pixels, input_ids, attention_mask, self.film, cond)
@@ -122,8 +127,14 @@ class OASIS(nn.Module):
             return None
         return masked_mean(h3d[:, :prompt_len], None if keep is None else keep[:, :prompt_len])
 
-    def forward(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
-                attention_mask: torch.Tensor | None, state: torch.Tensor) -> OasisOutput:
+    def forward(
+        self,
+        vlm_pixels: torch.Tensor,
+        depth_pixels: torch.Tensor,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None,
+        state: torch.Tensor,
+    ) -> OasisOutput:
         """vlm_pixels (B, V, 6, S, S); depth_pixels (B, V_d, 3, S, S); input_ids / attention_mask (B, T)
         (mask None = no padding); state (B, 7) normalised."""
         h3d, keep = self.encode(vlm_pixels, depth_pixels, input_ids, attention_mask)

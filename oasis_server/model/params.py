@@ -37,16 +37,25 @@ def build_on_meta(cfg: OasisConfig) -> OASIS:
 def param_breakdown(cfg: OasisConfig) -> list[ParamRow]:
     """Rows of the paper's 'Full parameter breakdown of OASIS' table, plus the total."""
     model = build_on_meta(cfg)
-    decoder_stack = [model.decoder.queries, *model.decoder.blocks.parameters(), *model.decoder.norm.parameters(),
-                     *model.decoder.head.parameters()]
+    decoder_stack = [
+        model.decoder.queries,
+        *model.decoder.blocks.parameters(),
+        *model.decoder.norm.parameters(),
+        *model.decoder.head.parameters(),
+    ]
     heads = _count(model.predictor) + sum(p.numel() for p in decoder_stack)
     projections = _count(model.depth_proj, model.lang_proj, model.vis_proj, model.decoder.state_proj)
     rows = [
         ParamRow("DA3METRIC-LARGE", _count(model.depth), 0.35, 0.35, "backbone + DPT head, frozen"),
         ParamRow("VLM (Qwen2.5-0.5B)", _count(model.vlm), 1.30, 1.25, "paper counts LoRA; merged ~1.25B"),
         ParamRow("Trajectory predictor + action decoder", heads, 0.07, 0.07),
-        ParamRow("Linear projections + state embedding", projections, 0.01, 0.01,
-                 "depth-tap MLPs, h_l/h_v projections, state"),
+        ParamRow(
+            "Linear projections + state embedding",
+            projections,
+            0.01,
+            0.01,
+            "depth-tap MLPs, h_l/h_v projections, state",
+        ),
     ]
     total = _count(model)
     if total != sum(r.params for r in rows):

@@ -23,10 +23,18 @@ def build_tower(cfg: VisionTowerConfig, image_size: int) -> VisionTransformer:
     """The timm ViT with the constructor args of `cfg.timm_id` (`num_classes=0`), random init but for 2-D
     sin-cos position embeddings (:func:`sincos_2d`) on the patches."""
     tower = VisionTransformer(
-        img_size=image_size, patch_size=cfg.patch_size, embed_dim=cfg.embed_dim, depth=cfg.depth,
-        num_heads=cfg.num_heads, mlp_ratio=cfg.mlp_ratio, init_values=cfg.init_values,
-        class_token=cfg.class_token, reg_tokens=cfg.reg_tokens, no_embed_class=cfg.no_embed_class,
-        global_pool=cfg.global_pool, num_classes=0,
+        img_size=image_size,
+        patch_size=cfg.patch_size,
+        embed_dim=cfg.embed_dim,
+        depth=cfg.depth,
+        num_heads=cfg.num_heads,
+        mlp_ratio=cfg.mlp_ratio,
+        init_values=cfg.init_values,
+        class_token=cfg.class_token,
+        reg_tokens=cfg.reg_tokens,
+        no_embed_class=cfg.no_embed_class,
+        global_pool=cfg.global_pool,
+        num_classes=0,
     )
     grid_h, grid_w = tower.patch_embed.grid_size
     with torch.no_grad():
@@ -54,11 +62,18 @@ def tower_tokens(tower: VisionTransformer, tap: int, pixels: torch.Tensor,
 
 def qwen2_config(cfg: LLMConfig) -> Qwen2Config:
     return Qwen2Config(
-        vocab_size=cfg.vocab_size, hidden_size=cfg.hidden_size, intermediate_size=cfg.intermediate_size,
-        num_hidden_layers=cfg.num_hidden_layers, num_attention_heads=cfg.num_attention_heads,
-        num_key_value_heads=cfg.num_key_value_heads, rope_theta=cfg.rope_theta, rms_norm_eps=cfg.rms_norm_eps,
-        max_position_embeddings=cfg.max_position_embeddings, tie_word_embeddings=cfg.tie_word_embeddings,
-        use_cache=False, attn_implementation="sdpa",
+        vocab_size=cfg.vocab_size,
+        hidden_size=cfg.hidden_size,
+        intermediate_size=cfg.intermediate_size,
+        num_hidden_layers=cfg.num_hidden_layers,
+        num_attention_heads=cfg.num_attention_heads,
+        num_key_value_heads=cfg.num_key_value_heads,
+        rope_theta=cfg.rope_theta,
+        rms_norm_eps=cfg.rms_norm_eps,
+        max_position_embeddings=cfg.max_position_embeddings,
+        tie_word_embeddings=cfg.tie_word_embeddings,
+        use_cache=False,
+        attn_implementation="sdpa",
     )
 
 

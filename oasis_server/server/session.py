@@ -20,9 +20,9 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 from fastapi import WebSocket, WebSocketDisconnect
+
 from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
-
 from oasis_server.policy import Observation, PolicyMetadata, PolicyOutput
 from oasis_server.server.config import ServerSettings
 
@@ -127,9 +127,7 @@ class Session:
         return superseded
 
     def ready(self, now: float) -> bool:
-        return bool(self.sync_queue) or (
-            self.pending is not None and (self.next_due is None or now >= self.next_due)
-        )
+        return bool(self.sync_queue) or (self.pending is not None and (self.next_due is None or now >= self.next_due))
 
     def due_at(self) -> float | None:
         """When this session becomes ready without new input, if it is waiting on its rate limit."""

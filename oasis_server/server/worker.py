@@ -15,7 +15,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from oasis_client.wire import ErrorCode
-
 from oasis_server.policy import PolicyLike, PolicyOutput
 from oasis_server.server.session import Frame, ServingCounters, Session
 

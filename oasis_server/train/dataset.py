@@ -82,8 +82,10 @@ def pose_columns(feature: dict[str, Any], key: str, where: str) -> list[int]:
     if isinstance(names, dict):  # LeRobot v2-style {"motors": [...]}
         names = [name for group in names.values() for name in (group if isinstance(group, list) else [group])]
     width = int(np.prod(feature.get("shape") or [0]))
-    expected = (f"expected an end-effector pose named {list(POSE_LAYOUT)} (metres, an axis-angle rotation, the "
-                "gripper 0 open .. 1 closed; ee.x .. ee.wz, eef_pos_0 .., eef_axis_angle_0 .. read as those)")
+    expected = (
+        f"expected an end-effector pose named {list(POSE_LAYOUT)} (metres, an axis-angle rotation, the "
+        "gripper 0 open .. 1 closed; ee.x .. ee.wz, eef_pos_0 .., eef_axis_angle_0 .. read as those)"
+    )
     if not isinstance(names, list) or len(names) != width or not all(isinstance(n, str) for n in names):
         raise DatasetError(f"{where}: {key} names {names!r} do not name its {width} values: {expected}")
     columns: dict[str, int] = {}

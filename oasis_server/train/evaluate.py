@@ -35,7 +35,6 @@ from oasis_client.robots.mock_eval import (
     run_zero_action_episode,
 )
 from oasis_client.safety import Safety
-
 from oasis_server import checkpoint_to_load
 from oasis_server.checkpoint.errors import CheckpointError
 from oasis_server.policy import Observation, Policy, PolicyLike
@@ -104,7 +103,12 @@ def policy_runner(policy: PolicyLike, mode: Mode = "sync") -> Runner:
 
 
 def evaluate_with_baselines(
-    robot: MockRobot, policies: Mapping[str, PolicyLike], episodes: int, seed: int, *, mode: Mode = "sync",
+    robot: MockRobot,
+    policies: Mapping[str, PolicyLike],
+    episodes: int,
+    seed: int,
+    *,
+    mode: Mode = "sync",
     progress: bool = True,
 ) -> dict[str, list[EpisodeResult]]:
     """The given policies, then the scripted expert and the zero-action policy, on the same episodes."""

@@ -22,9 +22,7 @@ def scale_intrinsics(intrinsics: np.ndarray, height: int, width: int, size: int)
     return k
 
 
-def camera_record(
-    config: OasisConfig, dataset: DemonstrationDataset, dataset_cameras: Sequence[str]
-) -> dict[str, Any]:
+def camera_record(config: OasisConfig, dataset: DemonstrationDataset, dataset_cameras: Sequence[str]) -> dict[str, Any]:
     """The checkpoint's ``oasis.cameras``: names, trajectory frame, its training extrinsic, intrinsics at image_size.
 
     Only cameras with a fixed pose get an extrinsic (a wrist camera moves with the hand).

@@ -46,7 +46,7 @@ def apply_lora(module: nn.Module, rank: int, alpha: float, targets: Sequence[str
     """
     module.requires_grad_(False)
     replaced = 0
-    for parent_name, parent in list(module.named_modules()):
+    for _, parent in list(module.named_modules()):
         for child_name, child in list(parent.named_children()):
             if not isinstance(child, nn.Linear):
                 continue

@@ -97,7 +97,8 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
         raise ValueError(f"pointing: the model's trajectory camera {config.trajectory_frame!r} is not one of the mock "
                          f"robot's cameras {[c.name for c in robot.config.cameras]}")  # fmt: skip
     intrinsics = np.diag([config.image_size / camera.width, config.image_size / camera.height, 1.0]) @ np.asarray(
-        camera.intrinsics, dtype=np.float64)  # at the model's input size (resize_image stretches, no crop)
+        camera.intrinsics, dtype=np.float64
+    )  # at the model's input size (resize_image stretches, no crop)
     family = robot.settings.families[0]  # the first frame is the scene's, whatever the task
     for seed in seeds:
         robot.reset(task=family, seed=seed)
@@ -109,7 +110,7 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
         everything = np.stack(list(points.values()))
         colors = list(points)
         rng = np.random.default_rng(seed)
-        for k, (color, point) in enumerate(points.items()):
+        for k, point in enumerate(points.values()):
             views.append(frame)
             states.append(state)
             task = prompt_for(colors, k, seed + k, rng)

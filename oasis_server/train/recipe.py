@@ -62,8 +62,18 @@ class RecordSpec:
             raise ValueError(f"record: workers must be at least 1, got {self.workers}")
 
 
-_RECORD_KEYS = {"robot", "episodes", "seed", "image_size", "noise_m", "hover_noise_m", "tasks_per_scene",
-                "family_weights", "adapter", "workers"}
+_RECORD_KEYS = {
+    "robot",
+    "episodes",
+    "seed",
+    "image_size",
+    "noise_m",
+    "hover_noise_m",
+    "tasks_per_scene",
+    "family_weights",
+    "adapter",
+    "workers",
+}
 
 
 def _record_spec(block: Any, where: str) -> RecordSpec:

@@ -114,8 +114,9 @@ class TrainConfig:
         if self.loss not in LOSS_KINDS:
             raise ValueError(f"train config: loss must be one of {LOSS_KINDS}, got {self.loss!r}")
         if not 0 <= self.pretrain_steps < self.steps:
-            raise ValueError(f"train config: pretrain_steps must be in [0, steps {self.steps}), "
-                             f"got {self.pretrain_steps}")
+            raise ValueError(
+                f"train config: pretrain_steps must be in [0, steps {self.steps}), got {self.pretrain_steps}"
+            )
         if bool(self.pretrain_steps) != bool(self.pretrain_dataset):
             raise ValueError("train config: pretrain_dataset and pretrain_steps go together (both set or neither)")
         if self.pointing_steps < 0 or self.pointing_scenes < 1:
@@ -127,7 +128,9 @@ class TrainConfig:
             raise ValueError(f"train config: pointing_until is a share of held-out scenes in [0, 1], got "
                              f"{self.pointing_until}")  # fmt: skip
         if self.pointing_steps and self.variant == "no_traj":
-            raise ValueError("train config: the w/o Traj. ablation has no trajectory to point with: drop pointing_steps")
+            raise ValueError(
+                "train config: the w/o Traj. ablation has no trajectory to point with: drop pointing_steps"
+            )
 
     @property
     def warmup(self) -> int:
@@ -317,9 +320,22 @@ def load_train_state(cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.
         raise FileNotFoundError(f"--resume: no training state at {tensors_path} (+ {json_path.name})")
     meta = json.loads(json_path.read_text())
     saved = TrainConfig.from_dict(meta["train_config"])
-    for key in ("dataset", "model_config", "batch_size", "variant", "init", "action_frame", "pose_source", "loss",
-                "pretrain_dataset", "pretrain_steps", "pointing_robot", "pointing_scenes", "pointing_steps",
-                "pointing_until"):
+    for key in (
+        "dataset",
+        "model_config",
+        "batch_size",
+        "variant",
+        "init",
+        "action_frame",
+        "pose_source",
+        "loss",
+        "pretrain_dataset",
+        "pretrain_steps",
+        "pointing_robot",
+        "pointing_scenes",
+        "pointing_steps",
+        "pointing_until",
+    ):
         if getattr(saved, key) != getattr(cfg, key):
             was, now = getattr(saved, key), getattr(cfg, key)
             raise ValueError(f"--resume: {key} was {was!r} when the state was saved, now {now!r}")
@@ -402,8 +418,18 @@ def _batches(sampler: DistributedSampler, batch_size: int, start_step: int):  # 
         skip, epoch = 0, epoch + 1
 
 
-def point(cfg: TrainConfig, net: nn.Module, config: OasisConfig, tokenizer: Any, normalization: Normalization,
-          dataset: DemonstrationDataset, device: torch.device, rank: int, stream: TextIO, progress: bool) -> None:
+def point(
+    cfg: TrainConfig,
+    net: nn.Module,
+    config: OasisConfig,
+    tokenizer: Any,
+    normalization: Normalization,
+    dataset: DemonstrationDataset,
+    device: torch.device,
+    rank: int,
+    stream: TextIO,
+    progress: bool,
+) -> None:
     """The pointing stage (``pointing.py``), with its own AdamW; prints held-out accuracy when done."""
     from oasis_client.robots.base import RobotConfig
     from oasis_client.robots.mock import MockRobot
@@ -462,9 +488,12 @@ def point(cfg: TrainConfig, net: nn.Module, config: OasisConfig, tokenizer: Any,
     bar.close()
     if rank == 0:
         hits, error = pointing.accuracy(plain, config, held_out, pad_id, device)
-        print(f"point: after {step} steps, on {pointing.HELD_OUT} held-out scenes the trajectory lies nearest the named "
-              f"block {hits:.2f} of the time (chance {pointing.chance(held_out):.2f}), {100 * error:.1f} cm from it",
-              file=stream, flush=True)  # fmt: skip
+        print(
+            f"point: after {step} steps, on {pointing.HELD_OUT} held-out scenes the trajectory lies nearest the named "
+            f"block {hits:.2f} of the time (chance {pointing.chance(held_out):.2f}), {100 * error:.1f} cm from it",
+            file=stream,
+            flush=True,
+        )
         carry = pointing.carry_accuracy(plain, config, held_out, pad_id, device)
         if carry is not None:
             print(f"point: on the {int(held_out.carrying.sum())} carry frames among them (the block to stack on) "
@@ -502,8 +531,11 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
     if cfg.pretrain_dataset:
         pretrain, _ = load_dataset(dataclasses.replace(cfg, dataset=cfg.pretrain_dataset), config)
     if tokenizer_json is None:
-        tasks = [*dataset.tasks.values(), *(pretrain.tasks.values() if pretrain is not None else ()),
-                 *(pointing.prompts() if cfg.pointing_steps else ())]
+        tasks = [
+            *dataset.tasks.values(),
+            *(pretrain.tasks.values() if pretrain is not None else ()),
+            *(pointing.prompts() if cfg.pointing_steps else ()),
+        ]
         tokenizer_json = scratch_tokenizer(tasks, config.llm.vocab_size, config.prompt).to_str()
     tokenizer = tokenizer_from_json(tokenizer_json)
     stats = dataset.normalization_stats()
@@ -564,8 +596,9 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
         else:
             batch = make_batch(next(batches), generator)
         out = net(*batch["inputs"])
-        parts = oasis_loss(out, batch["trajectory"], batch["actions"], lam=traj_weight, kind=cfg.loss,
-                           traj_scale=traj_scale)
+        parts = oasis_loss(
+            out, batch["trajectory"], batch["actions"], lam=traj_weight, kind=cfg.loss, traj_scale=traj_scale
+        )
         optimizer.zero_grad(set_to_none=True)
         parts.total.backward()
         if cfg.grad_clip:

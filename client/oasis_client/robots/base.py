@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from collections.abc import Mapping
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
 from oasis_client.cameras import Frame
-from oasis_client.safety import SafetyConfig
 from oasis_client.config_types import check_types
-
+from oasis_client.safety import SafetyConfig
 
 _Settings = TypeVar("_Settings")
 

@@ -207,8 +207,9 @@ class MockRobot:
         self.time = 0.0
         self.steps = 0
         hz = self.config.control_hz
-        self._expert = ScriptedExpert(chosen, self.scene, self.settings.expert_speed_m_s / hz,
-                                      self.settings.expert_turn_rad_s / hz)
+        self._expert = ScriptedExpert(
+            chosen, self.scene, self.settings.expert_speed_m_s / hz, self.settings.expert_turn_rad_s / hz
+        )
         return chosen.instruction
 
     def _pose_task(self, rng: np.random.Generator, scene: Scene, wanted: MockTask | str | None) -> MockTask | None:

@@ -111,11 +111,7 @@ class ScriptedExpert:
         if self._plan is None or self._index + 1 >= len(self._plan):
             return False
         here, below = self._plan[self._index].position, self._plan[self._index + 1].position
-        return (
-            np.array_equal(self._position, here)
-            and np.allclose(here[:2], below[:2])
-            and below[2] < here[2]
-        )
+        return np.array_equal(self._position, here) and np.allclose(here[:2], below[:2]) and below[2] < here[2]
 
     def act(self, obs: RobotObservation) -> tuple[np.ndarray, float]:
         """The next absolute target (4x4) and gripper command.

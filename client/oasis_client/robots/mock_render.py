@@ -49,8 +49,10 @@ _CUBE_FACES = (
     ((1, 5, 7, 3), (0, 0, 1)),
 )
 _CIRCLE = np.stack(
-    [np.cos(np.linspace(0, 2 * math.pi, CIRCLE_SEGMENTS, endpoint=False)),
-     np.sin(np.linspace(0, 2 * math.pi, CIRCLE_SEGMENTS, endpoint=False))],
+    [
+        np.cos(np.linspace(0, 2 * math.pi, CIRCLE_SEGMENTS, endpoint=False)),
+        np.sin(np.linspace(0, 2 * math.pi, CIRCLE_SEGMENTS, endpoint=False)),
+    ],
     axis=-1,
 )
 
