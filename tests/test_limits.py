@@ -45,6 +45,25 @@ def read_until_closed(sock: socket.socket, timeout_s: float) -> bytes:
     return received
 
 
+def read_response(sock: socket.socket) -> bytes:
+    """One whole HTTP response (head and Content-Length body): ``recv`` may return the head alone."""
+    received = b""
+    while b"\r\n\r\n" not in received:
+        chunk = sock.recv(4096)
+        assert chunk, f"closed inside the response head: {received!r}"
+        received += chunk
+    head, _, body = received.partition(b"\r\n\r\n")
+    length = next(
+        int(line.split(b":", 1)[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length:")
+    )
+    while len(body) < length:
+        chunk = sock.recv(4096)
+        assert chunk, f"closed inside the response body: {received!r}"
+        body += chunk
+    assert len(body) == length, f"more than one response: {head + body!r}"
+    return head + b"\r\n\r\n" + body
+
+
 @contextlib.contextmanager
 def ws_session(url: str, source: str = "127.0.0.1") -> Iterator[websockets.sync.client.ClientConnection]:
     with websockets.sync.client.connect(
@@ -92,7 +111,7 @@ def test_a_kept_alive_connection_gets_the_same_deadline_for_its_next_request(sta
     with standin_server(request_timeout_s=TIMEOUT_S) as server, open_raw(server.port) as sock:
         sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
         sock.settimeout(10)
-        assert sock.recv(4096).startswith(b"HTTP/1.1 200")
+        assert read_response(sock).startswith(b"HTTP/1.1 200")
         sock.sendall(HALF_OPEN["partial headers"])  # before uvicorn's 5 s keep-alive timeout would close it
         started = time.monotonic()
         assert read_until_closed(sock, TIMEOUT_S + SLACK_S) == b""
