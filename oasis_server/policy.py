@@ -21,6 +21,7 @@ from oasis_client import se3
 from tokenizers import Tokenizer
 
 from oasis_server.checkpoint import load_checkpoint
+from oasis_server.images import check_image
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
 from oasis_server.tokenizer import END_OF_TEXT, pad_prompts, prompt_ids, tokenizer_from_json
@@ -136,17 +137,11 @@ def _cast_parameters(model: torch.nn.Module, device: torch.device, dtype: torch.
 
 
 def _check_image(name: str, image: Any, index: int) -> np.ndarray:
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        shape = getattr(image, "shape", None)
-        dtype = getattr(image, "dtype", type(image).__name__)
-        raise ValueError(f"observation {index}: image {name!r} must be an HxWx3 uint8 array, got {shape} {dtype}")
-    if image.shape[0] == 0 or image.shape[1] == 0:
-        raise ValueError(f"observation {index}: image {name!r} is empty ({image.shape})")
-    # Decoded wire arrays are read-only and flipped frames (LIBERO's img[::-1, ::-1]) have negative strides;
-    # torch.from_numpy wants writable, positively strided memory.
-    if not (image.flags.writeable and image.flags.c_contiguous):
-        image = np.array(image, order="C")
-    return image
+    """The shared image check (oasis_server.images), its error naming the observation and the image."""
+    try:
+        return check_image(image)
+    except ValueError as e:
+        raise ValueError(f"observation {index}: image {name!r} must be an HxWx3 uint8 array ({e})") from None
 
 
 def resize_image(image: np.ndarray, size: int) -> torch.Tensor:

@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 from functools import partial
 from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 from fastapi import WebSocket, WebSocketDisconnect
 from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
 
+from oasis_server.images import check_image, decode_jpeg
 from oasis_server.policy import Observation, PolicyMetadata, PolicyOutput
 from oasis_server.server.config import ServerSettings
 
@@ -225,68 +225,6 @@ class ServingContext:
 
 # --- observations -----------------------------------------------------------------------------------------
 
-_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # frame headers (DHT, JPG, DAC excluded)
-_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.10 decodes straight to RGB (~35 us less)
-
-
-def jpeg_dimensions(data: bytes) -> tuple[int, int]:
-    """(height, width) from a JPEG's frame header, read without decoding. Raises ValueError naming the defect."""
-    if data[:2] != b"\xff\xd8":
-        raise ValueError("not a JPEG (no start-of-image marker)")
-    i = 2
-    while i + 4 <= len(data):
-        if data[i] != 0xFF:
-            raise ValueError(f"corrupt JPEG: expected a marker at byte {i}")
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in _SOF_MARKERS:
-            if i + 9 > len(data):
-                break
-            return int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(data[i + 7 : i + 9], "big")
-        if marker in (0xDA, 0xD9):  # scan data or end of image before any frame header
-            break
-        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
-    raise ValueError("corrupt JPEG: no frame header")
-
-
-def decode_jpeg(data: bytes, max_side: int) -> np.ndarray:
-    """JPEG bytes -> HxWx3 uint8 RGB; the claimed size is checked before anything is allocated."""
-    height, width = jpeg_dimensions(data)
-    if not (1 <= height <= max_side and 1 <= width <= max_side):
-        raise ValueError(f"JPEG claims {height}x{width} pixels; each side must be 1..{max_side}")
-    if not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
-        raise ValueError("JPEG is truncated (no end-of-image marker)")
-    buffer = np.frombuffer(data, dtype=np.uint8)
-    if _IMREAD_RGB is not None:
-        rgb = cv2.imdecode(buffer, _IMREAD_RGB)
-    else:
-        bgr = cv2.imdecode(buffer, cv2.IMREAD_COLOR)
-        rgb = None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    if rgb is None:
-        raise ValueError("corrupt JPEG: the decoder rejected it")
-    return rgb
-
-
-def _check_image(name: str, image: np.ndarray, max_side: int, seq: int) -> np.ndarray:
-    if image.dtype != np.uint8:
-        raise ProtocolError(
-            ErrorCode.BAD_OBSERVATION, f"image '{name}' must be uint8, got dtype {image.dtype.str}", seq
-        )
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ProtocolError(
-            ErrorCode.BAD_OBSERVATION, f"image '{name}' must be HxWx3, got shape {list(image.shape)}", seq
-        )
-    if not (1 <= image.shape[0] <= max_side and 1 <= image.shape[1] <= max_side):
-        raise ProtocolError(
-            ErrorCode.BAD_OBSERVATION,
-            f"image '{name}' is {image.shape[0]}x{image.shape[1]}; each side must be 1..{max_side}",
-            seq,
-        )
-    # decoded arrays are read-only views of the frame; the policy may hand them to torch, which wants to own them
-    return image if image.flags.writeable else image.copy()
-
 
 def observation_from_obs(obs: wire.Obs, instruction: str, metadata: PolicyMetadata, max_side: int) -> Observation:
     """Check a decoded obs frame against the served model and turn it into what the policy eats."""
@@ -302,7 +240,10 @@ def observation_from_obs(obs: wire.Obs, instruction: str, metadata: PolicyMetada
                 image = decode_jpeg(image.data, max_side)
             except ValueError as e:
                 raise ProtocolError(ErrorCode.BAD_OBSERVATION, f"image '{name}': {e}", obs.seq) from None
-        images[name] = _check_image(name, image, max_side, obs.seq)
+        try:
+            images[name] = check_image(image, max_side)
+        except ValueError as e:
+            raise ProtocolError(ErrorCode.BAD_OBSERVATION, f"image '{name}' {e}", obs.seq) from None
     if obs.state.shape != (metadata.state_dim,):
         raise ProtocolError(
             ErrorCode.BAD_OBSERVATION,
