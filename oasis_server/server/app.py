@@ -23,7 +23,8 @@ from oasis_server.policy import PolicyLike, PolicyMetadata
 from oasis_server.server.config import ServerSettings
 from oasis_server.server.limits import guarded_protocols
 from oasis_server.server.openpi import serve_openpi
-from oasis_server.server.session import ServingContext, ServingCounters, SessionTable, serve_native
+from oasis_server.server.mailbox import ServingCounters, SessionTable
+from oasis_server.server.session import ServingContext, serve_native
 from oasis_server.server.worker import InferenceWorker
 
 if TYPE_CHECKING:

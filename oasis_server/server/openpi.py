@@ -20,17 +20,15 @@ from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
 
 from oasis_server.server.config import DROID_REFUSAL, DROID_STATE_KEY, OpenpiKeys
+from oasis_server.server.mailbox import Frame, Result, Session
 from oasis_server.server.session import (
-    Frame,
     Outbox,
     ServingContext,
-    Session,
     images_as_received,
     observation_from_obs,
     run_connection,
     visualise_after_send,
 )
-from oasis_server.server.worker import Result
 
 log = logging.getLogger("oasis_server.openpi")
 

@@ -1,19 +1,13 @@
-"""One client's session: its mailbox (latest frame wins), its epoch, and the native protocol loop.
-
-Threading: the mailbox fields of ``Session`` are shared with the inference worker and are only touched with
-the worker's lock held (the worker's methods take it). Everything else runs on the event loop.
-"""
+"""The serving context, the observation checks, the Rerun glue and the native protocol loop (the sessions and
+their mailboxes are in mailbox.py)."""
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import math
-import threading
 import time
-from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 from typing import TYPE_CHECKING
 
@@ -25,9 +19,10 @@ from oasis_client.wire import ErrorCode, ProtocolError
 from oasis_server.images import check_image, decode_jpeg
 from oasis_server.policy import Observation, PolicyMetadata, PolicyOutput
 from oasis_server.server.config import ServerSettings
+from oasis_server.server.mailbox import Frame, Result, ServingCounters, Session, SessionTable, result_timing
 
 if TYPE_CHECKING:
-    from oasis_server.server.worker import InferenceWorker, Result
+    from oasis_server.server.worker import InferenceWorker
     from oasis_server.viz import CameraInfo, InferenceViz
 
 log = logging.getLogger("oasis_server.session")
@@ -35,167 +30,6 @@ log = logging.getLogger("oasis_server.session")
 # Stop reading a client's frames while this many replies wait to be written to it: a client that sends
 # without reading gets TCP back-pressure instead of growing the server's memory.
 OUTBOX_HIGH_WATER = 32
-
-
-@dataclass
-class Frame:
-    """An accepted observation waiting for (or in) inference."""
-
-    seq: int
-    t: float  # the client's capture time, echoed back
-    epoch: int
-    observation: Observation
-    received_at: float  # server monotonic time the frame's bytes arrived
-    sync: bool
-    dropped: int = 0  # frames superseded since the session's previous chunk; set when the worker takes it
-    # the images as they came (JPEG bytes stay bytes, so the visualiser never re-encodes); kept only when visualising
-    received_images: dict[str, np.ndarray | bytes] | None = None
-
-
-@dataclass
-class ServingCounters:
-    """Totals for /metrics; incremented from the event loop and the worker thread."""
-
-    frames_received: int = 0
-    frames_dropped: int = 0
-    frames_inferred: int = 0
-    sessions_opened: int = 0
-    errors: dict[str, int] = field(default_factory=lambda: {code.value: 0 for code in ErrorCode})
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
-
-    def add(self, name: str, n: int = 1) -> None:
-        with self._lock:
-            setattr(self, name, getattr(self, name) + n)
-
-    def error(self, code: ErrorCode) -> None:
-        with self._lock:
-            self.errors[code.value] += 1
-
-
-def next_grid_point(due: float | None, now: float, period_s: float) -> float:
-    """A streaming session's next due time after an inference that started at ``now`` (``due`` <= ``now``).
-
-    The session's starts keep to one grid, ``period_s`` apart from its first inference: a start delayed by the
-    batch in flight is made up by the next period instead of pushing every later one back. Grid points that
-    passed without an inference (no frame came, or the model is slower than the rate) are skipped, never made
-    up in a burst. ``due`` None (no inference yet) starts the grid at ``now``.
-    """
-    if due is None:
-        return now + period_s
-    return due + (math.floor((now - due) / period_s) + 1) * period_s
-
-
-class Session:
-    """A client's state. Mailbox: at most one streaming frame (latest wins) plus a short FIFO of sync frames."""
-
-    def __init__(self, session_id: int, kind: str, max_sync_pending: int) -> None:
-        self.id = session_id
-        self.kind = kind  # "native" | "openpi"
-        self.max_sync_pending = max_sync_pending
-        self.epoch = 0
-        self.instruction: str | None = None
-        self.client_hello: wire.ClientHello | None = None
-        self.finished = asyncio.Event()  # set when the connection handler has returned
-        # set by the connection handler: called on the worker thread with each inference result
-        self.on_result: Callable[[Result], None] = lambda result: None
-        # set by the connection handler: asks it to close the connection (event loop only)
-        self.request_close: Callable[[int, str], None] = lambda code, reason: None
-        # mailbox, guarded by the worker's lock
-        self.pending: Frame | None = None
-        self.sync_queue: deque[Frame] = deque()
-        self.dropped_unreported = 0
-        # monotonic time the next streaming inference may start, a point on the session's grid (None: any time)
-        self.next_due: float | None = None
-        self.closed = False
-
-    # --- mailbox (worker lock held) ------------------------------------------------------------------------
-
-    def put(self, frame: Frame) -> int:
-        """Queue a frame; returns how many frames it superseded (0 or 1)."""
-        if frame.sync:
-            if len(self.sync_queue) >= self.max_sync_pending:
-                raise ProtocolError(
-                    ErrorCode.BAD_MESSAGE,
-                    f"sync frame refused: {self.max_sync_pending} sync frames already wait for replies",
-                    frame.seq,
-                )
-            self.sync_queue.append(frame)
-            return 0
-        superseded = int(self.pending is not None)
-        self.dropped_unreported += superseded
-        self.pending = frame
-        return superseded
-
-    def ready(self, now: float) -> bool:
-        return bool(self.sync_queue) or (
-            self.pending is not None and (self.next_due is None or now >= self.next_due)
-        )
-
-    def due_at(self) -> float | None:
-        """When this session becomes ready without new input, if it is waiting on its rate limit."""
-        return self.next_due if self.pending is not None and not self.sync_queue else None
-
-    def oldest_arrival(self) -> float:
-        arrivals = [
-            frame.received_at for frame in (self.sync_queue[0] if self.sync_queue else None, self.pending) if frame
-        ]
-        return min(arrivals)
-
-    def take(self, now: float, period_s: float) -> Frame:
-        """The next frame to infer: sync frames in order first, else the newest streaming frame."""
-        if self.sync_queue:
-            frame = self.sync_queue.popleft()
-        else:
-            assert self.pending is not None, "take() on a session that is not ready"
-            frame, self.pending = self.pending, None
-            self.next_due = next_grid_point(self.next_due, now, period_s)
-        frame.dropped, self.dropped_unreported = self.dropped_unreported, 0
-        return frame
-
-    def return_dropped(self, frame: Frame) -> None:
-        """The frame's inference failed: its drop count goes to the next chunk so the totals still add up."""
-        self.dropped_unreported += frame.dropped
-
-    def begin_epoch(self, instruction: str) -> tuple[int, int]:
-        """Start an episode: returns (new epoch, streaming frames dropped because they belong to the old one)."""
-        self.epoch += 1
-        self.instruction = instruction
-        stale = int(self.pending is not None)
-        self.pending = None
-        self.dropped_unreported += stale
-        return self.epoch, stale
-
-    def close(self) -> None:
-        self.closed = True
-        self.pending = None
-        self.sync_queue.clear()
-
-
-class SessionTable:
-    """The session slots (``busy`` when none is free)."""
-
-    def __init__(self, max_sessions: int, max_sync_pending: int) -> None:
-        self.max_sessions = max_sessions
-        self.max_sync_pending = max_sync_pending
-        self._sessions: dict[int, Session] = {}
-        self._next_id = 1
-
-    def open(self, kind: str) -> Session | None:
-        if len(self._sessions) >= self.max_sessions:
-            return None
-        session = Session(self._next_id, kind, self.max_sync_pending)
-        self._next_id += 1
-        self._sessions[session.id] = session
-        return session
-
-    def remove(self, session: Session) -> None:
-        self._sessions.pop(session.id, None)
-
-    def sessions(self) -> list[Session]:
-        return list(self._sessions.values())
-
-    def __len__(self) -> int:
-        return len(self._sessions)
 
 
 @dataclass
@@ -433,19 +267,6 @@ async def run_connection(
 
 
 # --- the native protocol ----------------------------------------------------------------------------------
-
-
-def result_timing(result: Result) -> wire.Timing:
-    """Worker thread: where the frame's time went, up to now (its reply is about to go out)."""
-    assert result.output is not None
-    out, frame = result.output, result.frame
-    return wire.Timing(
-        queue_ms=(result.started_at - frame.received_at) * 1e3,
-        preprocess_ms=out.preprocess_ms,
-        model_ms=out.model_ms,
-        postprocess_ms=out.postprocess_ms,
-        server_ms=(time.monotonic() - frame.received_at) * 1e3,
-    )
 
 
 def _chunk_frame(result: Result, timing: wire.Timing) -> bytes:

@@ -12,27 +12,15 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 from oasis_client.wire import ErrorCode
 
 from oasis_server.policy import PolicyLike, PolicyOutput
-from oasis_server.server.session import Frame, ServingCounters, Session
+from oasis_server.server.mailbox import Frame, Result, ServingCounters, Session
 
 log = logging.getLogger("oasis_server.worker")
 
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
-
-
-@dataclass
-class Result:
-    """One frame's inference outcome: ``output``, or ``error`` when the batch failed."""
-
-    frame: Frame
-    output: PolicyOutput | None
-    error: BaseException | None
-    started_at: float  # monotonic, the batch's start
-    finished_at: float
 
 
 class LatencyHistogram:
