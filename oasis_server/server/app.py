@@ -1,4 +1,4 @@
-"""The FastAPI app (routes only; the protocols live in session.py and openpi.py) and the uvicorn runner."""
+"""The FastAPI app (routes only; the protocols live in native.py and openpi.py) and the uvicorn runner."""
 
 from __future__ import annotations
 
@@ -21,10 +21,11 @@ from oasis_client import wire
 from oasis_server import __version__
 from oasis_server.policy import PolicyLike, PolicyMetadata
 from oasis_server.server.config import ServerSettings
+from oasis_server.server.context import ServingContext
 from oasis_server.server.limits import guarded_protocols
-from oasis_server.server.openpi import serve_openpi
 from oasis_server.server.mailbox import ServingCounters, SessionTable
-from oasis_server.server.session import ServingContext, serve_native
+from oasis_server.server.native import serve_native
+from oasis_server.server.openpi import serve_openpi
 from oasis_server.server.worker import InferenceWorker
 
 if TYPE_CHECKING:

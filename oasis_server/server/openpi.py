@@ -20,15 +20,11 @@ from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
 
 from oasis_server.server.config import DROID_REFUSAL, DROID_STATE_KEY, OpenpiKeys
+from oasis_server.server.connection import Outbox, run_connection
+from oasis_server.server.context import ServingContext
 from oasis_server.server.mailbox import Frame, Result, Session
-from oasis_server.server.session import (
-    Outbox,
-    ServingContext,
-    images_as_received,
-    observation_from_obs,
-    run_connection,
-    visualise_after_send,
-)
+from oasis_server.server.observation import images_as_received, observation_from_obs
+from oasis_server.server.visualise import visualise_after_send
 
 log = logging.getLogger("oasis_server.openpi")
 
