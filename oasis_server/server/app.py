@@ -16,8 +16,8 @@ from typing import TYPE_CHECKING
 import uvicorn
 from fastapi import FastAPI, WebSocket
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
-from oasis_client import wire
 
+from oasis_client import wire
 from oasis_server import __version__
 from oasis_server.policy import PolicyLike, PolicyMetadata
 from oasis_server.server.config import ServerSettings

@@ -10,9 +10,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from fastapi import WebSocket, WebSocketDisconnect
+
 from oasis_client import wire
 from oasis_client.wire import ErrorCode
-
 from oasis_server.server.context import ServingContext
 from oasis_server.server.mailbox import Session
 

@@ -8,7 +8,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from oasis_client import wire
-
 from oasis_server.policy import PolicyMetadata
 from oasis_server.server.config import ServerSettings
 from oasis_server.server.mailbox import ServingCounters, SessionTable

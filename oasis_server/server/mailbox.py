@@ -16,9 +16,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
-
 from oasis_server.policy import Observation, PolicyOutput
 
 
@@ -136,9 +136,7 @@ class Session:
         return superseded
 
     def ready(self, now: float) -> bool:
-        return bool(self.sync_queue) or (
-            self.pending is not None and (self.next_due is None or now >= self.next_due)
-        )
+        return bool(self.sync_queue) or (self.pending is not None and (self.next_due is None or now >= self.next_due))
 
     def due_at(self) -> float | None:
         """When this session becomes ready without new input, if it is waiting on its rate limit."""

@@ -7,9 +7,9 @@ import time
 from functools import partial
 
 from fastapi import WebSocket
+
 from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
-
 from oasis_server.server.connection import Outbox, run_connection
 from oasis_server.server.context import ServingContext
 from oasis_server.server.mailbox import Frame, Result, Session, result_timing

@@ -4,9 +4,9 @@ Observation; both endpoints use it, so a malformed observation is refused the sa
 from __future__ import annotations
 
 import numpy as np
+
 from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
-
 from oasis_server.images import check_image, decode_jpeg
 from oasis_server.policy import Observation, PolicyMetadata
 

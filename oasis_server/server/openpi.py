@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 from fastapi import WebSocket
+
 from oasis_client import wire
 from oasis_client.wire import ErrorCode, ProtocolError
-
 from oasis_server.server.config import DROID_REFUSAL, DROID_STATE_KEY, OpenpiKeys
 from oasis_server.server.connection import Outbox, run_connection
 from oasis_server.server.context import ServingContext

@@ -7,7 +7,6 @@ from functools import partial
 from typing import TYPE_CHECKING
 
 from oasis_client import wire
-
 from oasis_server.policy import PolicyMetadata, PolicyOutput
 from oasis_server.server.context import ServingContext
 from oasis_server.server.mailbox import Frame, Result, Session, result_timing

@@ -14,7 +14,6 @@ import time
 from collections.abc import Callable
 
 from oasis_client.wire import ErrorCode
-
 from oasis_server.policy import PolicyLike, PolicyOutput
 from oasis_server.server.mailbox import Frame, Result, ServingCounters, Session
 
