@@ -26,9 +26,9 @@ import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import pytest
@@ -39,6 +39,24 @@ from oasis_client import wire
 REPO = Path(__file__).resolve().parents[1]
 TINY_CONFIG = REPO / "configs" / "model" / "oasis-tiny.yaml"
 STARTUP_TIMEOUT_S = 120.0  # importing torch on a busy 2-core machine is slow
+
+
+def poll_until(condition: Callable[[], Any], timeout_s: float = 10.0, interval_s: float = 0.02) -> Any:
+    """Poll ``condition`` until it is truthy (returned) or the deadline passes (fails)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(interval_s)  # poll interval
+    pytest.fail(f"condition not met within {timeout_s} s")
+
+
+def metric(text: str, name: str) -> float:
+    """One sample of the Prometheus text ``text`` (``/metrics``) by its full name."""
+    match = re.search(rf"^{re.escape(name)} ([0-9.e+-]+)$", text, re.MULTILINE)
+    assert match, f"{name} missing from /metrics:\n{text}"
+    return float(match.group(1))
 
 
 def http_get(url: str, headers: dict[str, str] | None = None, timeout_s: float = 10.0) -> tuple[int, str]:
@@ -61,15 +79,54 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 # --- oasis-serve as a subprocess --------------------------------------------------------------------------
 
 
+class StreamLines:
+    """A child process's text stream, read line by line on a thread, for bounded waits on what it printed."""
+
+    def __init__(self, proc: subprocess.Popen[str], stream: IO[str]) -> None:
+        self.proc = proc
+        self.lines: list[str] = []
+        self.cond = threading.Condition()
+        self.reader = threading.Thread(target=self._collect, args=(stream,), daemon=True)
+        self.reader.start()
+
+    def text(self) -> str:
+        with self.cond:
+            return "".join(self.lines)
+
+    def first_match(self, pattern: str, timeout_s: float) -> re.Match[str] | None:
+        """The first line matching ``pattern``, or None once the process exited or the deadline passed."""
+        regex = re.compile(pattern)
+        found: list[re.Match[str]] = []
+
+        def seen() -> bool:
+            found[:] = [m for m in map(regex.search, self.lines) if m][:1]
+            return bool(found) or self.proc.poll() is not None
+
+        with self.cond:
+            self.cond.wait_for(seen, timeout_s)
+        return found[0] if found else None
+
+    def wait_for_exit(self, timeout_s: float) -> bool:
+        with self.cond:  # notified at EOF, when the process ends
+            return self.cond.wait_for(lambda: self.proc.poll() is not None, timeout_s)
+
+    def _collect(self, stream: IO[str]) -> None:
+        for line in stream:
+            with self.cond:
+                self.lines.append(line)
+                self.cond.notify_all()
+        with self.cond:
+            self.cond.notify_all()  # EOF: the process has exited
+
+
 @dataclass
 class ServedProcess:
     """A running ``oasis-serve``; its stderr is collected line by line."""
 
     proc: subprocess.Popen[str]
+    stderr: StreamLines
     host: str = ""
     port: int = 0
-    lines: list[str] = field(default_factory=list)
-    cond: threading.Condition = field(default_factory=threading.Condition)
 
     @property
     def http_url(self) -> str:
@@ -84,23 +141,14 @@ class ServedProcess:
         return f"{self.ws_url}/v1/stream"
 
     def log(self) -> str:
-        with self.cond:
-            return "".join(self.lines)
+        return self.stderr.text()
 
     def wait_for_log(self, pattern: str, timeout_s: float) -> re.Match[str]:
         """The first log line matching ``pattern``; fails if the process exits or the deadline passes first."""
-        regex = re.compile(pattern)
-        found: list[re.Match[str]] = []
-
-        def seen() -> bool:
-            found[:] = [m for m in map(regex.search, self.lines) if m][:1]
-            return bool(found) or self.proc.poll() is not None
-
-        with self.cond:
-            self.cond.wait_for(seen, timeout_s)
-        if not found:
+        found = self.stderr.first_match(pattern, timeout_s)
+        if found is None:
             pytest.fail(f"oasis-serve never logged {pattern!r} (exit status {self.proc.poll()}):\n{self.log()}")
-        return found[0]
+        return found
 
     def get(self, path: str, headers: dict[str, str] | None = None) -> tuple[int, str]:
         return http_get(self.http_url + path, headers)
@@ -115,15 +163,6 @@ class ServedProcess:
             self.proc.wait(10)
             pytest.fail(f"oasis-serve ignored signal {sig} for {timeout_s} s:\n{self.log()}")
 
-    def _collect(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            with self.cond:
-                self.lines.append(line)
-                self.cond.notify_all()
-        with self.cond:
-            self.cond.notify_all()  # EOF: the process has exited
-
 
 def start_oasis_serve(*args: str, env: dict[str, str] | None = None) -> ServedProcess:
     """Start ``oasis-serve`` with ``args`` (a free port unless ``--port`` is given); returns without waiting."""
@@ -136,9 +175,8 @@ def start_oasis_serve(*args: str, env: dict[str, str] | None = None) -> ServedPr
         [str(executable), "--port", "0", *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE, text=True, env=full_env,
     )  # fmt: skip
-    served = ServedProcess(proc)
-    threading.Thread(target=served._collect, daemon=True).start()
-    return served
+    assert proc.stderr is not None
+    return ServedProcess(proc, StreamLines(proc, proc.stderr))
 
 
 @contextlib.contextmanager

@@ -6,15 +6,16 @@ Rerun stays off here but in one test, which serves it on free ports (OASIS_DEMO_
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
-import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from conftest import StreamLines
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "scripts" / "demo.sh"
@@ -33,28 +34,15 @@ class DemoRun:
             [sys.executable, "-c", WITH_DEFAULT_SIGINT, str(DEMO)], cwd=REPO, env=env, start_new_session=True,
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
-        self.lines: list[str] = []
-        self.cond = threading.Condition()
-        self.reader = threading.Thread(target=self._collect, daemon=True)
-        self.reader.start()
-
-    def _collect(self) -> None:
         assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            with self.cond:
-                self.lines.append(line)
-                self.cond.notify_all()
-        with self.cond:
-            self.cond.notify_all()
+        self._stdout = StreamLines(self.proc, self.proc.stdout)
 
     @property
     def output(self) -> str:
-        with self.cond:
-            return "".join(self.lines)
+        return self._stdout.text()
 
     def wait_for_output(self, text: str, timeout_s: float) -> None:
-        with self.cond:
-            self.cond.wait_for(lambda: text in "".join(self.lines) or self.proc.poll() is not None, timeout_s)
+        self._stdout.first_match(re.escape(text), timeout_s)
         assert text in self.output, f"the demo never printed {text!r} (exit status {self.proc.poll()}):\n{self.output}"
 
     def wait(self, timeout_s: float) -> int:
@@ -62,7 +50,7 @@ class DemoRun:
             code = self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
             pytest.fail(f"the demo did not finish within {timeout_s} s:\n{self.output}")
-        self.reader.join(10)
+        self._stdout.reader.join(10)
         return code
 
     def group_alive(self) -> bool:

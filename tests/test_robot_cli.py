@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import StreamLines
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT_CLI = Path(sys.executable).with_name("oasis-robot")
@@ -209,33 +210,18 @@ class LiveCli:
             [str(ROBOT_CLI), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
             text=True, env=cli_env(), cwd=REPO,
         )  # fmt: skip
-        self.lines: list[str] = []
-        self.cond = threading.Condition()
-        self._collector = threading.Thread(target=self._collect, daemon=True)
-        self._collector.start()
-
-    def _collect(self) -> None:
         assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            with self.cond:
-                self.lines.append(line)
-                self.cond.notify_all()
-        with self.cond:
-            self.cond.notify_all()
+        self._stderr = StreamLines(self.proc, self.proc.stderr)
 
     def stderr(self) -> str:
-        with self.cond:
-            return "".join(self.lines)
+        return self._stderr.text()
 
     def wait_for_line(self, pattern: str, timeout_s: float = TIMEOUT_S) -> None:
-        regex = re.compile(pattern)
-        with self.cond:
-            self.cond.wait_for(lambda: any(map(regex.search, self.lines)) or self.proc.poll() is not None, timeout_s)
-        assert any(map(regex.search, self.lines)), f"oasis-robot never logged {pattern!r}:\n{self.stderr()}"
+        found = self._stderr.first_match(pattern, timeout_s)
+        assert found is not None, f"oasis-robot never logged {pattern!r}:\n{self.stderr()}"
 
     def exits_within(self, timeout_s: float) -> bool:
-        with self.cond:  # the collector notifies at EOF, when the process ends
-            return self.cond.wait_for(lambda: self.proc.poll() is not None, timeout_s)
+        return self._stderr.wait_for_exit(timeout_s)
 
     def finish(self, timeout_s: float = TIMEOUT_S) -> tuple[int, str, str]:
         """(exit status, stdout, stderr) once it has exited."""
@@ -249,7 +235,7 @@ class LiveCli:
                 self.proc.wait(10)
         assert self.proc.stdout is not None
         stdout = self.proc.stdout.read()  # a few lines: the pipe never filled
-        self._collector.join(10)
+        self._stderr.reader.join(10)
         return self.proc.returncode, stdout, self.stderr()
 
 

@@ -19,28 +19,12 @@ import msgpack
 import numpy as np
 import pytest
 import websockets.sync.client
+from conftest import metric, poll_until
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from oasis_client import wire
 
 TOKEN = "s3cret-token"
-
-
-def poll_until(condition: Callable[[], Any], timeout_s: float = 10.0, interval_s: float = 0.02) -> Any:
-    """Poll ``condition`` until it is truthy (returned) or the deadline passes (fails)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(interval_s)  # poll interval
-    pytest.fail(f"condition not met within {timeout_s} s")
-
-
-def metric(text: str, name: str) -> float:
-    match = re.search(rf"^{re.escape(name)} ([0-9.e+-]+)$", text, re.MULTILINE)
-    assert match, f"{name} missing from /metrics"
-    return float(match.group(1))
 
 
 def image(height: int = 56, width: int = 56, seed: int = 0) -> np.ndarray:

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import re
-import time
 import warnings
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 import websockets.sync.client
+from conftest import metric, poll_until
 from rerun.chunk import RrdReader
 
 from oasis_client import se3, wire
@@ -41,21 +39,6 @@ def column(path: Path, entity: str, name: str, *, static: bool = False) -> list[
 
 def by_step(path: Path, entity: str, name: str) -> dict[int, Any]:
     return dict(sorted(column(path, entity, name)))
-
-
-def metric(text: str, name: str) -> float:
-    match = re.search(rf"^{re.escape(name)} ([0-9.e+-]+)$", text, re.MULTILINE)
-    assert match, f"{name} missing from /metrics:\n{text}"
-    return float(match.group(1))
-
-
-def poll_until(condition: Callable[[], Any], timeout_s: float = 10.0) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if value := condition():
-            return value
-        time.sleep(0.02)  # poll interval
-    pytest.fail(f"condition not met within {timeout_s} s")
 
 
 def image(seed: int) -> np.ndarray:

@@ -6,7 +6,6 @@ every byte and when it goes: a burst of frames in one write, frames never read, 
 
 from __future__ import annotations
 
-import re
 import signal
 import socket
 import struct
@@ -16,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import metric, poll_until
 from websockets.client import ClientProtocol
 from websockets.frames import Frame, Opcode
 from websockets.uri import parse_uri
@@ -24,23 +24,6 @@ from oasis_client import wire
 
 MAX_SESSIONS = 2  # few slots, so a leaked one shows at once as `busy` for the next client
 BURST = 33  # one more ping than the server queues for a client before it stops reading its frames
-
-
-def poll_until(condition: Callable[[], Any], timeout_s: float = 10.0, interval_s: float = 0.02) -> Any:
-    """Poll ``condition`` until it is truthy (returned) or the deadline passes (fails)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(interval_s)  # poll interval
-    pytest.fail(f"condition not met within {timeout_s} s")
-
-
-def metric(text: str, name: str) -> float:
-    match = re.search(rf"^{re.escape(name)} ([0-9.e+-]+)$", text, re.MULTILINE)
-    assert match, f"{name} missing from /metrics"
-    return float(match.group(1))
 
 
 class RawClient:
