@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oasis_client.connection import ChunkArrival, StreamClient
+from oasis_client.streaming import ChunkArrival, StreamClient
 
 CAMERAS = ["front", "wrist"]
 

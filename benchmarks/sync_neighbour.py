@@ -27,7 +27,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from stream import FixedDelayPolicy  # benchmarks/ is this script's directory
 
-from oasis_client.connection import PolicyClient, StreamClient
+from oasis_client.connection import PolicyClient
+from oasis_client.streaming import StreamClient
 
 if TYPE_CHECKING:
     from oasis_server.policy import PolicyLike

@@ -17,7 +17,8 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Response
 
 from oasis_client import wire
-from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, StreamClient, stream_url
+from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, stream_url
+from oasis_client.streaming import StreamClient
 
 HELLO = wire.ServerHello(
     server="scripted", model={"name": "m", "sha256": "0" * 64, "params": 0}, chunk_size=8, state_dim=7, action_dim=7,

@@ -29,13 +29,13 @@ from conftest import StandInPolicy
 from test_runner import ScriptedStream, check_camera_fault, drift_x, run_camera_fault
 
 from oasis_client import cameras
-from oasis_client.connection import StreamClient
 from oasis_client.executor import ChunkExecutor, Command
 from oasis_client.robots.base import RobotConfig, RobotObservation
 from oasis_client.robots.franka import DynamicsFactor, FrankaError, FrankaRobot, FrankaSettings, MotionLimits
 from oasis_client.runner import EpisodeRunner, TickRecord
 from oasis_client.safety import Safety
 from oasis_client.se3 import pose_to_matrix, rotation_angle
+from oasis_client.streaming import StreamClient
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "franka-fr3.yaml"
 SIM_PORTS = (1337, 1338)  # robot, gripper

@@ -24,12 +24,13 @@ import yaml
 
 from oasis_client import __version__, wire
 from oasis_client.config_types import yaml_error_line
-from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, StreamClient, stream_url
+from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, stream_url
 from oasis_client.executor import MODES, ChunkExecutor
 from oasis_client.robots.base import Robot, RobotConfig, RobotError
 from oasis_client.robots.mock_scene import FAMILIES
 from oasis_client.runner import EpisodeRunner, EpisodeSummary, ServerUnavailable, StatusLine
 from oasis_client.safety import Safety
+from oasis_client.streaming import StreamClient
 from oasis_client.viz import ExecutionViz, add_rerun_argument, new_recording_id, rerun_sink
 
 log = logging.getLogger("oasis_client.cli")

@@ -26,9 +26,9 @@ from typing import Any, Protocol, TextIO, cast
 import numpy as np
 
 from oasis_client import wire
-from oasis_client.connection import ChunkArrival
 from oasis_client.executor import Chunk, ChunkExecutor, Command, Hold
 from oasis_client.robots.base import Robot, RobotObservation
+from oasis_client.streaming import ChunkArrival
 from oasis_client.viz import ExecutionViz
 
 log = logging.getLogger("oasis_client.runner")
@@ -41,7 +41,7 @@ class ServerUnavailable(TimeoutError):
 
 
 class PolicyStream(Protocol):
-    """What the runner needs of a connection (:class:`~oasis_client.connection.StreamClient` is one)."""
+    """What the runner needs of a connection (:class:`~oasis_client.streaming.StreamClient` is one)."""
 
     @property
     def connected(self) -> bool: ...
