@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from oasis_client import wire
+from oasis_client import codec, wire
 from oasis_client.wire import ErrorCode, ProtocolError
 
 
@@ -154,7 +154,7 @@ def test_shape_claiming_gigabytes_is_refused_before_allocating() -> None:
     assert peak < 1 << 20
 
 
-@pytest.mark.parametrize(("depth", "ok"), [(wire.MAX_DEPTH, True), (wire.MAX_DEPTH + 1, False), (5000, False)])
+@pytest.mark.parametrize(("depth", "ok"), [(codec.MAX_DEPTH, True), (codec.MAX_DEPTH + 1, False), (5000, False)])
 def test_nesting_depth_is_limited(depth: int, ok: bool) -> None:
     nested: object = 1
     for _ in range(depth - 1):
@@ -201,7 +201,7 @@ def test_missing_fields_are_named() -> None:
 
 
 def test_protocol_error_becomes_a_non_fatal_error_message() -> None:
-    error = ProtocolError(ErrorCode.BAD_OBSERVATION, "state must have 7 values", seq=9).to_error()
+    error = wire.Error.from_protocol_error(ProtocolError(ErrorCode.BAD_OBSERVATION, "state must have 7 values", seq=9))
     back = wire.decode_server_message(wire.encode(error))
     assert back == wire.Error("bad_observation", "state must have 7 values", seq=9, fatal=False)
 

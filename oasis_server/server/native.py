@@ -60,7 +60,7 @@ async def serve_native(websocket: WebSocket, ctx: ServingContext) -> None:
             reply = _handle_native(ctx, session, message, arrived)
         except ProtocolError as e:
             ctx.counters.error(e.code)
-            reply = e.to_error()
+            reply = wire.Error.from_protocol_error(e)
         except Exception as e:  # a bug must not take the connection down: report it and keep serving
             log.exception("session %d: internal error", session.id)
             ctx.counters.error(ErrorCode.INTERNAL)
