@@ -28,18 +28,13 @@ from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.policy import Observation, Policy
 from oasis_server.tokenizer import tokenizer_from_json
 from oasis_server.train import trainer
+from oasis_server.train.batches import trajectory_scale
+from oasis_server.train.config import TrainConfig
 from oasis_server.train.dataset import MIN_RANGE, DemonstrationDataset
 from oasis_server.train.evaluate import evaluate
 from oasis_server.train.lora import LoRALinear, apply_lora, merge_lora
-from oasis_server.train.trainer import (
-    OasisWithoutTrajectory,
-    TrainConfig,
-    build_model,
-    lr_at,
-    train,
-    train_state_paths,
-    trajectory_scale,
-)
+from oasis_server.train.state import train_state_paths
+from oasis_server.train.trainer import OasisWithoutTrajectory, build_model, lr_at, train
 
 REPO = Path(__file__).resolve().parents[1]
 CAMERAS = ["cam_high", "cam_wrist"]

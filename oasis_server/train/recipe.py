@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 
 from oasis_client.config_types import check_types
+from oasis_server.train.config import TrainConfig
 from oasis_server.train.export import scale_intrinsics
-from oasis_server.train.trainer import TrainConfig
 
 
 @dataclass(frozen=True)

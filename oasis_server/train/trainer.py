@@ -12,18 +12,16 @@ The final model is exported to ``out`` as the single-file checkpoint (see :mod:`
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import sys
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, TextIO
+from typing import Any, TextIO
 
 import numpy as np
-import safetensors.torch
 import torch
 import torch.distributed as dist
 from tokenizers import Tokenizer
@@ -31,117 +29,26 @@ from torch import nn
 from torch.utils.data import DistributedSampler
 from tqdm import tqdm
 
-from oasis_client.config_types import check_types
-from oasis_server.checkpoint.format import load_checkpoint, save_checkpoint, write_atomically
+from oasis_server.checkpoint.format import load_checkpoint, save_checkpoint
 from oasis_server.checkpoint.metadata import default_action_space
 from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.checkpoint.random_init import build_random_model
 from oasis_server.model.config import OasisConfig
-from oasis_server.model.losses import LOSS_KINDS, LossKind, oasis_loss
+from oasis_server.model.losses import oasis_loss
 from oasis_server.model.oasis import OASIS, OasisOutput
-from oasis_server.policy import Policy, TowerInputs, resize_image
+from oasis_server.policy import Policy
 from oasis_server.tokenizer import (
     END_OF_TEXT,
     build_word_tokenizer,
-    pad_prompts,
-    prompt_ids,
     tokenizer_from_json,
 )
 from oasis_server.train import pointing
-from oasis_server.train.dataset import DemonstrationDataset, load_extrinsic
+from oasis_server.train.batches import BatchMaker, load_dataset, trajectory_scale
+from oasis_server.train.config import POINTING_CHECK_EVERY, TrainConfig, Variant
+from oasis_server.train.dataset import DemonstrationDataset
 from oasis_server.train.export import camera_record
 from oasis_server.train.lora import apply_lora, merge_lora
-
-Variant = Literal["oasis", "no_traj"]
-POINTING_CHECK_EVERY = 250  # steps between the pointing stage's held-out checks under pointing_until
-_NORM_EPS = 1e-8  # the epsilon of the checkpoint's (un)normalisation formulas
-
-
-@dataclass
-class TrainConfig:
-    """Everything one training run depends on (saved with the training state, so a resume can check it)."""
-
-    dataset: str
-    model_config: str  # YAML path; ignored when ``init`` gives a checkpoint (its config is used)
-    out: str
-    steps: int = 2000
-    batch_size: int = 32  # samples per optimizer step, split evenly across the processes under torchrun
-    lr: float = 2e-4
-    weight_decay: float = 0.01
-    warmup_steps: int | None = None  # None = 5% of steps
-    min_lr_ratio: float = 0.0  # the cosine ends at lr * min_lr_ratio
-    traj_weight: float = 0.1  # lambda
-    loss: LossKind = "l1"  # the paper's; "mse" for a model trained from scratch (see model.losses)
-    grad_clip: float = 1.0
-    seed: int = 0
-    save_every: int = 500
-    action_frame: Literal["ee", "base"] = "ee"
-    pose_source: Literal["state", "action"] = "state"
-    camera_map: dict[str, str] = field(default_factory=dict)  # model camera -> dataset camera (default: same name)
-    extrinsic: str | None = None  # JSON file with the trajectory camera's base_from_camera
-    init: str | None = None  # a checkpoint to fine-tune (LoRA on the VLM)
-    lora_rank: int = 16
-    lora_alpha: float = 32.0
-    variant: Variant = "oasis"  # "no_traj": the w/o Traj. ablation
-    shift_pixels: int = 0  # random image translation (augmentation), in model pixels
-    # A curriculum: the first ``pretrain_steps`` steps sample ``pretrain_dataset`` (simpler demonstrations, such as
-    # the mock's one-block scenes), the rest ``dataset``. Normalisation comes from ``dataset``; the word tokenizer
-    # of a model trained from scratch covers the tasks of both.
-    pretrain_dataset: str | None = None
-    pretrain_steps: int = 0
-    # A first stage before any step on the demonstrations (pointing.py): ``pointing_steps`` steps on the first
-    # frames of ``pointing_scenes`` scenes of the mock robot config ``pointing_robot``, the trajectory put at the
-    # block the prompt names; what a pretrained VLM would have brought. With ``pointing_until`` > 0 the stage ends
-    # early once its held-out nearest-is-named (checked every POINTING_CHECK_EVERY steps) reaches it: when the colour
-    # look-up appears varies by 1000 steps and more between runs, so a fixed length is either short or wasteful.
-    pointing_robot: str | None = None
-    pointing_scenes: int = 1500
-    pointing_steps: int = 0
-    pointing_until: float = 0.0
-    threads: int | None = None  # torch CPU threads
-    resume: bool = False  # continue from the training state beside ``out``
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"train config: unknown keys {unknown}")
-        check_types(cls, data)
-        return cls(**data)
-
-    def __post_init__(self) -> None:
-        if self.loss not in LOSS_KINDS:
-            raise ValueError(f"train config: loss must be one of {LOSS_KINDS}, got {self.loss!r}")
-        if not 0 <= self.pretrain_steps < self.steps:
-            raise ValueError(
-                f"train config: pretrain_steps must be in [0, steps {self.steps}), got {self.pretrain_steps}"
-            )
-        if bool(self.pretrain_steps) != bool(self.pretrain_dataset):
-            raise ValueError("train config: pretrain_dataset and pretrain_steps go together (both set or neither)")
-        if self.pointing_steps < 0 or self.pointing_scenes < 1:
-            raise ValueError(f"train config: pointing_steps must be >= 0 and pointing_scenes >= 1, got "
-                             f"{self.pointing_steps} and {self.pointing_scenes}")  # fmt: skip
-        if bool(self.pointing_steps) != bool(self.pointing_robot):
-            raise ValueError("train config: pointing_robot and pointing_steps go together (both set or neither)")
-        if not 0.0 <= self.pointing_until <= 1.0:
-            raise ValueError(f"train config: pointing_until is a share of held-out scenes in [0, 1], got "
-                             f"{self.pointing_until}")  # fmt: skip
-        if self.pointing_steps and self.variant == "no_traj":
-            raise ValueError(
-                "train config: the w/o Traj. ablation has no trajectory to point with: drop pointing_steps"
-            )
-
-    @property
-    def warmup(self) -> int:
-        return self.warmup_steps if self.warmup_steps is not None else max(1, self.steps // 20)
-
-
-def train_state_paths(out: str | Path) -> tuple[Path, Path]:
-    """``model.safetensors`` -> (``model.train.safetensors``, ``model.train.json``)."""
-    out = Path(out)
-    stem = out.name.removesuffix(".safetensors")
-    return out.with_name(f"{stem}.train.safetensors"), out.with_name(f"{stem}.train.json")
+from oasis_server.train.state import load_train_state, save_train_state
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -187,177 +94,6 @@ def build_model(config: OasisConfig, variant: Variant, seed: int) -> OASIS:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)  # the same initial weights as OASIS of this seed
         return OasisWithoutTrajectory(config)
-
-
-# --- batches -----------------------------------------------------------------------------------------------
-
-
-class BatchMaker:
-    """Dataset samples -> the model's inputs and normalised targets, exactly as the Policy preprocesses.
-
-    Images were resized to the model's size at load (with the Policy's own resize); here they are scaled to
-    [0, 1] and normalised per tower, prompts are tokenised with the Policy's prompt and right-padded.
-    """
-
-    def __init__(self, dataset: DemonstrationDataset, config: OasisConfig, tokenizer: Any,
-                 normalization: Normalization, cameras: list[str], device: torch.device,
-                 shift_pixels: int = 0) -> None:  # fmt: skip
-        self.dataset = dataset
-        self.device = device
-        self.shift_pixels = shift_pixels
-        self.normalization = normalization
-        self.images = torch.from_numpy(np.stack([dataset.images[c] for c in cameras], axis=1)).permute(0, 1, 4, 2, 3)
-        self.tower_inputs = TowerInputs(config, device)
-        pad = tokenizer.token_to_id(END_OF_TEXT)
-        self.pad_id = 0 if pad is None else pad
-        self.prompts = {i: prompt_ids(tokenizer, text, config.prompt) for i, text in dataset.tasks.items()}
-        self.states = torch.from_numpy(normalization.normalize_state(dataset.states.astype(np.float32)))
-        actions = dataset.actions.astype(np.float64)
-        low, high = normalization.action_q01, normalization.action_q99
-        scaled = 2.0 * (actions - low) / (high - low + _NORM_EPS) - 1.0
-        normed = np.where(normalization.action_mask, np.clip(scaled, -1.0, 1.0), actions)
-        self.actions = torch.from_numpy(normed.astype(np.float32))
-        self.trajectories = torch.from_numpy(dataset.trajectories)
-
-    def __call__(self, indices: list[int], generator: torch.Generator | None = None) -> dict[str, Any]:
-        idx = torch.as_tensor(indices)
-        pixels = self.images[idx].float().div_(255.0)  # (B, V, 3, S, S)
-        if self.shift_pixels:
-            pixels = _random_shift(pixels, self.shift_pixels, generator)
-        pixels = pixels.to(self.device)
-        vlm_pixels, depth = self.tower_inputs(pixels)
-        ids, mask = pad_prompts([self.prompts[int(self.dataset.task_index[i])] for i in indices], self.pad_id)
-        return {
-            "inputs": (
-                vlm_pixels,
-                depth,
-                ids.to(self.device),
-                None if mask is None else mask.to(self.device),
-                self.states[idx].to(self.device),
-            ),
-            "trajectory": self.trajectories[idx].to(self.device),
-            "actions": self.actions[idx].to(self.device),
-        }
-
-
-def _random_shift(pixels: torch.Tensor, pad: int, generator: torch.Generator | None) -> torch.Tensor:
-    """Translate each sample's views together by up to ``pad`` pixels (edge-replicated), DrQ-style."""
-    b, v, c, h, w = pixels.shape
-    padded = torch.nn.functional.pad(pixels.flatten(1, 2), (pad, pad, pad, pad), mode="replicate")
-    offsets = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator)
-    out = torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(offsets.tolist())])
-    return out.view(b, v, c, h, w)
-
-
-def load_dataset(cfg: TrainConfig, config: OasisConfig) -> tuple[DemonstrationDataset, list[str]]:
-    """The dataset with the model's cameras (renamed through ``camera_map``), resized to the model's size; and
-    the dataset's names of the model's cameras, in the model's order."""
-    strangers = sorted(set(cfg.camera_map) - set(config.cameras))
-    if strangers:
-        raise ValueError(f"camera_map (--camera-map MODEL=DATASET) names {strangers}, which are not cameras of the "
-                         f"model (it takes {list(config.cameras)})")  # fmt: skip
-    dataset_cameras = [cfg.camera_map.get(name, name) for name in config.cameras]
-    extrinsic = load_extrinsic(cfg.extrinsic) if cfg.extrinsic else None
-    dataset = DemonstrationDataset(
-        cfg.dataset,
-        cameras=dataset_cameras,
-        trajectory_camera=cfg.camera_map.get(config.trajectory_frame, config.trajectory_frame),
-        extrinsic=extrinsic,
-        action_frame=cfg.action_frame,
-        chunk_size=config.heads.chunk_size,
-        resize=lambda image: resize_image(image, config.image_size).permute(1, 2, 0).numpy(),
-        pose_source=cfg.pose_source,
-    )
-    return dataset, dataset_cameras
-
-
-def trajectory_scale(trajectories: np.ndarray) -> torch.Tensor:
-    """(N, H, 6) camera-frame targets -> (6,) their spread per dim (std, at least 1 mm / 1 mrad)."""
-    spread = trajectories.reshape(-1, trajectories.shape[-1]).astype(np.float64).std(axis=0)
-    return torch.from_numpy(np.maximum(spread, 1e-3).astype(np.float32))
-
-
-# --- training state ----------------------------------------------------------------------------------------
-
-
-def save_train_state(cfg: TrainConfig, step: int, model: nn.Module, optimizer: torch.optim.Optimizer,
-                     extra: dict[str, Any]) -> None:  # fmt: skip
-    """Weights, AdamW state and RNG as safetensors; step, config and scalars as JSON."""
-    tensors_path, json_path = train_state_paths(cfg.out)
-    tensors_path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {f"model/{k}": v.detach().cpu().contiguous() for k, v in _unique_state(model).items()}
-    params = [p for group in optimizer.param_groups for p in group["params"]]
-    for i, p in enumerate(params):
-        for key, value in optimizer.state.get(p, {}).items():
-            tensors[f"optim/{i}/{key}"] = torch.as_tensor(value).detach().cpu().contiguous()
-    tensors["rng/torch"] = torch.get_rng_state()
-    meta = {
-        "step": step,
-        "train_config": dataclasses.asdict(cfg),
-        "param_groups": [{k: v for k, v in g.items() if k != "params"} for g in optimizer.param_groups],
-        **extra,
-    }
-    write_atomically(lambda p: safetensors.torch.save_file(tensors, p), tensors_path)
-    write_atomically(lambda p: p.write_text(json.dumps(meta, indent=1)), json_path)
-
-
-def _unique_state(model: nn.Module) -> dict[str, torch.Tensor]:
-    """The state dict with tied tensors kept once (safetensors refuses shared storage)."""
-    seen: set[int] = set()
-    out = {}
-    for name, tensor in model.state_dict(keep_vars=True).items():
-        if id(tensor) in seen:
-            continue
-        seen.add(id(tensor))
-        out[name] = tensor
-    return out
-
-
-def load_train_state(cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.Optimizer) -> dict[str, Any]:
-    """Restore what :func:`save_train_state` wrote; returns its JSON (with ``step``)."""
-    tensors_path, json_path = train_state_paths(cfg.out)
-    if not tensors_path.exists() or not json_path.exists():
-        raise FileNotFoundError(f"--resume: no training state at {tensors_path} (+ {json_path.name})")
-    meta = json.loads(json_path.read_text())
-    saved = TrainConfig.from_dict(meta["train_config"])
-    for key in (
-        "dataset",
-        "model_config",
-        "batch_size",
-        "variant",
-        "init",
-        "action_frame",
-        "pose_source",
-        "loss",
-        "pretrain_dataset",
-        "pretrain_steps",
-        "pointing_robot",
-        "pointing_scenes",
-        "pointing_steps",
-        "pointing_until",
-    ):
-        if getattr(saved, key) != getattr(cfg, key):
-            was, now = getattr(saved, key), getattr(cfg, key)
-            raise ValueError(f"--resume: {key} was {was!r} when the state was saved, now {now!r}")
-    tensors = safetensors.torch.load_file(tensors_path)
-    weights = {k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")}
-    state = model.state_dict(keep_vars=True)
-    for name, tensor in state.items():
-        if name not in weights:
-            # A tied alias: filled through the tensor it shares.
-            continue
-        with torch.no_grad():
-            tensor.copy_(weights[name])
-    unknown = set(weights) - set(state)
-    if unknown:
-        raise ValueError(f"--resume: the saved state has tensors this model lacks: {sorted(unknown)[:5]}")
-    params = [p for group in optimizer.param_groups for p in group["params"]]
-    for i, p in enumerate(params):
-        entries = {k.split("/", 2)[2]: v for k, v in tensors.items() if k.startswith(f"optim/{i}/")}
-        if entries:
-            optimizer.state[p] = {k: (v if k != "step" else v.clone()) for k, v in entries.items()}
-    torch.set_rng_state(tensors["rng/torch"])
-    return meta
 
 
 # --- the loop ----------------------------------------------------------------------------------------------
