@@ -26,8 +26,8 @@ import torch
 
 from oasis_client.executor import MODES
 from oasis_client.robots.base import RobotConfig
-from oasis_client.robots.mock import MockRobot
-from oasis_client.robots.mock_eval import format_table
+from oasis_client.sim.robot import MockRobot
+from oasis_client.sim.scoring import format_table
 from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.policy import Policy
 from oasis_server.train.evaluate import evaluate_with_baselines

@@ -23,8 +23,8 @@ import numpy as np
 from oasis_client import se3
 from oasis_client.executor import MODES, Chunk, ChunkExecutor, Command
 from oasis_client.robots.base import RobotConfig, RobotObservation
-from oasis_client.robots.mock import MockRobot
 from oasis_client.safety import Safety
+from oasis_client.sim.robot import MockRobot
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot" / "mock.yaml"
 CHUNK_SIZE = 8

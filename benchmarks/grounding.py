@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from oasis_client.robots.base import RobotConfig
-from oasis_client.robots.mock import MockRobot
+from oasis_client.sim.robot import MockRobot
 from oasis_server.checkpoint.random_init import build_random_model
 from oasis_server.model.config import OasisConfig
 from oasis_server.tokenizer import build_word_tokenizer

@@ -19,7 +19,7 @@ from oasis_server.checkpoint.errors import CheckpointError
 from oasis_server.checkpoint.format import load_checkpoint, save_checkpoint
 from oasis_server.checkpoint.inspect import format_inspection, inspect_checkpoint
 from oasis_server.checkpoint.metadata import _check_rigid, default_action_space
-from oasis_server.checkpoint.mock_cameras import default_cameras
+from oasis_server.checkpoint.nominal_cameras import default_cameras
 from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.checkpoint.random_init import build_random_model, init_checkpoint
 from oasis_server.checkpoint.tensors import _parameters_on_meta, assign_weights, storable_state_dict

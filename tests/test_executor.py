@@ -11,8 +11,8 @@ import pytest
 from oasis_client import se3
 from oasis_client.executor import Chunk, ChunkExecutor, Command, Contribution, Hold
 from oasis_client.robots.base import RobotConfig
-from oasis_client.robots.mock import MockRobot
 from oasis_client.safety import Safety, SafetyConfig
+from oasis_client.sim.robot import MockRobot
 
 HZ = 20.0
 DT = 1.0 / HZ

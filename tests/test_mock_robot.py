@@ -11,10 +11,11 @@ from camera_faults import FaultyCamera
 
 from oasis_client import se3
 from oasis_client.robots.base import RobotConfig
-from oasis_client.robots.mock import MockRobot
-from oasis_client.robots.mock_expert import ee_rotation
-from oasis_client.robots.mock_render import BOWL_BOTTOM, LIGHT, TABLE_COLORS
-from oasis_client.robots.mock_scene import (
+from oasis_client.safety import Safety
+from oasis_client.sim.expert import ee_rotation
+from oasis_client.sim.render import BOWL_BOTTOM, LIGHT, TABLE_COLORS
+from oasis_client.sim.robot import MockRobot
+from oasis_client.sim.scene import (
     BLOCK_COLORS,
     BLOCK_SIZE,
     BOWL,
@@ -25,7 +26,6 @@ from oasis_client.robots.mock_scene import (
     MockTaskSuite,
     sample_task,
 )
-from oasis_client.safety import Safety
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "mock.yaml"
 

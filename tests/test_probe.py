@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from oasis_client.robots.base import RobotConfig
-from oasis_client.robots.mock import MockRobot
+from oasis_client.sim.robot import MockRobot
 from oasis_server.checkpoint.random_init import init_checkpoint
 from oasis_server.policy import Policy
 from oasis_server.train.probe import EXPERT, expert_end_point, format_probe, main, policy_end_point, probe

@@ -1,4 +1,4 @@
-"""LeRobot v3 writer (oasis_client.recording), the mock-expert recorder (oasis_client.record), read back."""
+"""LeRobot v3 writer (sim.lerobot_writer) and the mock-expert recorder (sim.demonstrations), read back."""
 
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from oasis_client import se3
-from oasis_client.record import record_episodes
-from oasis_client.recording import DatasetWriter
 from oasis_client.robots.base import CameraConfig, RobotConfig
-from oasis_client.robots.mock import MockRobot
+from oasis_client.sim.demonstrations import record_episodes
+from oasis_client.sim.lerobot_writer import DatasetWriter
+from oasis_client.sim.robot import MockRobot
 from oasis_server.train.dataset import DatasetError, DemonstrationDataset
 
 REPO = Path(__file__).resolve().parents[1]

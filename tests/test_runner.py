@@ -23,7 +23,6 @@ from oasis_client import cameras, wire
 from oasis_client.cameras import decode_jpeg
 from oasis_client.executor import ChunkExecutor, Command, Hold
 from oasis_client.robots.base import FrameSource, RobotConfig, RobotObservation
-from oasis_client.robots.mock import MockRobot
 from oasis_client.runner import (
     EpisodeRunner,
     EpisodeSummary,
@@ -35,6 +34,7 @@ from oasis_client.runner import (
 )
 from oasis_client.safety import Safety
 from oasis_client.se3 import matrix_to_pose
+from oasis_client.sim.robot import MockRobot
 from oasis_client.streaming import ChunkArrival, StreamClient
 from oasis_client.viz import ExecutionViz, RerunSink
 

@@ -19,11 +19,11 @@ import torch
 import yaml
 
 from oasis_client import se3
-from oasis_client.record import RECORDER_VERSION
-from oasis_client.recording import DatasetWriter
 from oasis_client.robots.base import CameraConfig, RobotConfig
-from oasis_client.robots.mock import MockRobot
-from oasis_client.robots.mock_eval import EXPERT, ZERO, format_table, run_expert_episode, run_zero_action_episode
+from oasis_client.sim.demonstrations import RECORDER_VERSION
+from oasis_client.sim.lerobot_writer import DatasetWriter
+from oasis_client.sim.robot import MockRobot
+from oasis_client.sim.scoring import EXPERT, ZERO, format_table, run_expert_episode, run_zero_action_episode
 from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.policy import Observation, Policy
 from oasis_server.tokenizer import tokenizer_from_json
@@ -595,7 +595,7 @@ def test_a_model_trained_from_scratch_reads_its_tasks_word_by_word() -> None:
 
 
 def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it(tiny_config: Path) -> None:
-    from oasis_client.robots.mock_scene import MockTask
+    from oasis_client.sim.scene import MockTask
     from oasis_server.model.config import OasisConfig
     from oasis_server.tokenizer import build_word_tokenizer
     from oasis_server.train import pointing
@@ -638,8 +638,8 @@ def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it
 
 
 def test_carry_frames_hold_the_block_to_stack_and_name_the_one_to_stack_it_on(tiny_config: Path) -> None:
-    from oasis_client.robots.mock_expert import CARRY_HEIGHT
-    from oasis_client.robots.mock_scene import MockTask
+    from oasis_client.sim.expert import CARRY_HEIGHT
+    from oasis_client.sim.scene import MockTask
     from oasis_server.model.config import OasisConfig
     from oasis_server.tokenizer import build_word_tokenizer
     from oasis_server.train import pointing

@@ -1,9 +1,9 @@
 """``oasis-robot``: drive a robot with a served OASIS policy (``run``), or record mock demonstrations (``record``).
 
 Thin: parse, check, build the parts, then hand over to :class:`~oasis_client.runner.EpisodeRunner` or
-:func:`~oasis_client.record.record_episodes`. Problems an operator can fix (server unreachable, token refused,
-bad config, cameras that do not match the model) are one line on stderr and exit status 2. Ctrl-C holds the arm,
-closes the connection and exits 130.
+:func:`~oasis_client.sim.demonstrations.record_episodes`. Problems an operator can fix (server unreachable, token
+refused, bad config, cameras that do not match the model) are one line on stderr and exit status 2. Ctrl-C holds
+the arm, closes the connection and exits 130.
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ from oasis_client.config_types import yaml_error_line
 from oasis_client.connection import AuthenticationError, PolicyClient, ServerError, stream_url
 from oasis_client.executor import MODES, ChunkExecutor
 from oasis_client.robots.base import Robot, RobotConfig, RobotError
-from oasis_client.robots.mock_scene import FAMILIES
 from oasis_client.runner import EpisodeRunner, EpisodeSummary, ServerUnavailable, StatusLine
 from oasis_client.safety import Safety
+from oasis_client.sim.scene import FAMILIES
 from oasis_client.streaming import StreamClient
 from oasis_client.viz import ExecutionViz, add_rerun_argument, new_recording_id, rerun_sink
 
@@ -201,7 +201,7 @@ def check_adapter(config: RobotConfig) -> None:
     """The adapter block against its robot's settings, here where the file is known, so its mistakes name it."""
     settings: Any
     if config.robot == "mock":
-        from oasis_client.robots.mock import MockSettings as settings
+        from oasis_client.sim.robot import MockSettings as settings
     elif config.robot == "franka":
         from oasis_client.robots.franka import FrankaSettings as settings
     else:
@@ -294,7 +294,7 @@ def open_cameras(config: RobotConfig) -> Iterator[dict[str, Any]]:
 
 def make_robot(config: RobotConfig, seed: int, stack: contextlib.ExitStack) -> Robot:
     if config.robot == "mock":
-        from oasis_client.robots.mock import MockRobot
+        from oasis_client.sim.robot import MockRobot
 
         # The runner advances the sim by the real elapsed time, so the episode runs against real time.
         config.adapter["advance_on_command"] = False
@@ -319,7 +319,7 @@ def check_mock_instruction(instruction: str | None) -> None:
     """The mock can only judge its own tasks: an instruction must be one of them (or a family name)."""
     if instruction is None:
         return
-    from oasis_client.robots.mock_scene import MockTask
+    from oasis_client.sim.scene import MockTask
 
     if instruction in FAMILIES:
         return
@@ -445,7 +445,7 @@ def run_episodes(
     first_tick = 0
     for index in range(args.episodes):
         if simulated:
-            from oasis_client.robots.mock import MockRobot
+            from oasis_client.sim.robot import MockRobot
 
             # The mock poses the task and reports whether it was done.
             mock = cast(MockRobot, robot)
@@ -478,8 +478,8 @@ def run_episodes(
 def mock_success_table(args: argparse.Namespace, summaries: Sequence[EpisodeSummary], policy: str) -> str:
     """Success per task: the served policy's episodes beside the scripted expert and a zero-action policy, both
     run here (in simulated time) on the same scenes and tasks."""
-    from oasis_client.robots.mock import MockRobot
-    from oasis_client.robots.mock_eval import EXPERT, EpisodeResult, format_table, run_baselines
+    from oasis_client.sim.robot import MockRobot
+    from oasis_client.sim.scoring import EXPERT, EpisodeResult, format_table, run_baselines
 
     config = load_config("mock", args.config)
     config.adapter["advance_on_command"] = True
@@ -527,8 +527,8 @@ def _disconnect_robot(robot: Robot) -> None:
 
 
 def record_command(args: argparse.Namespace) -> int:
-    from oasis_client.record import record_episodes
-    from oasis_client.robots.mock import MockRobot
+    from oasis_client.sim.demonstrations import record_episodes
+    from oasis_client.sim.robot import MockRobot
 
     if not args.expert:
         raise CliError("record needs --expert: the scripted expert is the only demonstrator (no teleoperation yet)")

@@ -8,7 +8,7 @@
 - :mod:`~oasis_server.checkpoint.random_init`: random-weight models and checkpoints (``oasis-ckpt init``)
 - :mod:`~oasis_server.checkpoint.inspect`: a checkpoint described from its header (``oasis-ckpt inspect``)
 - :mod:`~oasis_server.checkpoint.upstream`: import of upstream weights, key maps, LoRA merge (``oasis-ckpt import``)
-- :mod:`~oasis_server.checkpoint.mock_cameras`: nominal camera placements for checkpoints made without data
+- :mod:`~oasis_server.checkpoint.nominal_cameras`: nominal camera placements for checkpoints made without data
 - :mod:`~oasis_server.checkpoint.errors`: :class:`CheckpointError`, the one exception for an unusable file
 
 Import names from the module that holds them: this package re-exports nothing, so importing one module does

@@ -10,7 +10,7 @@ import torch
 
 from oasis_server.checkpoint.format import save_checkpoint
 from oasis_server.checkpoint.metadata import default_action_space
-from oasis_server.checkpoint.mock_cameras import default_cameras
+from oasis_server.checkpoint.nominal_cameras import default_cameras
 from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.checkpoint.tensors import _model_class
 from oasis_server.model.config import OasisConfig

@@ -23,7 +23,7 @@ from oasis_server.checkpoint.errors import CheckpointError
 from oasis_server.checkpoint.format import _read_tensors, _write_checkpoint
 from oasis_server.checkpoint.header import file_sha256, read_header
 from oasis_server.checkpoint.metadata import _encode_metadata, _parse_metadata, default_action_space
-from oasis_server.checkpoint.mock_cameras import default_cameras
+from oasis_server.checkpoint.nominal_cameras import default_cameras
 from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.checkpoint.random_init import build_random_model
 from oasis_server.checkpoint.tensors import _expected_tensors, _few, build_empty_model, storable_state_dict

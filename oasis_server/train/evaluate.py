@@ -1,6 +1,6 @@
 """Closed-loop evaluation on the mock robot, in one process: policy, executor and simulation in lock-step.
 
-Episodes follow :func:`oasis_client.robots.mock_eval.episode_plan` (the rule the recorder and ``oasis-robot run``
+Episodes follow :func:`oasis_client.sim.scoring.episode_plan` (the rule the recorder and ``oasis-robot run``
 use, so disjoint seed ranges mean unseen scenes), beside the same baselines. Time is simulated: each control tick
 advances the scene by one period and inference takes no simulated time, so a run is deterministic per seed and
 as fast as the CPU allows. By default the executor runs each chunk to its end before asking again (``sync``, the
@@ -23,8 +23,9 @@ import yaml
 from oasis_client.config_types import yaml_error_line
 from oasis_client.executor import MODES, Chunk, ChunkExecutor, Command, Mode
 from oasis_client.robots.base import RobotConfig
-from oasis_client.robots.mock import MockRobot
-from oasis_client.robots.mock_eval import (
+from oasis_client.safety import Safety
+from oasis_client.sim.robot import MockRobot
+from oasis_client.sim.scoring import (
     EXPERT,
     ZERO,
     EpisodeResult,
@@ -34,7 +35,6 @@ from oasis_client.robots.mock_eval import (
     run_expert_episode,
     run_zero_action_episode,
 )
-from oasis_client.safety import Safety
 from oasis_server import checkpoint_to_load
 from oasis_server.checkpoint.errors import CheckpointError
 from oasis_server.policy import Observation, Policy, PolicyLike

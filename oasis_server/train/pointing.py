@@ -40,7 +40,7 @@ POSITION_SLACK = 0.002  # a carry frame is taken this close below the expert's c
 
 def prompts() -> list[str]:
     """Every prompt the stage asks (the word tokenizer of a model trained from scratch must know their words)."""
-    from oasis_client.robots.mock_scene import BLOCK_COLORS, DIRECTIONS, MockTask
+    from oasis_client.sim.scene import BLOCK_COLORS, DIRECTIONS, MockTask
 
     asked = []
     for color in BLOCK_COLORS:
@@ -52,7 +52,7 @@ def prompts() -> list[str]:
 
 def prompt_for(colors: list[str], k: int, turn: int, rng: np.random.Generator):  # type: ignore[no-untyped-def]
     """A task (MockTask) that acts on block ``k`` of a scene with blocks ``colors``: put, push and stack by ``turn``."""
-    from oasis_client.robots.mock_scene import DIRECTIONS, MockTask
+    from oasis_client.sim.scene import DIRECTIONS, MockTask
 
     family = ("put_in_bowl", "push", "stack")[turn % 3] if len(colors) > 1 else "put_in_bowl"
     if family == "push":
@@ -89,7 +89,7 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
                    progress=None, carry_frames: bool = True) -> PointingSamples:  # fmt: skip
     """First frames of the mock ``robot``'s scenes of ``seeds`` (and, with ``carry_frames``, one carry frame each);
     ``normalize_state`` maps (7,) state as training does."""
-    from oasis_client.robots.mock_scene import MockTask
+    from oasis_client.sim.scene import MockTask
 
     views, states, prompts, named, targets, blocks, carrying = [], [], [], [], [], [], []
     camera = next((c for c in robot.config.cameras if c.name == config.trajectory_frame), None)
@@ -148,8 +148,8 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
 def carry_frame(robot, instruction: str, max_ticks: int = 100):  # type: ignore[no-untyped-def]
     """The observation (rendered) once the scripted expert, posed ``instruction`` in the current scene from its start,
     holds the block at carry height; None if it does not get there in ``max_ticks``."""
-    from oasis_client.robots.mock_expert import CARRY_HEIGHT
     from oasis_client.safety import Safety
+    from oasis_client.sim.expert import CARRY_HEIGHT
 
     robot.retask(instruction)
     safety = Safety(robot.config.safety)

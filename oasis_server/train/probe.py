@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oasis_client.robots.mock import MockRobot
-from oasis_client.robots.mock_eval import EXPERT
 from oasis_client.safety import Safety
+from oasis_client.sim.robot import MockRobot
+from oasis_client.sim.scoring import EXPERT
 from oasis_server.policy import Observation, PolicyLike
 from oasis_server.train.evaluate import load_policy_and_robot, mock_policy_parser
 

@@ -6,11 +6,11 @@ makes ``oasis-train --recipe`` record N scripted-expert episodes (scene seeds fr
 a dataset is already there. So one command goes from nothing to a trained checkpoint. ``image_size`` (optional)
 renders the cameras at P x P (intrinsics scaled): cheaper to record, and still above the model's input size, which
 training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres while recording (DART-style, see
-:mod:`oasis_client.record`); ``hover_noise_m`` (optional) holds it up to H metres beside the points the expert
-descends to, now and then (:class:`oasis_client.record.HoverOffset`). ``tasks_per_scene`` (optional, default 1)
-records each scene with K different tasks; ``family_weights`` (optional, ``{stack: 2}``) records that many scenes of
-a family per scene of each other family. ``workers`` (optional, default one per CPU core) records scenes in that
-many processes; the dataset is the same.
+:mod:`oasis_client.sim.demonstrations`); ``hover_noise_m`` (optional) holds it up to H metres beside the points the
+expert descends to, now and then (:class:`oasis_client.sim.demonstrations.HoverOffset`). ``tasks_per_scene`` (optional,
+default 1) records each scene with K different tasks; ``family_weights`` (optional, ``{stack: 2}``) records that many
+scenes of a family per scene of each other family. ``workers`` (optional, default one per CPU core) records scenes in
+that many processes; the dataset is the same.
 ``adapter`` (optional) overrides settings of the robot config's ``adapter:`` block (``blocks_per_scene: [1, 1]``).
 
 ``pretrain: {dataset: DIR, steps: N, record: {...}}`` is a curriculum: the first N steps train on DIR (recorded
@@ -149,9 +149,9 @@ def load_recipe(path: str | None, overrides: dict[str, Any],
 
 def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = True) -> Path:
     """Record the recipe's mock demonstrations into ``dataset`` unless a dataset already exists there."""
-    from oasis_client.record import RECORDER_VERSION, record_episodes
     from oasis_client.robots.base import RobotConfig
-    from oasis_client.robots.mock import MockRobot
+    from oasis_client.sim.demonstrations import RECORDER_VERSION, record_episodes
+    from oasis_client.sim.robot import MockRobot
 
     root = Path(dataset)
     info = root / "meta" / "info.json"

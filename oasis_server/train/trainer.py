@@ -168,7 +168,7 @@ def point(
 ) -> None:
     """The pointing stage (``pointing.py``), with its own AdamW; prints held-out accuracy when done."""
     from oasis_client.robots.base import RobotConfig
-    from oasis_client.robots.mock import MockRobot
+    from oasis_client.sim.robot import MockRobot
 
     robot_config = RobotConfig.from_yaml(cfg.pointing_robot or "")
     if robot_config.robot != "mock":

@@ -1,1 +1,4 @@
-"""Robot adapters: mock (simulated tabletop), franka (franky), kinova (Kortex API)."""
+"""Robot adapters (franka: franky, kinova: Kortex API) and the ``Robot`` protocol they share.
+
+The mock robot is in :mod:`oasis_client.sim`.
+"""

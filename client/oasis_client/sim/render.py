@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oasis_client.robots.mock_scene import (
+from oasis_client.sim.scene import (
     BLOCK_COLORS,
     BLOCK_SIZE,
     BOWL_FLOOR,

@@ -12,9 +12,9 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
-from oasis_client.robots.mock import MockRobot
-from oasis_client.robots.mock_scene import FAMILIES
 from oasis_client.safety import Safety
+from oasis_client.sim.robot import MockRobot
+from oasis_client.sim.scene import FAMILIES
 
 EXPERT = "scripted expert"
 ZERO = "zero-action"

@@ -24,9 +24,9 @@ import numpy as np
 from oasis_client import se3
 from oasis_client.config_types import check_types
 from oasis_client.robots.base import CameraConfig, FrameSource, RobotConfig, RobotObservation, read_frames
-from oasis_client.robots.mock_expert import ScriptedExpert
-from oasis_client.robots.mock_render import Camera, render_view
-from oasis_client.robots.mock_scene import (
+from oasis_client.sim.expert import ScriptedExpert
+from oasis_client.sim.render import Camera, render_view
+from oasis_client.sim.scene import (
     BLOCK_COLORS,
     BLOCK_SIZE,
     BOWL_RADIUS_TOP,

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from oasis_client.robots.base import RobotObservation
-from oasis_client.robots.mock_scene import BLOCK_SIZE, DIRECTIONS, MockTask, Scene
+from oasis_client.sim.scene import BLOCK_SIZE, DIRECTIONS, MockTask, Scene
 
 APPROACH_HEIGHT = 0.12
 CARRY_HEIGHT = 0.15

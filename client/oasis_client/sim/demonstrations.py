@@ -1,7 +1,7 @@
 """Record scripted-expert demonstrations on the mock robot as a LeRobot v3 dataset (``oasis-robot record``).
 
 Episode ``i`` is task family ``F[i % len(F)]`` of the robot's families F (``adapter.families``, all of
-``mock_scene.FAMILIES`` by default; so the families stay balanced) on the scene drawn from seed ``seed + i``.
+``scene.FAMILIES`` by default; so the families stay balanced) on the scene drawn from seed ``seed + i``.
 ``family_weights`` repeats a family in F (``{"stack": 2}``: put, push, stack, stack, put, ...), for a task that
 needs more demonstrations than the others. With
 ``tasks_per_scene`` K > 1, each scene is recorded K times with K different tasks of its family (other blocks
@@ -35,11 +35,11 @@ from typing import TextIO
 import numpy as np
 
 from oasis_client import se3
-from oasis_client.recording import DatasetWriter
 from oasis_client.robots.base import RobotConfig
-from oasis_client.robots.mock import GRIPPER_HALF_CLOSED, MockRobot
-from oasis_client.robots.mock_scene import BLOCK_SIZE, MockTask, MockTaskSuite
 from oasis_client.safety import Safety
+from oasis_client.sim.lerobot_writer import DatasetWriter
+from oasis_client.sim.robot import GRIPPER_HALF_CLOSED, MockRobot
+from oasis_client.sim.scene import BLOCK_SIZE, MockTask, MockTaskSuite
 
 # Ticks the scene keeps running after success, so the final frames show the task done and the arm at rest.
 SETTLE_TICKS = 4
