@@ -4,6 +4,11 @@ One tick, in this order: (simulated robots only) advance the sim by the real ela
 fresh chunks to the executor; ``executor.tick``; send the command or hold; then, when the executor wants one,
 capture the images and send the frame. Commanding before rendering keeps the image cost off the command path.
 
+The same loop runs in a simulation's own time (:class:`SimulatedClock`: the closed-loop evaluation, the mock's
+baselines and its demonstration recorder, each with an in-process policy behind the stream interface, see
+:mod:`oasis_client.sim.episodes`). There the robot advances one period on each command or hold, inference takes no
+time, so the tick's frame is sent and answered before its command, and every held tick is sent to the robot.
+
 Holds are edge-triggered: the robot's ``hold`` is called when the arm stops (not on every held tick), and the
 reason is logged then. The executor holds on camera frames older than ``safety.max_frame_age_s`` as well, and such
 a frame is never sent. The loop is paced against absolute deadlines (sleep until about a millisecond before,
@@ -67,10 +72,47 @@ class SimulatedRobot(Robot, Protocol):
 
     def get_observation(self, render: bool = True) -> RobotObservation: ...
 
+    @property
+    def advances_on_command(self) -> bool:
+        """Each command or hold advances the world one period (simulated time); else the runner steps it."""
+        ...
+
+
+class Clock(Protocol):
+    """When the ticks are: :class:`Pacer` in real time, :class:`SimulatedClock` in a simulation's own time."""
+
+    simulated: bool
+    late: int  # stalls that re-anchored the schedule
+
+    def wait(self) -> float: ...
+
+
+class SimulatedClock:
+    """A simulation's own time at ``hz``: tick ``k`` is at ``k / hz``, returned at once (no sleeping)."""
+
+    simulated = True
+
+    def __init__(self, hz: float) -> None:
+        if hz <= 0:
+            raise ValueError(f"simulated clock: hz must be positive, got {hz}")
+        self.hz = float(hz)
+        self.late = 0
+        self._ticks = 0
+
+    def now(self) -> float:
+        """The time of the tick being run (the robot's observation clock in a simulated episode)."""
+        return max(self._ticks - 1, 0) / self.hz
+
+    def wait(self) -> float:
+        self._ticks += 1
+        return self.now()
+
 
 class Pacer:
     """Absolute-deadline pacing at ``hz``: a tick up to two periods late is caught up (the next one fires at once,
     so the average rate holds through a hiccup); a longer stall re-anchors the schedule instead of bursting."""
+
+    simulated = False
 
     def __init__(self, hz: float, spin_s: float = SPIN_S) -> None:
         if hz <= 0:
@@ -217,7 +259,9 @@ class EpisodeRunner:
     success). ``server_wait_s`` bounds the wait for a server that is down as the episode starts (the arm holds;
     the client reconnects meanwhile). :meth:`stop` ends the episode from another thread; Ctrl-C holds the arm and
     ends it as ``"interrupted"``. Every time is ``time.monotonic()``: the robot's observation timestamps must be
-    too, since chunks are anchored to them.
+    too, since chunks are anchored to them. A :class:`SimulatedClock` instead runs the episode in the simulated
+    robot's own time (its ``advances_on_command`` must be on, its observations stamped with ``clock.now``), and
+    ``success_ticks`` keeps a simulated episode running until the task has been seen done on that many ticks.
     """
 
     def __init__(
@@ -238,9 +282,18 @@ class EpisodeRunner:
         first_tick: int = 0,
         on_tick: Callable[[TickRecord], None] | None = None,
         server_wait_s: float = 10.0,
+        clock: Clock | None = None,
+        success_ticks: int = 1,
     ) -> None:
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"runner: max_steps must be at least 1, got {max_steps}")
+        if success_ticks < 1:
+            raise ValueError(f"runner: success_ticks must be at least 1, got {success_ticks}")
+        self.clock: Clock = clock if clock is not None else Pacer(executor.control_hz)
+        if self.clock.simulated and not (simulated and cast(SimulatedRobot, robot).advances_on_command):
+            raise ValueError("runner: a simulated clock needs a simulated robot that advances on each command")
+        if simulated and not self.clock.simulated and cast(SimulatedRobot, robot).advances_on_command:
+            raise ValueError("runner: in real time the runner steps the simulation: its advance_on_command must be off")
         if not simulated and max_steps is None:
             log.info("runner: no step limit: the episode runs until stopped (Ctrl-C)")
         self.robot = robot
@@ -258,6 +311,7 @@ class EpisodeRunner:
         self.first_tick = first_tick
         self.on_tick = on_tick
         self.server_wait_s = server_wait_s
+        self.success_ticks = success_ticks
         self._stop = threading.Event()
         self.summary = EpisodeSummary(episode, instruction)
         # the loop's own state
@@ -268,6 +322,7 @@ class EpisodeRunner:
         self._sent_target: np.ndarray | None = None  # the pose commanded last tick, for the tracking error
         self._connected = True
         self._started = 0.0  # clock at the reset's ack
+        self._done_ticks = 0  # simulated: ticks after which the task was seen done
 
     def stop(self) -> None:
         """End the episode at the next tick (thread-safe)."""
@@ -279,7 +334,7 @@ class EpisodeRunner:
         # StreamClient's episode numbers keep counting across reconnects (the server's epochs restart per
         # connection), so they are the epochs the executor compares chunks against.
         self.executor.start_episode(self._reset_server())
-        pacer = Pacer(self.executor.control_hz)
+        pacer = self.clock
         self._started = time.monotonic()
         first_tick_at = previous = None
         try:
@@ -290,7 +345,7 @@ class EpisodeRunner:
                     break
                 if first_tick_at is None:
                     first_tick_at = now
-                elif self._sim is not None:
+                elif self._sim is not None and not pacer.simulated:
                     self._sim.step(now - previous)
                 previous = now
                 self._tick(now)
@@ -301,16 +356,20 @@ class EpisodeRunner:
                     break
         except KeyboardInterrupt:
             summary.stopped = "interrupted"
-            self._hold_robot("operator interrupt (Ctrl-C)")
+            self._end(summary, "operator interrupt (Ctrl-C)")
         else:
-            self._hold_robot(f"episode ended ({summary.stopped})")
+            self._end(summary, f"episode ended ({summary.stopped})")
         finally:
             summary.late_ticks = pacer.late
             if self.status is not None:
                 self.status.finish()
+        return summary
+
+    def _end(self, summary: EpisodeSummary, reason: str) -> None:
+        # Judged before the final hold: in simulated time that hold advances the world once more.
         if self._sim is not None:
             summary.success = bool(self._sim.success())
-        return summary
+        self._hold_robot(reason)
 
     def _reset_server(self) -> int:
         """The server's reset for this episode; a server that is down is waited for, up to ``server_wait_s``.
@@ -341,6 +400,9 @@ class EpisodeRunner:
         summary = self.summary
         index = summary.steps
         obs = self._sim.get_observation(render=False) if self._sim is not None else self.robot.get_observation()
+        sent = None
+        if self.clock.simulated:
+            sent = self._observe(obs, now)  # inference takes no simulated time: answered before this tick's command
         self._follow_link(now)
         accepted = self._take_chunks(now)
         self._frames_captured_at = self._captured_at(obs)
@@ -350,17 +412,23 @@ class EpisodeRunner:
             self._command(outcome, now, tick, obs)
         else:
             self._hold(outcome, now, tick, obs)
-        sent = None
-        if self.executor.wants_observation(now):
-            sent = self._send_frame(obs, now)
-            if sent is not None:
-                self.executor.observation_sent(sent, now)
-                summary.frames_sent += 1
+        if not self.clock.simulated:
+            sent = self._observe(obs, now)
         summary.steps += 1
         if self.on_tick is not None:
             self.on_tick(TickRecord(index, now, outcome, accepted, sent, self._connected))
         if self.status is not None:
             self.status.update(now, self._status_text(now))
+
+    def _observe(self, obs: RobotObservation, now: float) -> int | None:
+        """Send this tick's frame if the executor wants one; its seq."""
+        if not self.executor.wants_observation(now):
+            return None
+        sent = self._send_frame(obs, now)
+        if sent is not None:
+            self.executor.observation_sent(sent, now)
+            self.summary.frames_sent += 1
+        return sent
 
     def _follow_link(self, now: float) -> None:
         connected = self.client.connected
@@ -429,6 +497,8 @@ class EpisodeRunner:
             self.robot.hold(hold.reason)
             if self.viz is not None:
                 self.viz.log_hold(tick, now, hold.reason)
+        elif self.clock.simulated:
+            self.robot.hold(hold.reason)  # the simulated world advances on each command or hold
         self._holding = hold.reason
         if self.viz is not None:
             self.viz.log_executed(tick, now, obs.pose, obs.gripper)
@@ -440,7 +510,7 @@ class EpisodeRunner:
 
     def _send_frame(self, obs: RobotObservation, now: float) -> int | None:
         # A simulated robot renders only when a frame goes out; its state has not changed since the read above.
-        captured = self._sim.get_observation() if self._sim is not None else obs
+        captured = self._sim.get_observation(render=bool(self.cameras)) if self._sim is not None else obs
         if self.executor.stale_frames(self._captured_at(captured), now) is not None:
             return None  # a stale image never reaches the policy (the executor holds the arm for it)
         images = captured.images
@@ -465,7 +535,9 @@ class EpisodeRunner:
             return "step limit"
         if self._sim is not None:
             if self._sim.success():
-                return "success"
+                self._done_ticks += 1
+                if self._done_ticks >= self.success_ticks:
+                    return "success"
             if self._sim.episode_over:
                 return "episode over"
         return None

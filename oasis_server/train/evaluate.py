@@ -1,7 +1,8 @@
 """Closed-loop evaluation on the mock robot, in one process: policy, executor and simulation in lock-step.
 
 Episodes follow :func:`oasis_client.sim.scoring.episode_plan` (the rule the recorder and ``oasis-robot run``
-use, so disjoint seed ranges mean unseen scenes), beside the same baselines. Time is simulated: each control tick
+use, so disjoint seed ranges mean unseen scenes), beside the same baselines. The policy runs behind the stream
+interface of ``oasis-robot run``'s loop (:mod:`oasis_client.sim.episodes`), in simulated time: each control tick
 advances the scene by one period and inference takes no simulated time, so a run is deterministic per seed and
 as fast as the CPU allows. By default the executor runs each chunk to its end before asking again (``sync``, the
 paper's evaluation mode); ``stream`` infers at every tick, as `oasis-robot run` does against a server that keeps
@@ -16,14 +17,14 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import NoReturn, TextIO
+from typing import Any, NoReturn, TextIO
 
+import numpy as np
 import yaml
 
 from oasis_client.config_types import yaml_error_line
-from oasis_client.executor import MODES, Chunk, ChunkExecutor, Command, Mode
 from oasis_client.robots.base import RobotConfig
-from oasis_client.safety import Safety
+from oasis_client.sim.episodes import MODES, Mode, run_simulated
 from oasis_client.sim.robot import MockRobot
 from oasis_client.sim.scoring import (
     EXPERT,
@@ -37,7 +38,7 @@ from oasis_client.sim.scoring import (
 )
 from oasis_server import checkpoint_to_load
 from oasis_server.checkpoint.errors import CheckpointError
-from oasis_server.policy import Observation, Policy, PolicyLike
+from oasis_server.policy import Observation, Policy, PolicyLike, PolicyOutput
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -47,31 +48,14 @@ def run_policy_episode(robot: MockRobot, policy: PolicyLike, seed: int, family: 
     """One episode of ``policy`` driving ``robot`` through a ChunkExecutor in ``mode`` (stream: a new chunk every
     tick, as `oasis-robot run` gets from a server that keeps up)."""
     instruction = robot.reset(task=family, seed=seed)
-    hz = robot.config.control_hz
-    chunk_size = policy.metadata.chunk_size
-    executor = ChunkExecutor(hz, mode=mode, safety=Safety(robot.config.safety, chunk_size=chunk_size),
-                             chunk_size=chunk_size)  # fmt: skip
-    executor.start_episode(0)
-    cameras = policy.metadata.cameras
-    seq = 0
-    while not robot.episode_over:
-        if robot.success():
-            return EpisodeResult(seed, family, instruction, True, robot.steps)
-        now = robot.steps / hz
-        wants = executor.wants_observation(now)
-        obs = robot.get_observation(render=wants)
-        if wants:
-            images = {name: obs.images[name] for name in cameras}
-            out = policy.infer([Observation(images, obs.state, instruction)])[0]
-            executor.observation_sent(seq, now)
-            executor.add_chunk(Chunk(seq, 0, now, out.targets, out.actions, out.trajectory, now), now)
-            seq += 1
-        command = executor.tick(now, obs.pose, obs.gripper)
-        if isinstance(command, Command):
-            robot.send_target(command.pose, command.gripper)
-        else:
-            robot.hold(command.reason)
-    return EpisodeResult(seed, family, instruction, robot.success(), robot.steps)
+
+    def answer(images: Mapping[str, Any], state: np.ndarray, instruction: str) -> PolicyOutput:
+        return policy.infer([Observation(dict(images), state, instruction)])[0]
+
+    metadata = policy.metadata
+    summary = run_simulated(robot, answer, instruction, mode=mode, chunk_size=metadata.chunk_size,
+                            cameras=metadata.cameras)  # fmt: skip
+    return EpisodeResult(seed, family, instruction, bool(summary.success), summary.steps)
 
 
 def evaluate(

@@ -34,19 +34,17 @@ from typing import TextIO
 
 import numpy as np
 
-from oasis_client import se3
 from oasis_client.robots.base import RobotConfig
-from oasis_client.safety import Safety
+from oasis_client.sim.episodes import ExpertPolicy, run_expert
 from oasis_client.sim.lerobot_writer import DatasetWriter
-from oasis_client.sim.robot import GRIPPER_HALF_CLOSED, MockRobot
-from oasis_client.sim.scene import BLOCK_SIZE, MockTask, MockTaskSuite
+from oasis_client.sim.robot import MockRobot
+from oasis_client.sim.scene import MockTask, MockTaskSuite
 
-# Ticks the scene keeps running after success, so the final frames show the task done and the arm at rest.
+# Ticks the task is seen done before the recording stops, so the final frames show it done and the arm at rest.
 SETTLE_TICKS = 4
 # Stored with every dataset and compared by oasis-train's recipe check: raised whenever the same record settings
 # come to give other demonstrations (2: hover offsets kept to the bottom of each descent).
 RECORDER_VERSION = 2
-PUSH_HEIGHT_MAX = 2 * BLOCK_SIZE  # a closing or closed gripper below this is pushing
 
 
 @dataclass
@@ -135,43 +133,6 @@ class HoverOffset:
         return self.offset
 
 
-def run_expert_episode(
-    robot: MockRobot, safety: Safety, perturbation: Perturbation | None = None, hover: HoverOffset | None = None
-) -> list[tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]]:
-    """Drive the expert until success (plus a short settle) or the step limit; returns (images, state, action) ticks.
-
-    With a ``perturbation`` or ``hover`` the arm is sent to the expert's target plus their offsets; the action stays
-    the expert's.
-    """
-    ticks = []
-    settle = 0
-    previous: np.ndarray | None = None  # the expert's previous command position
-    while not robot.episode_over and settle < SETTLE_TICKS:
-        obs = robot.get_observation()
-        target, gripper = robot.expert_target(obs)
-        action = np.concatenate([se3.matrix_to_pose(target), [gripper]]).astype(np.float32)
-        ticks.append((obs.images, obs.state, action))
-        moved = np.zeros(3) if previous is None else target[:3, 3] - previous
-        previous = target[:3, 3].copy()
-        target = target.copy()
-        if perturbation is not None:
-            # Not while pushing (closed fingers at block height): the expert never re-aims a push, so an
-            # offset there only spoils the episode.
-            travelling = float(np.linalg.norm(moved)) > 1e-3
-            travelling = travelling and not (gripper >= GRIPPER_HALF_CLOSED and target[2, 3] < PUSH_HEIGHT_MAX)
-            target[:3, 3] += perturbation.step(travelling)
-        if hover is not None:
-            descending = moved[2] < -1e-6
-            pushing = gripper >= GRIPPER_HALF_CLOSED and robot.scene.held is None  # pushes run along y
-            keep = np.array([descending, descending and not pushing, False])
-            target[:3, 3] += hover.step(robot.expert_hovering, keep)
-        pose, safe_gripper, _ = safety.clamp(target, gripper, obs.pose, obs.gripper)
-        robot.send_target(pose, safe_gripper)
-        if robot.success():
-            settle += 1
-    return ticks
-
-
 def other_tasks(scene_tasks: list[MockTask], first: MockTask, count: int, rng: np.random.Generator) -> list[MockTask]:
     """Up to ``count`` of ``scene_tasks`` besides ``first``, in random order, tasks on blocks not yet used first."""
     rest = [scene_tasks[i] for i in rng.permutation(len(scene_tasks)) if scene_tasks[i] != first]
@@ -221,18 +182,18 @@ def record_scene(robot: MockRobot, job: SceneJob) -> SceneEpisodes:
         scene_tasks = MockTaskSuite(tuple(robot.settings.families)).family_tasks(robot.scene, job.family)
         order = np.random.default_rng([job.seed, 2])
         tasks += other_tasks(scene_tasks, robot.task, job.tasks_per_scene - 1, order)
-    safety = Safety(robot.config.safety)
+    cameras = [camera.name for camera in robot.config.cameras]
     episodes = []
     for k, task in enumerate(tasks):
         if k:
             robot.retask(task)
-        safety.reset()
         noise_seed = [job.seed, 1] if k == 0 else [job.seed, 1, k]
         perturbation = Perturbation(job.noise_m, np.random.default_rng(noise_seed)) if job.noise_m > 0 else None
         hover_seed = [job.seed, 3] if k == 0 else [job.seed, 3, k]
         hover = HoverOffset(job.hover_noise_m, np.random.default_rng(hover_seed)) if job.hover_noise_m > 0 else None
-        ticks = run_expert_episode(robot, safety, perturbation, hover)
-        episodes.append((task.instruction, k, ticks if robot.success() else None))
+        expert = ExpertPolicy(robot, perturbation, hover, recording=True)
+        summary = run_expert(robot, task.instruction, expert, cameras, success_ticks=SETTLE_TICKS)
+        episodes.append((task.instruction, k, expert.ticks if summary.success else None))
     return episodes
 
 

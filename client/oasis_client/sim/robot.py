@@ -114,7 +114,7 @@ class MockRobot:
     ) -> None:
         self.config = config
         self.settings = MockSettings.from_adapter(config.adapter)
-        self._clock = clock
+        self.clock = clock  # observation timestamps (a simulated-time episode sets its own clock here)
         self._rng = np.random.default_rng(seed)
         self._cameras = {cam.name: self._mount(cam) for cam in config.cameras}
         self._sources = dict(cameras or {})  # cameras read from a source instead of rendered
@@ -259,13 +259,18 @@ class MockRobot:
     def get_observation(self, render: bool = True) -> RobotObservation:
         """Measured pose and gripper, and (unless ``render`` is False) one image per configured camera; the capture
         time of every camera's frame either way."""
-        captured = self._clock()  # the state is read now; rendering only takes the frames of this instant
+        captured = self.clock()  # the state is read now; rendering only takes the frames of this instant
         frames, captured_at = read_frames(self._sources)
         captured_at.update({name: captured for name in self._cameras if name not in self._sources})
         images = {}
         if render:
             images = {name: frames[name] if name in frames else self.render(name) for name in self._cameras}
         return RobotObservation(images, self._pose.copy(), self._gripper, captured, captured_at)
+
+    @property
+    def advances_on_command(self) -> bool:
+        """Each :meth:`send_target` / :meth:`hold` advances the simulation one period (``advance_on_command``)."""
+        return self.settings.advance_on_command
 
     def send_target(self, pose: np.ndarray, gripper: float) -> None:
         pose = np.asarray(pose, dtype=np.float64)

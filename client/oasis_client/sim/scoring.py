@@ -3,7 +3,7 @@
 Episode ``i`` of a run with seed ``S`` is task family ``FAMILIES[i % 3]`` on the scene of seed ``S + i``; the
 recorder, ``oasis-robot run --robot mock`` and the in-process evaluator all follow this rule, so disjoint seed
 ranges mean unseen scenes and every runner on the same ``(episodes, seed)`` faces the same tasks.
-The baselines run in simulated time (each tick advances the scene by one control period) through the safety layer:
+The baselines run in simulated time through the loop of ``oasis-robot run`` (:mod:`~oasis_client.sim.episodes`):
 the scripted expert (the ceiling) and a zero-action policy that only holds (the floor any real policy must beat).
 """
 
@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
-from oasis_client.safety import Safety
+from oasis_client.sim.episodes import run_expert, run_simulated, zero_action
 from oasis_client.sim.robot import MockRobot
 from oasis_client.sim.scene import FAMILIES
 
@@ -42,25 +42,15 @@ def episode_plan(episodes: int, seed: int, families: Sequence[str] = FAMILIES) -
 def run_expert_episode(robot: MockRobot, seed: int, task: str) -> EpisodeResult:
     """The scripted expert on ``task`` (a family or an instruction) in the scene of ``seed``."""
     instruction = robot.reset(task=task, seed=seed)
-    safety = Safety(robot.config.safety)
-    while not robot.episode_over:
-        if robot.success():
-            return EpisodeResult(seed, robot.task.family, instruction, True, robot.steps)
-        obs = robot.get_observation(render=False)
-        target, gripper = robot.expert_target(obs)
-        pose, safe_gripper, _ = safety.clamp(target, gripper, obs.pose, obs.gripper)
-        robot.send_target(pose, safe_gripper)
-    return EpisodeResult(seed, robot.task.family, instruction, robot.success(), robot.steps)
+    summary = run_expert(robot, instruction)
+    return EpisodeResult(seed, robot.task.family, instruction, bool(summary.success), summary.steps)
 
 
 def run_zero_action_episode(robot: MockRobot, seed: int, task: str) -> EpisodeResult:
     """A policy that never moves: the arm holds at home, gripper open, for the whole episode."""
     instruction = robot.reset(task=task, seed=seed)
-    while not robot.episode_over:
-        if robot.success():
-            return EpisodeResult(seed, robot.task.family, instruction, True, robot.steps)
-        robot.hold("zero-action policy")
-    return EpisodeResult(seed, robot.task.family, instruction, robot.success(), robot.steps)
+    summary = run_simulated(robot, zero_action, instruction)
+    return EpisodeResult(seed, robot.task.family, instruction, bool(summary.success), summary.steps)
 
 
 def run_baselines(robot: MockRobot, episodes: Sequence[tuple[int, str]]) -> dict[str, list[EpisodeResult]]:
