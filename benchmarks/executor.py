@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from oasis_client import se3
-from oasis_client.executor import MODES, Chunk, ChunkExecutor, Command
+from oasis_client import se3, wire
+from oasis_client.executor import MODES, ChunkArrival, ChunkExecutor, Command
 from oasis_client.robots.base import RobotConfig, RobotObservation
 from oasis_client.safety import Safety
 from oasis_client.sim.robot import MockRobot
@@ -99,7 +99,7 @@ class ChunkFeeder:
         self.t0 = t0
         self.latency_s = latency_s
         self.rate_hz = rate_hz
-        self.chunks: queue.Queue[tuple[Chunk, float]] = queue.Queue()  # (chunk, arrival time)
+        self.chunks: queue.Queue[tuple[ChunkArrival, float]] = queue.Queue()  # (chunk, arrival time)
         self._latest: RobotObservation | None = None
         self._seq = 0
         self._cond = threading.Condition()
@@ -133,7 +133,7 @@ class ChunkFeeder:
             self.chunks.put((chunk, time.monotonic()))
             time.sleep(max(0.0, started + 1.0 / self.rate_hz - time.monotonic()))
 
-    def _infer(self, seq: int, obs: RobotObservation) -> Chunk:
+    def _infer(self, seq: int, obs: RobotObservation) -> ChunkArrival:
         targets = np.zeros((CHUNK_SIZE, 7), np.float32)
         rotvec = se3.so3_log(obs.pose[:3, :3])
         for k in range(CHUNK_SIZE):
@@ -141,7 +141,9 @@ class ChunkFeeder:
             targets[k, 3:6] = rotvec
         actions = np.zeros((CHUNK_SIZE, 7), np.float32)
         trajectory = np.zeros((CHUNK_SIZE, 6), np.float32)
-        return Chunk(seq, 0, obs.timestamp, targets, actions, trajectory, received_at=0.0)
+        timing = wire.Timing(queue_ms=0.0, preprocess_ms=0.0, model_ms=0.0, postprocess_ms=0.0, server_ms=0.0)
+        message = wire.Chunk(seq, obs.timestamp, 0, actions, trajectory, targets, timing, 0)
+        return ChunkArrival(message, received_at=0.0, episode=0)
 
 
 def executor_loop(config: RobotConfig, mode: str, seconds: float, latency_s: float, spin_s: float) -> dict:

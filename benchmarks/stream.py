@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from oasis_client.streaming import ChunkArrival, StreamClient
+from oasis_client.executor import ChunkArrival
+from oasis_client.streaming import StreamClient
 
 CAMERAS = ["front", "wrist"]
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oasis_client import se3
-from oasis_client.executor import Chunk, ChunkExecutor, Command, Contribution, Hold
+from oasis_client import se3, wire
+from oasis_client.executor import ChunkArrival, ChunkExecutor, Command, Contribution, Hold
 from oasis_client.robots.base import RobotConfig
 from oasis_client.safety import Safety, SafetyConfig
 from oasis_client.sim.robot import MockRobot
@@ -29,6 +29,13 @@ CONFIG = SafetyConfig(
 )
 
 
+def arrival(seq: int, episode: int, t: float, targets, actions, trajectory, received_at: float) -> ChunkArrival:
+    """A chunk message as the stream client hands it over: arrived at ``received_at`` in client episode ``episode``."""
+    timing = wire.Timing(queue_ms=0.0, preprocess_ms=0.0, model_ms=0.0, postprocess_ms=0.0, server_ms=0.0)
+    message = wire.Chunk(seq, t, episode, np.asarray(actions), np.asarray(trajectory), np.asarray(targets), timing, 0)
+    return ChunkArrival(message, received_at, episode)
+
+
 def make_chunk(
     seq: int,
     t: float,
@@ -39,7 +46,7 @@ def make_chunk(
     epoch: int = 0,
     gripper: float = 0.0,
     yaw_per_step: float = 0.0,
-) -> Chunk:
+) -> ChunkArrival:
     """Targets on a straight line: step k is at origin + (start_step + k) * velocity, yawing about EE z."""
     targets = np.zeros((8, 7), np.float32)
     for k in range(8):
@@ -48,14 +55,14 @@ def make_chunk(
         rotation = se3.so3_exp(DOWN) @ se3.so3_exp(np.array([0.0, 0.0, n * yaw_per_step]))
         targets[k, 3:6] = se3.so3_log(rotation)
     targets[:, 6] = gripper
-    return Chunk(seq, epoch, t, targets, np.zeros((8, 7), np.float32), np.zeros((8, 6), np.float32), received_at=t)
+    return arrival(seq, epoch, t, targets, np.zeros((8, 7), np.float32), np.zeros((8, 6), np.float32), received_at=t)
 
 
 def executor(mode: str = "stream", config: SafetyConfig = CONFIG, **kwargs) -> ChunkExecutor:
     return ChunkExecutor(HZ, mode=mode, safety=Safety(config), **kwargs)
 
 
-def target_pose(chunk: Chunk, step: int) -> np.ndarray:
+def target_pose(chunk: ChunkArrival, step: int) -> np.ndarray:
     return se3.pose_to_matrix(chunk.targets[step, :6].astype(np.float64))
 
 
@@ -183,7 +190,7 @@ def test_a_fade_whose_source_is_past_its_horizon_goes_straight_to_the_new_chunk(
     np.testing.assert_allclose(out.pose, target_pose(new, step), atol=1e-6)
 
 
-def arrival_schedule(seed: int, ticks: int = 400) -> tuple[list[float], list[tuple[float, Chunk]]]:
+def arrival_schedule(seed: int, ticks: int = 400) -> tuple[list[float], list[tuple[float, ChunkArrival]]]:
     """Tick times (jittered, now and then a stall of several periods) and chunks (arrival time, chunk) answering
     frames captured at some ticks after 0.2-12 periods: some late, some past their horizon, some overtaken."""
     rng = np.random.default_rng(seed)
@@ -232,7 +239,7 @@ def test_no_command_takes_a_step_from_a_chunk_past_its_horizon(mode, crossfade_s
 def test_sync_serves_each_step_once_and_only_settles_on_the_last(seed):
     rng = np.random.default_rng(seed)
     ex = executor("sync")
-    in_flight: list[tuple[float, Chunk]] = []
+    in_flight: list[tuple[float, ChunkArrival]] = []
     served: dict[int, list[int]] = {}
     settled_since: float | None = None
     now, seq = 0.0, 0
@@ -356,7 +363,9 @@ def test_ensemble_rotation_mean_is_the_weighted_angle_about_a_shared_axis():
         chunk = make_chunk(i + 1, t=i * DT, velocity=(0, 0, 0), start_step=0)
         rotated = chunk.targets.copy()
         rotated[:, 3:6] = se3.so3_log(se3.so3_exp(DOWN) @ se3.so3_exp(np.array([0, 0, yaw])))
-        ex.add_chunk(Chunk(chunk.seq, 0, chunk.t, rotated, chunk.actions, chunk.trajectory, chunk.t), now=i * DT + 0.01)
+        ex.add_chunk(
+            arrival(chunk.seq, 0, chunk.t, rotated, chunk.actions, chunk.trajectory, chunk.t), now=i * DT + 0.01
+        )
         if i == 0:
             ex.tick(DT, HOME)
     out = ex.tick(2 * DT, HOME)
@@ -489,20 +498,7 @@ def test_stream_gripper_is_the_vote_of_every_live_chunk():
     assert out.gripper == 1.0
 
 
-def test_chunk_from_message_and_invalid_settings():
-    message = {
-        "type": "chunk",
-        "seq": 4,
-        "t": 1.5,
-        "epoch": 2,
-        "actions": np.zeros((8, 7), np.float32),
-        "trajectory": np.zeros((8, 6), np.float32),
-        "targets": np.ones((8, 7), np.float32),
-        "dropped": 0,
-    }
-    chunk = Chunk.from_message(message, received_at=1.6)
-    assert (chunk.seq, chunk.epoch, chunk.t, chunk.received_at) == (4, 2, 1.5, 1.6)
-    assert chunk.targets.shape == (8, 7)
+def test_invalid_settings_are_refused_naming_the_setting():
     with pytest.raises(ValueError, match="mode"):
         ChunkExecutor(HZ, mode="coast")
     with pytest.raises(ValueError, match="control_hz"):
@@ -527,7 +523,7 @@ def test_stream_executor_drives_the_mock_robot_along_the_planned_path():
     def planned(t: float) -> np.ndarray:  # 6 cm/s to the left, from home
         return home[:3, 3] + [0.0, 0.06 * t, 0.0]
 
-    in_flight: list[tuple[int, Chunk]] = []  # (tick it arrives at, chunk): ~3 ticks of inference latency
+    in_flight: list[tuple[int, ChunkArrival]] = []  # (tick it arrives at, chunk): ~3 ticks of inference latency
     errors, holds = [], []
     for tick in range(60):
         now = tick * dt
@@ -547,7 +543,7 @@ def test_stream_executor_drives_the_mock_robot_along_the_planned_path():
             targets = np.zeros((8, 7), np.float32)
             targets[:, :3] = [planned(obs.timestamp + (k + 1) * dt) for k in range(8)]
             targets[:, 3:6] = se3.so3_log(home[:3, :3])
-            chunk = Chunk(tick, 0, obs.timestamp, targets, np.zeros((8, 7)), np.zeros((8, 6)), now)
+            chunk = arrival(tick, 0, obs.timestamp, targets, np.zeros((8, 7)), np.zeros((8, 6)), now)
             in_flight.append((tick + 3, chunk))
     assert holds == [0, 1, 2]  # only until the first chunk lands
     assert max(errors) < 1e-6  # every command is the plan at its own tick: no latency drift, no off-by-one

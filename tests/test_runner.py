@@ -21,7 +21,7 @@ from camera_faults import FAULTS, NO_FAULT, FaultyCamera
 
 from oasis_client import cameras, wire
 from oasis_client.cameras import decode_jpeg
-from oasis_client.executor import ChunkExecutor, Command, Hold
+from oasis_client.executor import ChunkArrival, ChunkExecutor, Command, Hold
 from oasis_client.robots.base import FrameSource, RobotConfig, RobotObservation
 from oasis_client.runner import (
     EpisodeRunner,
@@ -35,7 +35,7 @@ from oasis_client.runner import (
 from oasis_client.safety import Safety
 from oasis_client.se3 import matrix_to_pose
 from oasis_client.sim.robot import MockRobot
-from oasis_client.streaming import ChunkArrival, StreamClient
+from oasis_client.streaming import StreamClient
 from oasis_client.viz import ExecutionViz, RerunSink
 
 REPO = Path(__file__).resolve().parents[1]

@@ -15,7 +15,7 @@ frame is not sent, and no chunk answering a frame from before that hold is taken
 Runner loop (one tick; ``runner.EpisodeRunner`` is the real one)::
 
     obs = robot.get_observation(); now = time.monotonic()
-    for msg, received_at in new_chunk_messages: executor.add_chunk(Chunk.from_message(msg, received_at), now)
+    chunk = client.get_chunk(0); chunk is None or executor.add_chunk(chunk, now)  # a ChunkArrival
     out = executor.tick(now, obs.pose, obs.gripper, obs.frames_captured_at)
     robot.send_target(out.pose, out.gripper) if isinstance(out, Command) else robot.hold(out.reason)
     if executor.wants_observation(now) and executor.stale_frames(obs.frames_captured_at, now) is None:
@@ -28,11 +28,11 @@ import math
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
-from oasis_client import se3
+from oasis_client import se3, wire
 from oasis_client.safety import Safety, SafetyConfig, SafetyEvent, Watchdog
 
 Mode = Literal["stream", "sync", "ensemble"]
@@ -40,29 +40,33 @@ MODES: tuple[str, ...] = ("stream", "sync", "ensemble")
 
 
 @dataclass(frozen=True)
-class Chunk:
-    """One chunk as the server sent it, stamped with the client time it arrived."""
+class ChunkArrival:
+    """A chunk as the server sent it, the client time it arrived, and the episode it answers: ``episode`` counts
+    ``StreamClient.reset`` calls, since the server's own epochs restart with every connection."""
 
-    seq: int  # the observation's seq
-    epoch: int  # the server's episode counter when it inferred
-    t: float  # client monotonic capture time of the source frame (echoed by the server)
-    targets: np.ndarray  # (H, 7) absolute base-frame poses [position, axis-angle, gripper]
-    actions: np.ndarray  # (H, 7) relative actions + gripper (kept for logging; the executor runs targets)
-    trajectory: np.ndarray  # (H, 6) camera-frame trajectory (for visualisation)
+    chunk: wire.Chunk
     received_at: float  # client monotonic time of arrival
+    episode: int
 
-    @classmethod
-    def from_message(cls, message: Mapping[str, Any], received_at: float) -> Chunk:
-        """Build from a decoded ``chunk`` wire message (arrays already numpy)."""
-        return cls(
-            seq=int(message["seq"]),
-            epoch=int(message["epoch"]),
-            t=float(message["t"]),
-            targets=np.asarray(message["targets"]),
-            actions=np.asarray(message["actions"]),
-            trajectory=np.asarray(message["trajectory"]),
-            received_at=received_at,
-        )
+    @property
+    def seq(self) -> int:
+        return self.chunk.seq  # the observation's seq
+
+    @property
+    def t(self) -> float:
+        return self.chunk.t  # client monotonic capture time of the source frame (echoed by the server)
+
+    @property
+    def targets(self) -> np.ndarray:
+        return self.chunk.targets  # (H, 7) absolute base-frame poses [position, axis-angle, gripper]
+
+    @property
+    def actions(self) -> np.ndarray:
+        return self.chunk.actions  # (H, 7) relative actions + gripper (logged; the executor runs targets)
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        return self.chunk.trajectory  # (H, 6) camera-frame trajectory (for visualisation)
 
 
 @dataclass(frozen=True)
@@ -100,7 +104,7 @@ class Hold:
 
 @dataclass
 class _LiveChunk:
-    chunk: Chunk
+    chunk: ChunkArrival
     poses: np.ndarray  # (H, 4, 4)
     grippers: np.ndarray  # (H,)
     next_step: int  # the step the next tick serves
@@ -235,13 +239,13 @@ class ChunkExecutor:
 
     # --- chunks ---------------------------------------------------------------------------------------------
 
-    def add_chunk(self, chunk: Chunk, now: float) -> str | None:
+    def add_chunk(self, chunk: ChunkArrival, now: float) -> str | None:
         """Offer a chunk that arrived at ``now``. Returns None if accepted, else why it was dropped.
 
         A chunk that fails :meth:`Safety.check_chunk` also drops every plan: the arm holds until a good chunk.
         """
-        if chunk.epoch < self.epoch:
-            return f"chunk seq {chunk.seq} is from epoch {chunk.epoch}, the episode is at epoch {self.epoch}"
+        if chunk.episode < self.epoch:
+            return f"chunk seq {chunk.seq} is from epoch {chunk.episode}, the episode is at epoch {self.epoch}"
         if chunk.t <= self._frames_stale_at:
             # Its frame went out before the cameras stalled: the arm resumes only on a frame seen after they came back.
             return f"chunk seq {chunk.seq} answers a frame from before the camera hold (capture t {chunk.t:.3f})"
@@ -251,9 +255,9 @@ class ChunkExecutor:
             self._sync.pending_seq = None
             self._rejected = f"rejected chunk seq {chunk.seq}: {problem}"
             return self._rejected
-        if chunk.epoch > self.epoch:
+        if chunk.episode > self.epoch:
             # The server reset without us asking (another reset raced ours): older plans are for the old episode.
-            self.epoch = chunk.epoch
+            self.epoch = chunk.episode
             self._clear_plans()
             self._newest_t = -math.inf
         if chunk.t <= self._newest_t:
@@ -277,7 +281,7 @@ class ChunkExecutor:
             self._ensemble.append(live)
         return None
 
-    def _add_sync(self, chunk: Chunk, now: float) -> str | None:
+    def _add_sync(self, chunk: ChunkArrival, now: float) -> str | None:
         sync = self._sync
         if sync.running is not None:
             return f"chunk seq {chunk.seq} arrived while seq {sync.running.chunk.seq} is still running (sync)"
@@ -290,17 +294,17 @@ class ChunkExecutor:
         self._accept(chunk, now, horizon_end=None)
         return None
 
-    def _accept(self, chunk: Chunk, now: float, horizon_end: float | None) -> None:
+    def _accept(self, chunk: ChunkArrival, now: float, horizon_end: float | None) -> None:
         self._newest_t = chunk.t
         self._rejected = None
         self._stopped = None
         self.watchdog.refresh(now, horizon_end)
 
-    def _live(self, chunk: Chunk, next_step: int) -> _LiveChunk:
+    def _live(self, chunk: ChunkArrival, next_step: int) -> _LiveChunk:
         targets = np.asarray(chunk.targets, dtype=np.float64)
         return _LiveChunk(chunk, se3.pose_to_matrix(targets[:, :6]), targets[:, 6].copy(), next_step)
 
-    def _horizon_end(self, chunk: Chunk) -> float:
+    def _horizon_end(self, chunk: ChunkArrival) -> float:
         """When a chunk's plan ends: a tick after its last step's (slack for a late tick)."""
         return chunk.t + (self.chunk_size + 1) / self.control_hz
 

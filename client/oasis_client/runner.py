@@ -31,9 +31,8 @@ from typing import Any, Protocol, TextIO, cast
 import numpy as np
 
 from oasis_client import wire
-from oasis_client.executor import Chunk, ChunkExecutor, Command, Hold
+from oasis_client.executor import ChunkArrival, ChunkExecutor, Command, Hold
 from oasis_client.robots.base import Robot, RobotObservation
-from oasis_client.streaming import ChunkArrival
 from oasis_client.viz import ExecutionViz
 
 log = logging.getLogger("oasis_client.runner")
@@ -149,7 +148,7 @@ class TickRecord:
     index: int
     time: float  # client monotonic time of the tick
     outcome: Command | Hold
-    accepted: tuple[Chunk, ...]  # chunks the executor took this tick
+    accepted: tuple[ChunkArrival, ...]  # chunks the executor took this tick
     sent_seq: int | None  # the frame sent this tick
     connected: bool
 
@@ -317,7 +316,7 @@ class EpisodeRunner:
         # the loop's own state
         self._holding: str | None = None  # the reason of the current hold, None while commanding
         self._moved = False  # a command was sent this episode
-        self._last_chunk: Chunk | None = None
+        self._last_chunk: ChunkArrival | None = None
         self._frames_captured_at: dict[str, float] = {}  # the sent cameras of the last observation
         self._sent_target: np.ndarray | None = None  # the pose commanded last tick, for the tracking error
         self._connected = True
@@ -441,22 +440,17 @@ class EpisodeRunner:
         else:
             self.executor.link_lost("connection to the server closed")
 
-    def _take_chunks(self, now: float) -> tuple[Chunk, ...]:
-        arrival = self.client.get_chunk(0)
-        if arrival is None:
+    def _take_chunks(self, now: float) -> tuple[ChunkArrival, ...]:
+        chunk = self.client.get_chunk(0)
+        if chunk is None:
             return ()
-        msg = arrival.chunk
-        chunk = Chunk(
-            seq=msg.seq, epoch=arrival.episode, t=msg.t, targets=msg.targets, actions=msg.actions,
-            trajectory=msg.trajectory, received_at=arrival.received_at,
-        )  # fmt: skip
         refused = self.executor.add_chunk(chunk, now)
         if refused is not None:
             self.summary.chunks_refused += 1
             log.debug("chunk refused: %s", refused)
             return ()
         self.summary.chunks += 1
-        self.summary.latencies_ms.append((arrival.received_at - msg.t) * 1e3)
+        self.summary.latencies_ms.append((chunk.received_at - chunk.t) * 1e3)
         self._last_chunk = chunk
         return (chunk,)
 

@@ -31,19 +31,11 @@ from oasis_client.connection import (
     is_auth_refusal,
     stream_url,
 )
+from oasis_client.executor import ChunkArrival
 
 log = logging.getLogger("oasis_client.connection")  # the client's log lines keep the name they had
 
 # --- streaming --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ChunkArrival:
-    """A fresh chunk: ``episode`` counts ``StreamClient.reset`` calls (server epochs restart per connection)."""
-
-    chunk: wire.Chunk
-    received_at: float  # client monotonic time
-    episode: int
 
 
 @dataclass(frozen=True)

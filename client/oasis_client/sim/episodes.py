@@ -18,12 +18,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from oasis_client import se3, wire
-from oasis_client.executor import MODES, ChunkExecutor, Mode
+from oasis_client.executor import MODES, ChunkArrival, ChunkExecutor, Mode
 from oasis_client.runner import EpisodeRunner, EpisodeSummary, SimulatedClock
 from oasis_client.safety import Safety
 from oasis_client.sim.robot import GRIPPER_HALF_CLOSED, MockRobot
 from oasis_client.sim.scene import BLOCK_SIZE
-from oasis_client.streaming import ChunkArrival
 
 __all__ = ["MODES", "ExpertPolicy", "InProcessStream", "Mode", "Plan", "run_simulated", "zero_action"]
 
