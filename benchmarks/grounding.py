@@ -18,7 +18,6 @@ block's patch; oasis_server/train/pointing.py).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -111,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         parts = set(variant.split("+"))
         if not parts <= {"plain", "film", "locate", "patch"} or len(parts & {"plain", "film"}) != 1:
             parser.error(f"--variants: {variant!r} is not plain or film, optionally +locate and +patch")
-        config = dataclasses.replace(base, instruction_film="film" in parts)
+        config = base.replace(instruction_film="film" in parts)
         print(f"{variant} (instruction_film {config.instruction_film}):", flush=True)
         run_variant(config, train, test, args.steps, args.locate if "locate" in parts else 0, args.every, args.lr,
                     "patch" in parts)  # fmt: skip

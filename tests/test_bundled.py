@@ -6,6 +6,7 @@ in real time, on scene seeds the recipe never recorded (it records from 1,000,00
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -34,6 +35,18 @@ def test_the_bundled_checkpoint_is_the_trained_tiny_mock_model() -> None:
     assert train["kind"] == "trained" and train["variant"] == "oasis"
     # The evaluation seeds below must be unseen: the demonstrations' scene seeds are recorded in the file.
     assert min(train["dataset_seeds"]) > UNSEEN_SEED + EPISODES
+
+
+def test_the_config_the_bundled_checkpoint_stores_is_what_its_yaml_writes_byte_for_byte() -> None:
+    # The metadata was written when the configs were dataclasses: the models must read and write the same text.
+    from safetensors import safe_open
+
+    from oasis_server.model.config import OasisConfig
+
+    with safe_open(BUNDLED_CHECKPOINT, "pt") as f:
+        stored = f.metadata()["oasis.config"]
+    assert json.dumps(OasisConfig.from_yaml(REPO / "configs/model/oasis-tiny-mock.yaml").to_dict()) == stored
+    assert json.dumps(OasisConfig.from_dict(json.loads(stored)).to_dict()) == stored
 
 
 def test_without_ckpt_the_bundled_checkpoint_is_loaded_and_its_absence_named(tmp_path: Path) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from pathlib import Path
 
@@ -53,11 +52,10 @@ def test_base_yaml_is_the_default_config_with_taps_spelled_out() -> None:
     default = OasisConfig()
     assert base.featurizer.tap_index == default.featurizer.tap_index == 22
     assert base.fused_featurizer.tap_index == default.fused_featurizer.tap_index == 25
-    spelled = dataclasses.replace(
-        default,
-        featurizer=dataclasses.replace(default.featurizer, tap=22),
-        fused_featurizer=dataclasses.replace(default.fused_featurizer, tap=25),
-        projector=dataclasses.replace(default.projector, hidden_dim=8704),
+    spelled = default.replace(
+        featurizer=default.featurizer.replace(tap=22),
+        fused_featurizer=default.fused_featurizer.replace(tap=25),
+        projector=default.projector.replace(hidden_dim=8704),
     )
     assert base == spelled
 
@@ -131,7 +129,7 @@ def test_vlm_shapes_and_patch_insertion(tiny: OASIS, tiny_cfg: OasisConfig) -> N
 
 
 def test_feature_layer_zero_reads_the_input_embeddings(tiny_cfg: OasisConfig) -> None:
-    cfg = dataclasses.replace(tiny_cfg, llm=dataclasses.replace(tiny_cfg.llm, feature_layer=0))
+    cfg = tiny_cfg.replace(llm=tiny_cfg.llm.replace(feature_layer=0))
     torch.manual_seed(1)
     model = OASIS(cfg).eval()
     x = inputs(cfg)
@@ -155,9 +153,7 @@ def _padded_and_alone(model: OASIS, cfg: OasisConfig) -> tuple[OasisOutput, Oasi
 
 @pytest.mark.parametrize("instruction_queries", [False, True])
 def test_right_padding_leaves_each_prompt_unchanged(tiny_cfg: OasisConfig, instruction_queries: bool) -> None:
-    cfg = dataclasses.replace(
-        tiny_cfg, heads=dataclasses.replace(tiny_cfg.heads, instruction_queries=instruction_queries)
-    )
+    cfg = tiny_cfg.replace(heads=tiny_cfg.heads.replace(instruction_queries=instruction_queries))
     torch.manual_seed(0)
     model = OASIS(cfg).eval()
     batched, alone = _padded_and_alone(model, cfg)
@@ -166,7 +162,7 @@ def test_right_padding_leaves_each_prompt_unchanged(tiny_cfg: OasisConfig, instr
 
 
 def test_instruction_queries_start_the_predictor_from_the_mean_language_state(tiny_cfg: OasisConfig) -> None:
-    cfg = dataclasses.replace(tiny_cfg, heads=dataclasses.replace(tiny_cfg.heads, instruction_queries=True))
+    cfg = tiny_cfg.replace(heads=tiny_cfg.heads.replace(instruction_queries=True))
     torch.manual_seed(2)
     model = OASIS(cfg).eval()
     x = inputs(cfg)
@@ -184,7 +180,7 @@ def test_state_queries_let_the_predictor_read_the_state(tiny_cfg: OasisConfig) -
     x = inputs(tiny_cfg)
     moved = {**x, "state": x["state"] + 0.5}
     for on in (False, True):
-        cfg = dataclasses.replace(tiny_cfg, heads=dataclasses.replace(tiny_cfg.heads, state_queries=on))
+        cfg = tiny_cfg.replace(heads=tiny_cfg.heads.replace(state_queries=on))
         torch.manual_seed(2)
         model = OASIS(cfg).eval()
         assert (model.predictor_state_proj is not None) == on  # a parameter only where the option is on
@@ -210,23 +206,21 @@ def test_patch_token_starts_find_each_cameras_patch_tokens_in_h3d(tiny: OASIS, t
         for tap, a in zip(taps, starts[1:]):
             assert torch.equal(out.h3d[:, a : a + n], tap[:, j * n : (j + 1) * n])
     # Depth on another grid is not on the camera's patches: only the VLM's run is given.
-    coarse = dataclasses.replace(tiny_cfg, depth=dataclasses.replace(tiny_cfg.depth, patch_size=7, pos_grid=32))
+    coarse = tiny_cfg.replace(depth=tiny_cfg.depth.replace(patch_size=7, pos_grid=32))
     assert OASIS(coarse).patch_token_starts(T, tiny_cfg.cameras[0]) == [T]
 
 
 def test_embedding_init_std_sets_the_word_embeddings_scale(tiny_cfg: OasisConfig) -> None:
     torch.manual_seed(0)
     default = OASIS(tiny_cfg).vlm.llm.embed_tokens.weight.detach()
-    cfg = dataclasses.replace(tiny_cfg, llm=dataclasses.replace(tiny_cfg.llm, embedding_init_std=1.0))
+    cfg = tiny_cfg.replace(llm=tiny_cfg.llm.replace(embedding_init_std=1.0))
     torch.manual_seed(0)
     unit = OASIS(cfg).vlm.llm.embed_tokens.weight.detach()
     assert float(default.std()) == pytest.approx(0.02, rel=0.1) and float(unit.std()) == pytest.approx(1.0, rel=0.1)
 
 
 def _film_model(tiny_cfg: OasisConfig, seed: int, frozen_depth: bool = False) -> OASIS:
-    cfg = dataclasses.replace(
-        tiny_cfg, instruction_film=True, depth=dataclasses.replace(tiny_cfg.depth, frozen=frozen_depth)
-    )
+    cfg = tiny_cfg.replace(instruction_film=True, depth=tiny_cfg.depth.replace(frozen=frozen_depth))
     torch.manual_seed(seed)
     return OASIS(cfg).eval()
 
@@ -341,7 +335,7 @@ def test_resampled_pos_embed_follows_weight_updates(tiny_cfg: OasisConfig) -> No
     ],
 )
 def test_da3_feature_taps(tiny_cfg: OasisConfig, taps: str, shapes: list[tuple[int, ...]]) -> None:
-    cfg = dataclasses.replace(tiny_cfg.depth, taps=taps)
+    cfg = tiny_cfg.depth.replace(taps=taps)
     da3 = DepthAnything3(cfg).eval()
     with torch.no_grad():
         feats = da3.features(torch.randn(1, 2, 3, 56, 56))

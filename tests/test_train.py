@@ -630,7 +630,7 @@ def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it
             patch = int(v // config.featurizer.patch_size) * grid + int(u // config.featurizer.patch_size)
             assert int(samples.named_patch[first + k]) == patch
     assert families == {"put_in_bowl", "push", "stack"}  # the suite's instructions, not only "put"
-    elsewhere = dataclasses.replace(config, cameras=["elsewhere", "cam_wrist"], trajectory_frame="elsewhere")
+    elsewhere = config.replace(cameras=["elsewhere", "cam_wrist"], trajectory_frame="elsewhere")
     with pytest.raises(ValueError, match="trajectory camera 'elsewhere' is not one of the mock robot's cameras"):
         pointing.render_samples(robot, elsewhere, words, lambda state: state, range(7, 8))
     assert len(samples) == sum(counts) and samples.views.shape[1:] == (2, 3, 28, 28)

@@ -1,18 +1,19 @@
-"""OasisConfig: every size and every choice the paper leaves open, as plain nested dataclasses.
+"""OasisConfig: every size and every choice the paper leaves open, as nested strict pydantic models.
 
 The defaults are the paper's model (`configs/model/oasis-base.yaml`); `oasis-tiny.yaml` shrinks the same
-classes for CPU tests. `from_dict` rejects unknown keys so a typo in a YAML file fails loudly.
+classes for CPU tests. Unknown keys and values of the wrong type are refused by name, so a typo in a YAML file
+fails loudly.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import typing
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
-from oasis_client.config_types import check_value
+from pydantic import Field, model_validator
+
+from oasis_server.config_models import StrictModel
 
 # Prismatic reads these from preprocessor_config.json (tvf_normalize_params): ImageNet's mean/std rounded to
 # bf16. The processor re-applies them after __init__, so they, not the exact ImageNet values, were used.
@@ -26,8 +27,7 @@ PromptStyle = Literal["prismatic", "instruction"]
 PROMPT_STYLES: tuple[str, ...] = typing.get_args(PromptStyle)
 
 
-@dataclass
-class VisionTowerConfig:
+class VisionTowerConfig(StrictModel):
     """A timm `VisionTransformer`, built with exactly these constructor args (no pretrained download)."""
 
     embed_dim: int = 1024
@@ -41,8 +41,8 @@ class VisionTowerConfig:
     init_values: float | None = None  # LayerScale init; None = no LayerScale
     global_pool: str = "token"  # SigLIP: "map" (its attention-pool head is built but unused)
     tap: int | None = None  # block whose output feeds the projector; None = second-to-last (Prismatic)
-    mean: list[float] = field(default_factory=lambda: list(IMAGENET_MEAN))
-    std: list[float] = field(default_factory=lambda: list(IMAGENET_STD))
+    mean: list[float] = Field(default_factory=lambda: list(IMAGENET_MEAN))
+    std: list[float] = Field(default_factory=lambda: list(IMAGENET_STD))
     timm_id: str = ""  # the pretrained timm model these args reproduce (documentation; never fetched)
 
     @property
@@ -79,15 +79,13 @@ def _siglip_so400m() -> VisionTowerConfig:
     )
 
 
-@dataclass
-class ProjectorConfig:
+class ProjectorConfig(StrictModel):
     """Prismatic's FusedMLPProjector: fc1 GELU fc2 GELU fc3 from the fused tower width to the LLM width."""
 
     hidden_dim: int | None = None  # fc1 output; None = 4 x fused vision width (Prismatic's choice)
 
 
-@dataclass
-class LLMConfig:
+class LLMConfig(StrictModel):
     """`transformers.Qwen2Config` fields (defaults: Qwen2.5-0.5B with Prismatic's padded vocab)."""
 
     vocab_size: int = 151936
@@ -109,8 +107,7 @@ class LLMConfig:
     embedding_init_std: float | None = None
 
 
-@dataclass
-class DepthConfig:
+class DepthConfig(StrictModel):
     """Depth Anything 3 metric ViT (plain DINOv2 layout) + DPT head; defaults = DA3METRIC-LARGE."""
 
     embed_dim: int = 1024
@@ -120,9 +117,9 @@ class DepthConfig:
     patch_size: int = 14
     pos_grid: int = 37  # side of the stored pos_embed grid (518 px training size / 14)
     init_values: float = 1.0  # LayerScale (`ls1.gamma`, `ls2.gamma`)
-    out_layers: list[int] = field(default_factory=lambda: [4, 11, 17, 23])  # blocks tapped, normed
+    out_layers: list[int] = Field(default_factory=lambda: [4, 11, 17, 23])  # blocks tapped, normed
     features: int = 256  # DPT fusion width
-    out_channels: list[int] = field(default_factory=lambda: [256, 512, 1024, 1024])
+    out_channels: list[int] = Field(default_factory=lambda: [256, 512, 1024, 1024])
     # What h_d is made of (REFERENCE §3): T1 = the normed backbone taps (DPT head not run), T2 = the four DPT
     # maps after projects + resize, T3 = the fused DPT map before output_conv1 (8x the patch grid: 128^2 at
     # 224 px, 16k tokens per view).
@@ -131,12 +128,11 @@ class DepthConfig:
     # Each tap goes through its own 2-layer MLP (fc1 GELU fc2) to the heads' width; None = hidden = tap width.
     proj_hidden: int | None = None
     frozen: bool = True  # the paper freezes DA3METRIC-LARGE
-    mean: list[float] = field(default_factory=lambda: list(IMAGENET_MEAN))
-    std: list[float] = field(default_factory=lambda: list(IMAGENET_STD))
+    mean: list[float] = Field(default_factory=lambda: list(IMAGENET_MEAN))
+    std: list[float] = Field(default_factory=lambda: list(IMAGENET_STD))
 
 
-@dataclass
-class HeadsConfig:
+class HeadsConfig(StrictModel):
     """SE(3) trajectory predictor and action decoder (paper Table: 4 + 2 blocks, 896 wide, 8 heads, H = 8)."""
 
     hidden_dim: int = 896
@@ -159,13 +155,12 @@ class HeadsConfig:
     state_queries: bool = False
 
 
-@dataclass
-class OasisConfig:
+class OasisConfig(StrictModel):
     """The whole network. `image_size` is the square input of every tower; the Policy resizes to it."""
 
     name: str = "oasis-base"
     image_size: int = 224
-    cameras: list[str] = field(default_factory=lambda: ["third_person", "wrist"])  # VLM order
+    cameras: list[str] = Field(default_factory=lambda: ["third_person", "wrist"])  # VLM order
     trajectory_frame: str = "third_person"  # camera whose frame the predicted trajectory lives in
     # "prismatic": the Qwen chat prompt around the instruction (pretrained VLMs); "instruction": the bare
     # instruction between <|im_start|> and <|im_end|> (from scratch, the chat template's ~30 constant tokens
@@ -175,15 +170,14 @@ class OasisConfig:
     # trainable tower's patch embeddings per channel (FiLM, zero-initialised; `model/film.py`). From scratch,
     # attention alone never learned which of several blocks a colour names (README, Training).
     instruction_film: bool = False
-    featurizer: VisionTowerConfig = field(default_factory=_dino_l_reg4)
-    fused_featurizer: VisionTowerConfig = field(default_factory=_siglip_so400m)
-    projector: ProjectorConfig = field(default_factory=ProjectorConfig)
-    llm: LLMConfig = field(default_factory=LLMConfig)
-    depth: DepthConfig = field(default_factory=DepthConfig)
-    heads: HeadsConfig = field(default_factory=HeadsConfig)
+    featurizer: VisionTowerConfig = Field(default_factory=_dino_l_reg4)
+    fused_featurizer: VisionTowerConfig = Field(default_factory=_siglip_so400m)
+    projector: ProjectorConfig = Field(default_factory=ProjectorConfig)
+    llm: LLMConfig = Field(default_factory=LLMConfig)
+    depth: DepthConfig = Field(default_factory=DepthConfig)
+    heads: HeadsConfig = Field(default_factory=HeadsConfig)
 
-    def __post_init__(self) -> None:
-        self.validate()
+    config_name: ClassVar[str] = "model config"
 
     @property
     def depth_views(self) -> list[str]:
@@ -193,15 +187,14 @@ class OasisConfig:
     def tokens_per_image(self) -> int:
         return (self.image_size // self.featurizer.patch_size) ** 2
 
-    def validate(self) -> None:
+    @model_validator(mode="after")
+    def _consistent(self) -> OasisConfig:
         """Raise ValueError naming the first inconsistent setting."""
         problems: list[str] = []
         if not self.cameras or len(set(self.cameras)) != len(self.cameras):
             problems.append(f"cameras must be distinct and non-empty, got {self.cameras}")
         if self.trajectory_frame not in self.cameras:
             problems.append(f"trajectory_frame {self.trajectory_frame!r} is not one of cameras {self.cameras}")
-        if self.prompt not in PROMPT_STYLES:
-            problems.append(f"prompt must be one of {list(PROMPT_STYLES)}, got {self.prompt!r}")
         if self.llm.embedding_init_std is not None and not self.llm.embedding_init_std > 0:
             problems.append(f"llm.embedding_init_std must be positive, got {self.llm.embedding_init_std}")
         if self.depth.views is not None and (not self.depth.views or set(self.depth.views) - set(self.cameras)):
@@ -217,8 +210,6 @@ class OasisConfig:
             problems.append("featurizer and fused_featurizer must share a patch size (tokens are joined on channels)")
         if self.image_size % self.depth.patch_size:
             problems.append(f"image_size {self.image_size} is not a multiple of depth.patch_size")
-        if self.depth.taps not in ("T1", "T2", "T3"):
-            problems.append(f"depth.taps must be T1, T2 or T3, got {self.depth.taps!r}")
         if len(self.depth.out_layers) != 4 or len(self.depth.out_channels) != 4:
             problems.append("depth.out_layers and depth.out_channels need 4 entries (the DPT head has 4 levels)")
         if any(not 0 <= i < self.depth.depth for i in self.depth.out_layers):
@@ -234,14 +225,12 @@ class OasisConfig:
             problems.append("heads.chunk_size, predictor_layers and decoder_layers must be >= 1")
         if problems:
             raise ValueError(f"model config {self.name!r}: " + "; ".join(problems))
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return self
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> OasisConfig:
         """Build from a (YAML/JSON) mapping; unknown keys raise ValueError naming them."""
-        return _build(cls, data, "")
+        return cls.load(data)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> OasisConfig:
@@ -255,27 +244,3 @@ class OasisConfig:
             return cls.from_dict(data)
         except ValueError as e:
             raise ValueError(f"{path}: {e}") from None
-
-
-def _build(cls: type, data: Any, path: str) -> Any:
-    where = path or "model config"
-    if not isinstance(data, dict):
-        raise ValueError(f"{where}: expected a mapping, got {type(data).__name__}")
-    known = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(known))
-    if unknown:
-        prefix = f"{path}." if path else ""
-        raise ValueError(f"{where}: unknown keys {[prefix + k for k in unknown]}")
-    hints = typing.get_type_hints(cls)
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        kind = hints[key]
-        if dataclasses.is_dataclass(kind):
-            kwargs[key] = _build(kind, value, f"{path}.{key}" if path else key)
-        else:
-            check_value(value, kind, f"{path}.{key}" if path else key)
-            kwargs[key] = value
-    try:
-        return cls(**kwargs)
-    except TypeError as e:
-        raise ValueError(f"{where}: {e}") from None
