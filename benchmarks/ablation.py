@@ -17,7 +17,6 @@ one ``oasis-train --recipe`` wrote), instead of training it again: half the time
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import tempfile
 from pathlib import Path
@@ -82,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         if variant == "no_traj" and base.pointing_steps:  # in one replace: TrainConfig refuses no_traj with pointing
             changes.update(steps=base.steps + base.pointing_steps, pointing_steps=0, pointing_robot=None,
                            pointing_until=0.0)  # fmt: skip
-        cfg = dataclasses.replace(base, **changes)  # type: ignore[arg-type]
+        cfg = base.replace(**changes)
         print(f"training {label} ({cfg.pointing_steps} pointing steps, then {cfg.steps})", file=sys.stderr)
         result = train(cfg)
         policies[label] = result.policy()

@@ -112,7 +112,7 @@ def _fail(prog: str, exc: Exception) -> int:
     """A user's mistake (a file, a config value, a dataset) as one line on stderr; exit status 2."""
     import yaml
 
-    from oasis_client.config_types import yaml_error_line
+    from oasis_server.config_models import yaml_error_line
 
     if isinstance(exc, FileNotFoundError) and exc.filename:
         message = f"no such file: {exc.filename}"  # open()'s own reads "[Errno 2] No such file or directory: ..."

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -434,7 +433,7 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(
     faster["control_hz"] = 20.0
     (tmp_path / "mock20.yaml").write_text(yaml.safe_dump(faster))
     with pytest.raises(ValueError, match="demos was recorded at 10 fps, .*mock20.yaml runs at 20 Hz: delete it"):
-        prepare_dataset(cfg.dataset, dataclasses.replace(record, robot=str(tmp_path / "mock20.yaml")), progress=False)
+        prepare_dataset(cfg.dataset, record.replace(robot=str(tmp_path / "mock20.yaml")), progress=False)
     two_blocks = yaml.safe_load((REPO / "configs/robot/mock.yaml").read_text())
     two_blocks["adapter"]["blocks_per_scene"] = [2, 2]
     (tmp_path / "mock2.yaml").write_text(yaml.safe_dump(two_blocks))
@@ -443,15 +442,15 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(
         match=r"demos was recorded with other settings than .*mock2.yaml has "
         r"\(blocks_per_scene\): delete it",
     ):
-        prepare_dataset(cfg.dataset, dataclasses.replace(record, robot=str(tmp_path / "mock2.yaml")), progress=False)
+        prepare_dataset(cfg.dataset, record.replace(robot=str(tmp_path / "mock2.yaml")), progress=False)
     with pytest.raises(
         ValueError,
         match=r"demos was recorded with other record: settings than the recipe's "
         r"\(hover_noise_m\): delete it",
     ):
-        prepare_dataset(cfg.dataset, dataclasses.replace(record, hover_noise_m=0.03), progress=False)
+        prepare_dataset(cfg.dataset, record.replace(hover_noise_m=0.03), progress=False)
     with pytest.raises(ValueError, match=r"other record: settings than the recipe's \(family_weights\)"):
-        prepare_dataset(cfg.dataset, dataclasses.replace(record, family_weights={"stack": 2}), progress=False)
+        prepare_dataset(cfg.dataset, record.replace(family_weights={"stack": 2}), progress=False)
     info = Path(cfg.dataset) / "meta" / "info.json"
     meta = json.loads(info.read_text())
     assert meta["oasis"]["recording"]["recorder"] == RECORDER_VERSION

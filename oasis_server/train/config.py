@@ -2,23 +2,24 @@
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
-from oasis_client.config_types import check_types
+from pydantic import Field, field_validator, model_validator
+
+from oasis_server.config_models import StrictModel
 from oasis_server.model.losses import LOSS_KINDS, LossKind
 
 Variant = Literal["oasis", "no_traj"]
 POINTING_CHECK_EVERY = 250  # steps between the pointing stage's held-out checks under pointing_until
 
 
-@dataclass
-class TrainConfig:
+class TrainConfig(StrictModel):
     """Everything one training run depends on (saved with the training state, so a resume can check it)."""
 
     dataset: str
-    model_config: str  # YAML path; ignored when ``init`` gives a checkpoint (its config is used)
+    # The model config YAML; ignored when ``init`` gives a checkpoint (its config is used). ``model_config`` in a
+    # recipe and in the saved state: pydantic keeps that attribute name for itself.
+    model_config_path: str = Field(alias="model_config")
     out: str
     steps: int = 2000
     batch_size: int = 32  # samples per optimizer step, split evenly across the processes under torchrun
@@ -33,7 +34,7 @@ class TrainConfig:
     save_every: int = 500
     action_frame: Literal["ee", "base"] = "ee"
     pose_source: Literal["state", "action"] = "state"
-    camera_map: dict[str, str] = field(default_factory=dict)  # model camera -> dataset camera (default: same name)
+    camera_map: dict[str, str] = Field(default_factory=dict)  # model camera -> dataset camera (default: same name)
     extrinsic: str | None = None  # JSON file with the trajectory camera's base_from_camera
     init: str | None = None  # a checkpoint to fine-tune (LoRA on the VLM)
     lora_rank: int = 16
@@ -57,18 +58,22 @@ class TrainConfig:
     threads: int | None = None  # torch CPU threads
     resume: bool = False  # continue from the training state beside ``out``
 
+    config_name: ClassVar[str] = "train config"
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"train config: unknown keys {unknown}")
-        check_types(cls, data)
-        return cls(**data)
+        """Build from a recipe's (or a saved state's) mapping; unknown keys raise ValueError naming them."""
+        return cls.load(data)
 
-    def __post_init__(self) -> None:
-        if self.loss not in LOSS_KINDS:
-            raise ValueError(f"train config: loss must be one of {LOSS_KINDS}, got {self.loss!r}")
+    @field_validator("loss", mode="before")
+    @classmethod
+    def _known_loss(cls, loss: Any) -> Any:
+        if loss not in LOSS_KINDS:
+            raise ValueError(f"train config: loss must be one of {LOSS_KINDS}, got {loss!r}")
+        return loss
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TrainConfig:
         if not 0 <= self.pretrain_steps < self.steps:
             raise ValueError(
                 f"train config: pretrain_steps must be in [0, steps {self.steps}), got {self.pretrain_steps}"
@@ -87,6 +92,7 @@ class TrainConfig:
             raise ValueError(
                 "train config: the w/o Traj. ablation has no trajectory to point with: drop pointing_steps"
             )
+        return self
 
     @property
     def warmup(self) -> int:

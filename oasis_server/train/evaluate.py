@@ -20,7 +20,6 @@ from typing import NoReturn, TextIO
 
 import yaml
 
-from oasis_client.config_types import yaml_error_line
 from oasis_client.executor import MODES, Chunk, ChunkExecutor, Command, Mode
 from oasis_client.robots.base import RobotConfig
 from oasis_client.safety import Safety
@@ -37,6 +36,7 @@ from oasis_client.sim.scoring import (
 )
 from oasis_server import checkpoint_to_load
 from oasis_server.checkpoint.errors import CheckpointError
+from oasis_server.config_models import yaml_error_line
 from oasis_server.policy import Observation, Policy, PolicyLike
 
 REPO = Path(__file__).resolve().parents[2]

@@ -25,31 +25,50 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
+from pydantic import Field, field_validator, model_validator
 
-from oasis_client.config_types import check_types
+from oasis_server.config_models import StrictModel
 from oasis_server.train.config import TrainConfig
 from oasis_server.train.export import scale_intrinsics
 
 
-@dataclass(frozen=True)
-class RecordSpec:
+class RecordSpec(StrictModel):
+    """A recipe's ``record:`` block (see the module's docstring)."""
+
     robot: str  # robot config YAML (a mock robot)
     episodes: int
-    seed: int
+    seed: int = 0
     image_size: int | None = None  # render the cameras at this square size instead of the config's
     noise_m: float = 0.0  # perturbation bursts of up to this size while recording
     hover_noise_m: float = 0.0  # offsets of up to this size at the points the expert descends to
     tasks_per_scene: int = 1  # each scene recorded with this many different tasks
-    family_weights: dict[str, int] = field(default_factory=dict)  # scenes of a family per scene of each other one
-    adapter: dict[str, Any] = field(default_factory=dict)  # overrides of the robot config's adapter: settings
+    family_weights: dict[str, int] = Field(default_factory=dict)  # scenes of a family per scene of each other one
+    adapter: dict[str, Any] = Field(default_factory=dict)  # overrides of the robot config's adapter: settings
     workers: int | None = None  # recording processes (None: one per CPU core); the dataset is the same
 
-    def __post_init__(self) -> None:
+    config_name: ClassVar[str] = "record"
+    _MAPPINGS: ClassVar[dict[str, str]] = {
+        "adapter": "a mapping of the robot's adapter settings",
+        "family_weights": "a mapping of task family to a whole number",
+    }
+
+    @field_validator("adapter", "family_weights", mode="before")
+    @classmethod
+    def _mapping(cls, value: Any, info: Any) -> Any:
+        """Left out or empty (``adapter:`` alone reads as null) is no override; anything else but a mapping is
+        refused in the words of what the block holds."""
+        if value is None:
+            return {}
+        if not isinstance(value, dict):
+            raise ValueError(f"record: {info.field_name} must be {cls._MAPPINGS[info.field_name]}")
+        return value
+
+    @model_validator(mode="after")
+    def _sensible(self) -> RecordSpec:
         if self.episodes < 1:
             raise ValueError(f"record: episodes must be at least 1, got {self.episodes}")
         if self.noise_m < 0:
@@ -60,42 +79,13 @@ class RecordSpec:
             raise ValueError(f"record: tasks_per_scene must be at least 1, got {self.tasks_per_scene}")
         if self.workers is not None and self.workers < 1:
             raise ValueError(f"record: workers must be at least 1, got {self.workers}")
-
-
-_RECORD_KEYS = {
-    "robot",
-    "episodes",
-    "seed",
-    "image_size",
-    "noise_m",
-    "hover_noise_m",
-    "tasks_per_scene",
-    "family_weights",
-    "adapter",
-    "workers",
-}
+        return self
 
 
 def _record_spec(block: Any, where: str) -> RecordSpec:
     """A ``record:`` block -> RecordSpec; errors start with ``where`` (the recipe, and the block it is in)."""
-    if not isinstance(block, dict):
-        raise ValueError(f"{where}: record: expected a mapping")
-    unknown = set(block) - _RECORD_KEYS
-    if unknown:
-        raise ValueError(f"{where}: record: unknown keys {sorted(unknown)} (known: {sorted(_RECORD_KEYS)})")
-    missing = sorted({"robot", "episodes"} - set(block))
-    if missing:
-        raise ValueError(f"{where}: record: needs {' and '.join(missing)}")
-    adapter = block.get("adapter") or {}
-    if not isinstance(adapter, dict):
-        raise ValueError(f"{where}: record: adapter must be a mapping of the robot's adapter settings")
-    weights = block.get("family_weights") or {}
-    if not isinstance(weights, dict):
-        raise ValueError(f"{where}: record: family_weights must be a mapping of task family to a whole number")
-    spec = {"seed": 0, **block, "adapter": dict(adapter), "family_weights": dict(weights)}
     try:
-        check_types(RecordSpec, spec, "record")
-        return RecordSpec(**spec)
+        return RecordSpec.load(block, "record")
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,7 @@ def save_train_state(cfg: TrainConfig, step: int, model: nn.Module, optimizer: t
     tensors["rng/torch"] = torch.get_rng_state()
     meta = {
         "step": step,
-        "train_config": dataclasses.asdict(cfg),
+        "train_config": cfg.to_dict(),
         "param_groups": [{k: v for k, v in g.items() if k != "params"} for g in optimizer.param_groups],
         **extra,
     }
@@ -61,7 +60,7 @@ def load_train_state(cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.
     if not tensors_path.exists() or not json_path.exists():
         raise FileNotFoundError(f"--resume: no training state at {tensors_path} (+ {json_path.name})")
     meta = json.loads(json_path.read_text())
-    saved = TrainConfig.from_dict(meta["train_config"])
+    saved, now = TrainConfig.from_dict(meta["train_config"]).to_dict(), cfg.to_dict()  # by the recipe's keys
     for key in (
         "dataset",
         "model_config",
@@ -78,9 +77,8 @@ def load_train_state(cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.
         "pointing_steps",
         "pointing_until",
     ):
-        if getattr(saved, key) != getattr(cfg, key):
-            was, now = getattr(saved, key), getattr(cfg, key)
-            raise ValueError(f"--resume: {key} was {was!r} when the state was saved, now {now!r}")
+        if saved[key] != now[key]:
+            raise ValueError(f"--resume: {key} was {saved[key]!r} when the state was saved, now {now[key]!r}")
     tensors = safetensors.torch.load_file(tensors_path)
     weights = {k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")}
     state = model.state_dict(keep_vars=True)

@@ -11,7 +11,6 @@ The final model is exported to ``out`` as the single-file checkpoint (see :mod:`
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import sys
@@ -257,7 +256,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
         wrapped = apply_lora(model.vlm, cfg.lora_rank, cfg.lora_alpha)  # freezes the VLM's own weights
         lora = {"rank": cfg.lora_rank, "alpha": cfg.lora_alpha, "wrapped": wrapped}
     else:
-        config = OasisConfig.from_yaml(cfg.model_config)
+        config = OasisConfig.from_yaml(cfg.model_config_path)
         tokenizer_json = None
         model = build_model(config, cfg.variant, cfg.seed)
         lora = None
@@ -265,7 +264,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
     dataset, dataset_cameras = load_dataset(cfg, config)
     pretrain = None
     if cfg.pretrain_dataset:
-        pretrain, _ = load_dataset(dataclasses.replace(cfg, dataset=cfg.pretrain_dataset), config)
+        pretrain, _ = load_dataset(cfg.replace(dataset=cfg.pretrain_dataset), config)
     if tokenizer_json is None:
         tasks = [
             *dataset.tasks.values(),
