@@ -110,13 +110,17 @@ def test_bad_camera_settings_in_a_robot_config_name_file_and_key(tmp_path):
     path.write_text(text.replace("    width: 112\n", "    width: 112\n    reconnect: maybe\n", 1))
     with pytest.raises(ValueError, match=r"mock.yaml: cameras\[0\].reconnect: expected true or false, got 'maybe'"):
         RobotConfig.from_yaml(path)
+    # A key no camera has is refused by its path (it used to reach CameraConfig(**...) as a TypeError).
+    path.write_text(text.replace("    width: 112\n", "    widht: 112\n", 1))
+    with pytest.raises(ValueError, match=r"mock.yaml: cameras\[0\]: unknown keys \['widht'\] \(known: \['device', "):
+        RobotConfig.from_yaml(path)
 
 
 def test_bad_configs_are_refused(config):
     no_intrinsics = dataclasses.replace(config, cameras=[dataclasses.replace(config.cameras[0], intrinsics=None)])
     with pytest.raises(ValueError, match="needs intrinsics"):
         MockRobot(no_intrinsics)
-    with pytest.raises(ValueError, match="unknown adapter keys"):
+    with pytest.raises(ValueError, match=r"adapter: unknown keys \['speed'\] \(known: \['advance_on_command', "):
         MockRobot(dataclasses.replace(config, adapter={**config.adapter, "speed": 1.0}))
     floating = dataclasses.replace(config, adapter={**config.adapter, "wrist_camera": None})
     with pytest.raises(ValueError, match="no extrinsic"):

@@ -1,7 +1,9 @@
-"""Type checks for config files: each value of a YAML / JSON mapping against its dataclass field's annotation.
+"""The one strict loader of the client's configs: a YAML / JSON mapping into its dataclass, checked on the way.
 
-One checker for every config (robot, model, training), driven by the dataclasses' own type hints, so a field added
-to a config is checked without more code. A mistake reads ``cameras[0].width: expected an integer, got '224'``.
+Driven by the dataclasses' own fields and type hints, so a field added to a config is loaded and checked without
+more code. A mistake reads ``cameras[0].width: expected an integer, got '224'``, ``adapter: unknown keys
+['dynamic_factor'] (known: [...])`` or ``adapter: missing key 'host'``. (The server's configs are pydantic models,
+oasis_server/config_models.py: the client installs with numpy, websockets, msgpack and pyyaml only.)
 """
 
 from __future__ import annotations
@@ -11,21 +13,51 @@ import re
 import types
 import typing
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, TypeVar
+
+_Config = TypeVar("_Config")
 
 
-def check_types(cls: type, data: Mapping[str, Any], where: str = "") -> None:
-    """Raise ValueError naming the first value of ``data`` that does not fit its field of dataclass ``cls``.
+def load_strict(cls: type[_Config], data: Any, where: str = "") -> _Config:
+    """Build dataclass ``cls`` from ``data``, raising a one-line ValueError at the first thing that does not fit.
 
-    Keys that are not fields are left to the caller (each config names its unknown keys its own way); nested
-    dataclasses, lists and mappings are checked all the way down. ``where`` prefixes the key in the message.
+    Keys that are not fields are refused by name, required fields that are absent too, and every value is checked
+    against its annotation. A field annotated with a dataclass, or a list of them, is built the same way, so a
+    mistake inside names its path (``cameras[0]: unknown keys ['widht']``); a union with a dataclass member is
+    only checked (the config's own code reads such a value). ``where`` is the key path of ``data`` in its file.
     """
-    _raise(_field_mismatch(cls, data, where))
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{where or 'config'}: expected a mapping, got {data!r}")
+    fields = dataclasses.fields(cls)  # type: ignore[arg-type]
+    known = [field.name for field in fields]
+    at = f"{where}: " if where else ""
+    unknown = sorted(str(key) for key in data if key not in known)
+    if unknown:
+        raise ValueError(f"{at}unknown keys {unknown} (known: {sorted(known)})")
+    required = dataclasses.MISSING
+    missing = [f.name for f in fields if f.default is required and f.default_factory is required and f.name not in data]
+    if missing:
+        raise ValueError(f"{at}missing key {missing[0]!r}" if len(missing) == 1 else f"{at}missing keys {missing}")
+    hints = typing.get_type_hints(cls)
+    values = {f.name: _load(data[f.name], hints[f.name], _join(where, f.name)) for f in fields if f.name in data}
+    return cls(**values)
 
 
-def check_value(value: Any, hint: Any, key: str) -> None:
-    """Raise ValueError ``key: expected <hint>, got <value>`` unless ``value`` fits the annotation ``hint``."""
+def _load(value: Any, hint: Any, key: str) -> Any:
+    """``value`` checked against ``hint``; dataclasses (and lists of them) built by :func:`load_strict`."""
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+        return load_strict(hint, value, key)
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) is list and args and dataclasses.is_dataclass(args[0]):
+        if not isinstance(value, list):
+            _raise((key, describe(hint), value))
+        return [load_strict(args[0], item, f"{key}[{i}]") for i, item in enumerate(value)]
     _raise(_mismatch(value, hint, key))
+    return value
+
+
+def _join(where: str, name: str) -> str:
+    return f"{where}.{name}" if where else name
 
 
 def _raise(problem: tuple[str, str, Any] | None) -> None:

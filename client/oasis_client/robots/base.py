@@ -3,27 +3,15 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol
 
 import numpy as np
 
 from oasis_client.cameras import Frame
-from oasis_client.config_types import check_types
+from oasis_client.config_types import load_strict
 from oasis_client.safety import SafetyConfig
-
-_Settings = TypeVar("_Settings")
-
-
-def adapter_settings(cls: type[_Settings], adapter: Mapping[str, Any], robot: str) -> _Settings:
-    """Build an adapter's settings dataclass from the config's ``adapter:`` map, refusing keys it does not know."""
-    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
-    unknown = set(adapter) - known
-    if unknown:
-        raise ValueError(f"{robot} adapter: unknown keys {sorted(unknown)} (known: {sorted(known)})")
-    check_types(cls, adapter, "adapter")
-    return cls(**adapter)
 
 
 @dataclass
@@ -47,23 +35,16 @@ class RobotConfig:
     control_hz: float = 20.0
     cameras: list[CameraConfig] = field(default_factory=list)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    # Checked by the adapter, against its settings dataclass (load_strict(..., "adapter")).
     adapter: dict[str, Any] = field(default_factory=dict)  # e.g. {host: ..., dynamics_factor: ...}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RobotConfig:
-        d = dict(d)
-        unknown = set(d) - {"robot", "control_hz", "cameras", "safety", "adapter"}
-        if unknown:
-            raise ValueError(f"robot config: unknown keys {sorted(unknown)}")
-        if "robot" not in d:
-            raise ValueError("robot config: missing key 'robot'")
-        check_types(cls, d)  # every field, cameras' and safety's too, against its annotation
-        cams = [CameraConfig(**c) for c in d.pop("cameras", [])]
-        safety = SafetyConfig(**d.pop("safety", {}))
-        age = safety.max_frame_age_s  # a number, by check_types
+        config = load_strict(cls, d)  # cameras and safety too, key by key
+        age = config.safety.max_frame_age_s
         if not age > 0:
             raise ValueError(f"robot config: safety.max_frame_age_s must be a positive number of seconds, got {age!r}")
-        return cls(cameras=cams, safety=safety, **d)
+        return config
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> RobotConfig:

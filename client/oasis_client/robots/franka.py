@@ -16,13 +16,13 @@ from typing import Any
 
 import numpy as np
 
+from oasis_client.config_types import load_strict
 from oasis_client.robots.base import (
     FrameSource,
     RobotConfig,
     RobotError,
     RobotObservation,
     SafetyConfig,
-    adapter_settings,
     check_camera_names,
     read_frames,
 )
@@ -96,9 +96,7 @@ class FrankaSettings:
 
     @classmethod
     def from_adapter(cls, adapter: Mapping[str, Any]) -> FrankaSettings:
-        if "host" not in adapter:
-            raise ValueError("franka adapter: missing key 'host' (the FCI address of the robot)")
-        settings = adapter_settings(cls, adapter, "franka")
+        settings = load_strict(cls, adapter, "adapter")
         return replace(settings, dynamics_factor=DynamicsFactor.parse(settings.dynamics_factor))
 
 

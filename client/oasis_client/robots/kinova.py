@@ -20,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
+from oasis_client.config_types import load_strict
 from oasis_client.robots.base import (
     FrameSource,
     RobotConfig,
     RobotError,
     RobotObservation,
-    adapter_settings,
     check_camera_names,
     read_frames,
 )
@@ -69,7 +69,7 @@ class KinovaSettings:
 
     @classmethod
     def from_adapter(cls, adapter: Mapping[str, Any]) -> KinovaSettings:
-        settings = adapter_settings(cls, adapter, "kinova")
+        settings = load_strict(cls, adapter, "adapter")
         if not 0.0 < settings.gain <= 1.0:
             raise ValueError(f"kinova adapter: gain must be in (0, 1], got {settings.gain}")
         if settings.watchdog_s <= 0.0 or settings.max_speed_m_s <= 0.0 or settings.max_rotation_speed_deg_s <= 0.0:

@@ -16,13 +16,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from oasis_client import se3
-from oasis_client.config_types import check_types
+from oasis_client.config_types import load_strict
 from oasis_client.robots.base import CameraConfig, FrameSource, RobotConfig, RobotObservation, read_frames
 from oasis_client.sim.expert import ScriptedExpert
 from oasis_client.sim.render import Camera, render_view
@@ -87,12 +87,7 @@ class MockSettings:
 
     @classmethod
     def from_adapter(cls, adapter: dict[str, Any]) -> MockSettings:
-        known = {f.name for f in fields(cls)}
-        unknown = set(adapter) - known
-        if unknown:
-            raise ValueError(f"mock robot: unknown adapter keys {sorted(unknown)}; known: {sorted(known)}")
-        check_types(cls, adapter, "adapter")
-        return cls(**adapter)
+        return load_strict(cls, adapter, "adapter")
 
 
 @dataclass
