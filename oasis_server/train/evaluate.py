@@ -22,7 +22,6 @@ from typing import Any, NoReturn, TextIO
 import numpy as np
 import yaml
 
-from oasis_client.config_types import yaml_error_line
 from oasis_client.robots.base import RobotConfig
 from oasis_client.sim.episodes import MODES, Mode, run_simulated
 from oasis_client.sim.robot import MockRobot
@@ -38,6 +37,7 @@ from oasis_client.sim.scoring import (
 )
 from oasis_server import checkpoint_to_load
 from oasis_server.checkpoint.errors import CheckpointError
+from oasis_server.config_models import yaml_error_line
 from oasis_server.policy import Observation, Policy, PolicyLike, PolicyOutput
 
 REPO = Path(__file__).resolve().parents[2]
