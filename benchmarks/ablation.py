@@ -31,6 +31,7 @@ from oasis_client.sim.scoring import format_table
 from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.policy import Policy
 from oasis_server.train.evaluate import evaluate_with_baselines
+from oasis_server.train.mock_recipe.stage import stages
 from oasis_server.train.recipe import load_recipe, prepare_datasets
 from oasis_server.train.trainer import train
 
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
                            pointing_until=0.0)  # fmt: skip
         cfg = dataclasses.replace(base, **changes)  # type: ignore[arg-type]
         print(f"training {label} ({cfg.pointing_steps} pointing steps, then {cfg.steps})", file=sys.stderr)
-        result = train(cfg)
+        result = train(cfg, stages=stages(cfg))
         policies[label] = result.policy()
         notes.append(f"{label}: final loss {result.final_loss:.4f}, {result.wall_s:.0f} s")
 

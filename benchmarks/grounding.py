@@ -9,7 +9,7 @@ its error beside the scene's mean block.
 Variants: the model config as it is, and with ``instruction_film`` on; each also with a first phase (--locate
 steps) whose target is the mean of the scene's blocks, where the image alone decides the answer, and with the
 pointing stage's dense term (+patch: a linear score on the trajectory camera's patch tokens picks the named
-block's patch; oasis_server/train/pointing.py).
+block's patch; oasis_server/train/mock_recipe/pointing.py).
 
     python benchmarks/grounding.py [--config configs/model/oasis-tiny-mock.yaml] [--steps 1500] [--locate 500]
                                    [--variants plain,film,plain+locate,film+locate,film+patch]
@@ -31,8 +31,8 @@ from oasis_client.sim.robot import MockRobot
 from oasis_server.checkpoint.random_init import build_random_model
 from oasis_server.model.config import OasisConfig
 from oasis_server.tokenizer import build_word_tokenizer
-from oasis_server.train import pointing
-from oasis_server.train.pointing import PointingSamples, model_inputs
+from oasis_server.train.mock_recipe import pointing
+from oasis_server.train.mock_recipe.pointing import PointingSamples, model_inputs
 
 REPO = Path(__file__).resolve().parents[1]
 

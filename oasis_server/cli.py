@@ -342,6 +342,7 @@ def train_main(argv: list[str] | None = None) -> int:
     import yaml
 
     from oasis_server.checkpoint.errors import CheckpointError
+    from oasis_server.train.mock_recipe.stage import stages
     from oasis_server.train.recipe import load_recipe, prepare_datasets
     from oasis_server.train.trainer import distributed, train
 
@@ -365,7 +366,7 @@ def train_main(argv: list[str] | None = None) -> int:
     if world > 1:
         dist.barrier()
     try:
-        result = train(cfg, progress=not args.quiet)
+        result = train(cfg, progress=not args.quiet, stages=stages(cfg))
     except KeyboardInterrupt:
         print("oasis-train: interrupted (the last saved training state is beside --out: continue with --resume)",
               file=sys.stderr)  # fmt: skip

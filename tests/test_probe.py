@@ -1,4 +1,4 @@
-"""First-frame probes (oasis_server.train.probe) on the real mock robot, the scripted expert and a real Policy."""
+"""First-frame probes (oasis_server.train.mock_recipe.probe) on the real mock robot, the expert and a real Policy."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from oasis_client.robots.base import RobotConfig
 from oasis_client.sim.robot import MockRobot
 from oasis_server.checkpoint.random_init import init_checkpoint
 from oasis_server.policy import Policy
-from oasis_server.train.probe import EXPERT, expert_end_point, format_probe, main, policy_end_point, probe
+from oasis_server.train.mock_recipe.probe import EXPERT, expert_end_point, format_probe, main, policy_end_point, probe
 
 REPO = Path(__file__).resolve().parents[1]
 

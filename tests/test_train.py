@@ -33,6 +33,7 @@ from oasis_server.train.config import TrainConfig
 from oasis_server.train.dataset import MIN_RANGE, DemonstrationDataset
 from oasis_server.train.evaluate import evaluate
 from oasis_server.train.lora import LoRALinear, apply_lora, merge_lora
+from oasis_server.train.mock_recipe.stage import stages
 from oasis_server.train.state import train_state_paths
 from oasis_server.train.trainer import OasisWithoutTrajectory, build_model, lr_at, train
 
@@ -257,7 +258,7 @@ def _train_until_a_crash_after_step_2(cfg: TrainConfig, monkeypatch: pytest.Monk
 
     monkeypatch.setattr(trainer, "save_train_state", save_then_crash)
     with pytest.raises(_Interrupted):
-        train(cfg, progress=False)
+        train(cfg, progress=False, stages=stages(cfg))
     monkeypatch.undo()
 
 
@@ -598,7 +599,7 @@ def test_pointing_samples_ask_for_each_block_where_the_trajectory_camera_sees_it
     from oasis_client.sim.scene import MockTask
     from oasis_server.model.config import OasisConfig
     from oasis_server.tokenizer import build_word_tokenizer
-    from oasis_server.train import pointing
+    from oasis_server.train.mock_recipe import pointing
 
     config = OasisConfig.from_yaml(tiny_config)
     robot = _mock_robot()
@@ -642,7 +643,7 @@ def test_carry_frames_hold_the_block_to_stack_and_name_the_one_to_stack_it_on(ti
     from oasis_client.sim.scene import MockTask
     from oasis_server.model.config import OasisConfig
     from oasis_server.tokenizer import build_word_tokenizer
-    from oasis_server.train import pointing
+    from oasis_server.train.mock_recipe import pointing
 
     config = OasisConfig.from_yaml(tiny_config)
     robot = _mock_robot()
@@ -693,7 +694,7 @@ def test_carry_frames_hold_the_block_to_stack_and_name_the_one_to_stack_it_on(ti
 def test_pointing_loss_pulls_the_trajectory_to_the_named_block(tiny_config: Path) -> None:
     from oasis_server.model.config import OasisConfig
     from oasis_server.tokenizer import build_word_tokenizer
-    from oasis_server.train import pointing
+    from oasis_server.train.mock_recipe import pointing
 
     config = OasisConfig.from_yaml(tiny_config)
     words = build_word_tokenizer(pointing.prompts(), config.prompt)
@@ -717,7 +718,7 @@ def test_pointing_loss_pulls_the_trajectory_to_the_named_block(tiny_config: Path
 def test_the_dense_term_scores_the_named_blocks_patch_highest(tiny_config: Path) -> None:
     from oasis_server.model.config import OasisConfig
     from oasis_server.tokenizer import build_word_tokenizer
-    from oasis_server.train import pointing
+    from oasis_server.train.mock_recipe import pointing
 
     config = OasisConfig.from_yaml(tiny_config)
     words = build_word_tokenizer(pointing.prompts(), config.prompt)
@@ -758,7 +759,8 @@ def test_a_pointing_stage_comes_first_and_a_resume_after_it_does_not_repeat_it(
     kw = dict(steps=4, pointing_robot=str(REPO / "configs/robot/mock.yaml"), pointing_steps=3, pointing_scenes=2)
     full = tmp_path / "full" / "model.safetensors"
     log = io.StringIO()
-    train(_config(synthetic_dataset, tiny_config, full, **kw), stream=log, progress=False)
+    cfg = _config(synthetic_dataset, tiny_config, full, **kw)
+    train(cfg, stream=log, progress=False, stages=stages(cfg))
     assert "point: after 3 steps, on 200 held-out scenes the trajectory lies nearest the named block" in log.getvalue()
     assert json.loads(train_state_paths(full)[1].read_text())["train_config"]["pointing_steps"] == 3
     words = tokenizer_from_json(load_checkpoint(full).tokenizer_json)
@@ -767,7 +769,8 @@ def test_a_pointing_stage_comes_first_and_a_resume_after_it_does_not_repeat_it(
     cut = tmp_path / "cut" / "model.safetensors"
     _train_until_a_crash_after_step_2(_config(synthetic_dataset, tiny_config, cut, **kw), monkeypatch)
     log = io.StringIO()
-    train(_config(synthetic_dataset, tiny_config, cut, resume=True, **kw), stream=log, progress=False)
+    cfg = _config(synthetic_dataset, tiny_config, cut, resume=True, **kw)
+    train(cfg, stream=log, progress=False, stages=stages(cfg))
     assert "point:" not in log.getvalue()
     a, b = safetensors.torch.load_file(full), safetensors.torch.load_file(cut)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
@@ -778,9 +781,10 @@ def test_train_config_and_recipe_name_a_bad_pointing_stage(synthetic_dataset: Pa
     from oasis_server.train.recipe import load_recipe
 
     franka = str(REPO / "configs/robot/franka-fr3.yaml")
+    cfg = _config(synthetic_dataset, tiny_config, tmp_path / "m.safetensors", steps=2, pointing_robot=franka,
+                  pointing_steps=1)  # fmt: skip
     with pytest.raises(ValueError, match="pointing_robot must be a mock robot config, got robot 'franka'"):
-        train(_config(synthetic_dataset, tiny_config, tmp_path / "m.safetensors", steps=2, pointing_robot=franka,
-                      pointing_steps=1), progress=False)  # fmt: skip
+        train(cfg, progress=False, stages=stages(cfg))
 
     with pytest.raises(ValueError, match="pointing_robot and pointing_steps go together"):
         TrainConfig(dataset="d", model_config="c", out="o", steps=5, pointing_steps=2)
@@ -808,9 +812,9 @@ def test_pointing_until_ends_the_stage_once_held_out_scenes_are_pointed_at_that_
 ) -> None:
     import io
 
-    from oasis_server.train import pointing, trainer
+    from oasis_server.train.mock_recipe import pointing, stage
 
-    monkeypatch.setattr(trainer, "POINTING_CHECK_EVERY", 2)
+    monkeypatch.setattr(stage, "POINTING_CHECK_EVERY", 2)
     checks: list[int] = []
     real = pointing.accuracy
 
@@ -821,10 +825,23 @@ def test_pointing_until_ends_the_stage_once_held_out_scenes_are_pointed_at_that_
     monkeypatch.setattr(pointing, "accuracy", counted)
     kw = dict(steps=2, pointing_robot=str(REPO / "configs/robot/mock.yaml"), pointing_steps=50, pointing_scenes=2)
     log = io.StringIO()
-    train(_config(synthetic_dataset, tiny_config, tmp_path / "m.safetensors", pointing_until=0.9, **kw), stream=log,
-          progress=False)  # fmt: skip
+    cfg = _config(synthetic_dataset, tiny_config, tmp_path / "m.safetensors", pointing_until=0.9, **kw)
+    train(cfg, stream=log, progress=False, stages=stages(cfg))
     assert "point: after 4 steps" in log.getvalue()  # checked at steps 2 and 4, stopped at 4, not 50
     assert len(checks) == 4  # the two checks and the closing report (all frames, then the carry frames)
+
+
+def test_the_pointing_stage_is_the_mock_recipes_plugged_into_the_trainer_not_part_of_it(
+    synthetic_dataset: Path, tiny_config: Path, tmp_path: Path
+) -> None:
+    cfg = _config(synthetic_dataset, tiny_config, tmp_path / "m.safetensors", steps=2,
+                  pointing_robot=str(REPO / "configs/robot/mock.yaml"), pointing_steps=1)  # fmt: skip
+    with pytest.raises(ValueError, match="pointing_steps asks for the mock recipe's pointing stage: pass stages="):
+        train(cfg, progress=False)  # a config that asks for the stage does not silently train without it
+    assert stages(dataclasses.replace(cfg, pointing_steps=0, pointing_robot=None)) == []
+    probe = "import sys, oasis_server.train.trainer, oasis_server.cli; print([m for m in sys.modules if 'mock_' in m])"
+    loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, timeout=120)
+    assert loaded.stdout.strip() == "[]"  # the trainer's core does not import the research code
 
 
 def test_a_steps_batch_is_split_evenly_across_torchruns_processes(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -21,7 +21,8 @@ record:
 dataset: out/mock-demos
 model_config: configs/model/oasis-tiny-mock.yaml
 out: oasis_server/assets/oasis-tiny-mock.safetensors
-pointing:             # first, what a pretrained VLM would bring: which block a colour names (oasis_server/train/pointing.py).
+pointing:             # first, what a pretrained VLM would bring: which block a colour names
+                      # (oasis_server/train/mock_recipe/pointing.py).
   robot: configs/robot/mock.yaml  # on the first frames of 1500 scenes and a carry frame each, until 0.9 of 200 held-out
   steps: 2000                     # ones are pointed at (1500 steps), at most 2000; without it the policy never read the
   until: 0.9                      # colour (README, Training)

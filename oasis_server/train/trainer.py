@@ -16,10 +16,10 @@ import math
 import os
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Protocol, TextIO
 
 import numpy as np
 import torch
@@ -37,14 +37,9 @@ from oasis_server.model.config import OasisConfig
 from oasis_server.model.losses import oasis_loss
 from oasis_server.model.oasis import OASIS, OasisOutput
 from oasis_server.policy import Policy
-from oasis_server.tokenizer import (
-    END_OF_TEXT,
-    build_word_tokenizer,
-    tokenizer_from_json,
-)
-from oasis_server.train import pointing
+from oasis_server.tokenizer import build_word_tokenizer, tokenizer_from_json
 from oasis_server.train.batches import BatchMaker, load_dataset, trajectory_scale
-from oasis_server.train.config import POINTING_CHECK_EVERY, TrainConfig, Variant
+from oasis_server.train.config import TrainConfig, Variant
 from oasis_server.train.dataset import DemonstrationDataset
 from oasis_server.train.export import camera_record
 from oasis_server.train.lora import apply_lora, merge_lora
@@ -154,91 +149,41 @@ def _batches(sampler: DistributedSampler, batch_size: int, start_step: int):  # 
         skip, epoch = 0, epoch + 1
 
 
-def point(
-    cfg: TrainConfig,
-    net: nn.Module,
-    config: OasisConfig,
-    tokenizer: Any,
-    normalization: Normalization,
-    dataset: DemonstrationDataset,
-    device: torch.device,
-    rank: int,
-    stream: TextIO,
-    progress: bool,
-) -> None:
-    """The pointing stage (``pointing.py``), with its own AdamW; prints held-out accuracy when done."""
-    from oasis_client.robots.base import RobotConfig
-    from oasis_client.sim.robot import MockRobot
+@dataclass
+class StageContext:
+    """What a :class:`Stage` gets: the model as the loop will train it, and what its inputs are made with."""
 
-    robot_config = RobotConfig.from_yaml(cfg.pointing_robot or "")
-    if robot_config.robot != "mock":
-        raise ValueError(f"train config: pointing_robot must be a mock robot config, got robot {robot_config.robot!r}")
-    robot = MockRobot(robot_config)
-    pad = tokenizer.token_to_id(END_OF_TEXT)
-    pad_id = 0 if pad is None else pad
-    seeds = range(pointing.SEED, pointing.SEED + cfg.pointing_scenes)
-    bar = tqdm(total=len(seeds) + pointing.HELD_OUT, desc="point: render", unit="scene", file=stream,
-               mininterval=2.0, disable=not progress or rank != 0, dynamic_ncols=True)  # fmt: skip
-    samples = pointing.render_samples(robot, config, tokenizer, normalization.normalize_state, seeds, bar.update)
-    held_out = pointing.render_samples(robot, config, tokenizer, normalization.normalize_state,
-                                       range(pointing.HELD_OUT_SEED, pointing.HELD_OUT_SEED + pointing.HELD_OUT),
-                                       bar.update)  # fmt: skip
-    bar.close()
-    scale = trajectory_scale(dataset.trajectories)[:3].to(device)
-    plain = getattr(net, "module", net)  # the held-out check runs outside DDP, the same on every rank
-    with torch.random.fork_rng():  # the scorer starts the same on every rank
-        torch.manual_seed(cfg.seed)
-        runs = len(plain.patch_token_starts(0, config.trajectory_frame))
-        scorer = pointing.PatchScorer(config.heads.hidden_dim, runs).to(device)
-    trainable = [p for p in net.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW([*trainable, *scorer.parameters()], lr=pointing.LR, weight_decay=cfg.weight_decay)
-    order = torch.Generator().manual_seed(cfg.seed * 1_000_003 + rank)
-    bar = tqdm(total=cfg.pointing_steps, desc="point", unit="step", file=stream, mininterval=2.0,
-               disable=not progress or rank != 0, dynamic_ncols=True)  # fmt: skip
-    step = 0
-    while step < cfg.pointing_steps:
-        rows = torch.randint(0, len(samples), (process_batch(cfg.batch_size),), generator=order).tolist()
-        inputs = pointing.model_inputs(config, samples, rows, pad_id, device)
-        out = net(*inputs)
-        starts = plain.patch_token_starts(inputs[2].shape[1], config.trajectory_frame)
-        dense = scorer.loss(out.h3d, starts, config.tokens_per_image, samples.named_patch[rows].to(device),
-                            samples.target_patch[rows].to(device))  # fmt: skip
-        loss = pointing.pointing_loss(out.trajectory, samples.named[rows].to(device), scale)
-        optimizer.zero_grad(set_to_none=True)
-        (loss + pointing.PATCH_WEIGHT * dense).backward()
-        if dist.is_initialized():  # the scorer lives outside DDP: average its gradients by hand
-            for p in scorer.parameters():
-                dist.all_reduce(p.grad)
-                p.grad /= dist.get_world_size()
-        torch.nn.utils.clip_grad_norm_([*trainable, *scorer.parameters()], 1.0)
-        optimizer.step()
-        step += 1
-        bar.update(1)
-        if step % 10 == 0:
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", patch=f"{float(dense.detach()):.3f}", refresh=False)
-        if cfg.pointing_until and step % POINTING_CHECK_EVERY == 0 and step < cfg.pointing_steps:
-            hits, _ = pointing.accuracy(plain, config, held_out, pad_id, device)
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", held_out=f"{hits:.2f}", refresh=False)
-            if hits >= cfg.pointing_until:
-                break
-    bar.close()
-    if rank == 0:
-        hits, error = pointing.accuracy(plain, config, held_out, pad_id, device)
-        print(
-            f"point: after {step} steps, on {pointing.HELD_OUT} held-out scenes the trajectory lies nearest the named "
-            f"block {hits:.2f} of the time (chance {pointing.chance(held_out):.2f}), {100 * error:.1f} cm from it",
-            file=stream,
-            flush=True,
-        )
-        carry = pointing.carry_accuracy(plain, config, held_out, pad_id, device)
-        if carry is not None:
-            print(f"point: on the {int(held_out.carrying.sum())} carry frames among them (the block to stack on) "
-                  f"{carry[0]:.2f}, {100 * carry[1]:.1f} cm from it", file=stream, flush=True)  # fmt: skip
+    cfg: TrainConfig
+    net: nn.Module  # the model, DDP-wrapped under torchrun
+    config: OasisConfig
+    tokenizer: Tokenizer
+    normalization: Normalization
+    dataset: DemonstrationDataset
+    device: torch.device
+    rank: int
+    stream: TextIO
+    progress: bool
 
 
-def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) -> TrainResult:
-    """Run (or resume) training and export the final checkpoint to ``cfg.out``."""
+class Stage(Protocol):
+    """A stage that trains the model before its first step on the demonstrations, and not again on a resume (the
+    mock recipe's pointing stage is one). The trainer saves the state after the stages, as step 0."""
+
+    def prompts(self) -> list[str]:
+        """The instructions it asks: a model trained from scratch gets their words in its tokenizer."""
+        ...
+
+    def run(self, ctx: StageContext) -> None: ...
+
+
+def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True,
+          stages: Sequence[Stage] = ()) -> TrainResult:  # fmt: skip
+    """Run (or resume) training and export the final checkpoint to ``cfg.out``. ``stages`` run first (not on a
+    resume); a config with ``pointing_steps`` needs the mock recipe's (``mock_recipe.stage.stages(cfg)``)."""
     started = time.perf_counter()
+    if cfg.pointing_steps and not stages:
+        raise ValueError("train config: pointing_steps asks for the mock recipe's pointing stage: pass "
+                         "stages=oasis_server.train.mock_recipe.stage.stages(cfg) to train()")  # fmt: skip
     rank, local_rank, world = distributed()
     device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
     process_batch(cfg.batch_size)  # a batch that does not split fails before any work
@@ -270,7 +215,7 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
         tasks = [
             *dataset.tasks.values(),
             *(pretrain.tasks.values() if pretrain is not None else ()),
-            *(pointing.prompts() if cfg.pointing_steps else ()),
+            *(prompt for stage in stages for prompt in stage.prompts()),
         ]
         tokenizer_json = scratch_tokenizer(tasks, config.llm.vocab_size, config.prompt).to_str()
     tokenizer = tokenizer_from_json(tokenizer_json)
@@ -305,8 +250,10 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True) 
             model, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True
         )
 
-    if cfg.pointing_steps and not cfg.resume:
-        point(cfg, net, config, tokenizer, normalization, dataset, device, rank, stream, progress)
+    if stages and not cfg.resume:
+        ctx = StageContext(cfg, net, config, tokenizer, normalization, dataset, device, rank, stream, progress)
+        for stage in stages:
+            stage.run(ctx)
         if rank == 0:
             save_train_state(cfg, 0, model, optimizer, {"history": history})
 

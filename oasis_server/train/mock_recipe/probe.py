@@ -11,7 +11,7 @@ never finishes a task shows why. On ``put_in_bowl`` scenes of unseen seeds, besi
 
 The expert's end point is where the arm is after it drove the simulation for 8 ticks through the safety layer.
 
-    python -m oasis_server.train.probe --ckpt model.safetensors [--scenes 30] [--seed 0] [--shift 0.04]
+    python -m oasis_server.train.mock_recipe.probe --ckpt model.safetensors [--scenes 30] [--seed 0] [--shift 0.04]
 """
 
 from __future__ import annotations

@@ -2,13 +2,13 @@
 
 The paper's OASIS starts from a VLM pretrained on images and text, which already grounds "the red block" in the
 pixels. A tiny OASIS trained from scratch does not, and on the mock suite the policy's own loss does not teach it
-in the recipe's budget (only the approach frames need the colour; see the README's Training section). This stage
+in the recipe's budget (only the approach frames need the colour; see docs/training-log.md). This stage
 stands in for that pretraining: on the first frames of rendered mock scenes (3-4 blocks), the model is trained to
 put every step of its trajectory at the camera-frame position of the block the prompt names. Only the
 trajectory's position is supervised; the action head is left alone. A dense term helps it along: a linear score
 on each of the trajectory camera's patch tokens in h3D, trained to pick the patch that holds the named block (the
 grounding a pretrained VLM brings, spelled out). Without it the trajectory sat at the targets' mean for 1,500 to
-more than 4,000 steps before the look-up appeared; with it, after 500-750 (README, Training).
+more than 4,000 steps before the look-up appeared; with it, after 500-750 (docs/training-log.md).
 
 The prompts are the suite's instructions (their words added to the word tokenizer of a model trained from scratch),
 one per block, the families in turn: the block is the one the instruction acts on ("stack the {colour} block on the
@@ -16,8 +16,8 @@ one per block, the families in turn: the block is the one the instruction acts o
 Each scene also gives one carry frame: the scripted expert has just lifted a block to stack, and the stage points at
 the block to stack it on (the second colour); and a second dense score picks that block's patch for every stack
 prompt, so h3D holds where both blocks of a stack are. From carry frames of held-out scenes, a trained policy's
-8-step trajectory ended nearest the block to stack on 0.74 of the time with carry frames, 0.42 without (README,
-Training)."""
+8-step trajectory ended nearest the block to stack on 0.74 of the time with carry frames, 0.42 without
+(docs/training-log.md). The stage's loop is :mod:`.stage`; this module is what it and benchmarks/grounding.py share."""
 
 from __future__ import annotations
 
