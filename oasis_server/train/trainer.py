@@ -34,7 +34,7 @@ from oasis_server.checkpoint.metadata import default_action_space
 from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.checkpoint.random_init import build_random_model
 from oasis_server.model.config import OasisConfig
-from oasis_server.model.losses import oasis_loss
+from oasis_server.model.losses import LossParts, oasis_loss
 from oasis_server.model.oasis import OASIS, OasisOutput
 from oasis_server.policy import Policy
 from oasis_server.tokenizer import build_word_tokenizer, tokenizer_from_json
@@ -176,6 +176,39 @@ class Stage(Protocol):
     def run(self, ctx: StageContext) -> None: ...
 
 
+@dataclass
+class Run:
+    """One run's process, model, data and optimizer, as :func:`prepare` sets them up."""
+
+    cfg: TrainConfig
+    rank: int
+    world: int
+    device: torch.device
+    model: OASIS
+    net: nn.Module  # ``model``, DDP-wrapped under torchrun
+    config: OasisConfig
+    tokenizer_json: str
+    tokenizer: Tokenizer
+    normalization: Normalization
+    dataset: DemonstrationDataset
+    dataset_cameras: list[str]  # the dataset's names for the model's cameras, in the model's order
+    pretrain: DemonstrationDataset | None
+    lora: dict[str, Any] | None
+    optimizer: torch.optim.Optimizer
+    trainable: list[nn.Parameter]
+    start_step: int
+    history: list[tuple[int, float, float, float]]  # (step, total, trajectory, actions), resumed with the state
+
+    def batch_maker(self, data: DemonstrationDataset) -> BatchMaker:
+        return BatchMaker(data, self.config, self.tokenizer, self.normalization, self.dataset_cameras, self.device,
+                          self.cfg.shift_pixels)  # fmt: skip
+
+    def index_batches(self, data: DemonstrationDataset, first: int):  # type: ignore[no-untyped-def]
+        sampler = DistributedSampler(data, num_replicas=self.world, rank=self.rank, shuffle=True, seed=self.cfg.seed,
+                                     drop_last=True)  # fmt: skip
+        return _batches(sampler, process_batch(self.cfg.batch_size), first)
+
+
 def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True,
           stages: Sequence[Stage] = ()) -> TrainResult:  # fmt: skip
     """Run (or resume) training and export the final checkpoint to ``cfg.out``. ``stages`` run first (not on a
@@ -184,28 +217,45 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True,
     if cfg.pointing_steps and not stages:
         raise ValueError("train config: pointing_steps asks for the mock recipe's pointing stage: pass "
                          "stages=oasis_server.train.mock_recipe.stage.stages(cfg) to train()")  # fmt: skip
+    run = prepare(cfg, stages)
+    if stages and not cfg.resume:
+        ctx = StageContext(cfg, run.net, run.config, run.tokenizer, run.normalization, run.dataset, run.device,
+                           run.rank, stream, progress)  # fmt: skip
+        for stage in stages:
+            stage.run(ctx)
+        if run.rank == 0:
+            save_train_state(cfg, 0, run.model, run.optimizer, {"history": run.history})
+    losses = fit(run, stream, progress)
+    if run.rank == 0:
+        save_train_state(cfg, cfg.steps, run.model, run.optimizer, {"history": run.history})
+    merge_lora(run.model)
+    run.model.eval()
+    cameras = camera_record(run.config, run.dataset, run.dataset_cameras)
+    action_space = default_action_space(cfg.action_frame)
+    out: Path | None = None
+    if run.rank == 0 and cfg.variant == "oasis":
+        # The ablation's forward is not OASIS's, so a checkpoint of it would be served wrongly: it stays in memory.
+        out = save_checkpoint(cfg.out, run.model, run.config, tokenizer_json=run.tokenizer_json,
+                              normalization=run.normalization, action_space=action_space, cameras=cameras,
+                              train=provenance(run, losses, time.perf_counter() - started))  # fmt: skip
+    if run.world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    wall = time.perf_counter() - started
+    return TrainResult(out, cfg.steps, losses[-1] if losses else float("nan"), wall, run.history, run.model,
+                       run.config, run.tokenizer_json, run.normalization, action_space, cameras)  # fmt: skip
+
+
+def prepare(cfg: TrainConfig, stages: Sequence[Stage] = ()) -> Run:
+    """The process (device, threads, seed), the model, the data, the tokenizer and the optimizer; resumed from the
+    saved state where ``cfg.resume``."""
     rank, local_rank, world = distributed()
     device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
     process_batch(cfg.batch_size)  # a batch that does not split fails before any work
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed + rank)
-
-    if cfg.init:
-        loaded = load_checkpoint(cfg.init)
-        config, tokenizer_json = loaded.config, loaded.tokenizer_json
-        model: OASIS = loaded.model
-        if cfg.variant == "no_traj":
-            raise ValueError("the w/o Traj. ablation trains from scratch; drop --init")
-        model.requires_grad_(True)
-        model.depth.requires_grad_(not config.depth.frozen)
-        wrapped = apply_lora(model.vlm, cfg.lora_rank, cfg.lora_alpha)  # freezes the VLM's own weights
-        lora = {"rank": cfg.lora_rank, "alpha": cfg.lora_alpha, "wrapped": wrapped}
-    else:
-        config = OasisConfig.from_yaml(cfg.model_config)
-        tokenizer_json = None
-        model = build_model(config, cfg.variant, cfg.seed)
-        lora = None
+    model, config, tokenizer_json, lora = initial_model(cfg)
     model.train().to(device)
     dataset, dataset_cameras = load_dataset(cfg, config)
     pretrain = None
@@ -218,18 +268,44 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True,
             *(prompt for stage in stages for prompt in stage.prompts()),
         ]
         tokenizer_json = scratch_tokenizer(tasks, config.llm.vocab_size, config.prompt).to_str()
-    tokenizer = tokenizer_from_json(tokenizer_json)
-    stats = dataset.normalization_stats()
-    normalization = Normalization.from_stats(stats)
+    normalization = Normalization.from_stats(dataset.normalization_stats())
+    optimizer, trainable = adamw(model, cfg)
+    start_step, history = 0, []
+    if cfg.resume:
+        meta = load_train_state(cfg, model, optimizer)
+        start_step = int(meta["step"])
+        history = [tuple(h) for h in meta.get("history", [])]
+    net: nn.Module = model
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(
+            model, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True
+        )
+    return Run(cfg=cfg, rank=rank, world=world, device=device, model=model, net=net, config=config,
+               tokenizer_json=tokenizer_json, tokenizer=tokenizer_from_json(tokenizer_json),
+               normalization=normalization, dataset=dataset, dataset_cameras=dataset_cameras, pretrain=pretrain,
+               lora=lora, optimizer=optimizer, trainable=trainable, start_step=start_step,
+               history=history)  # type: ignore[arg-type]  # fmt: skip
 
-    def batch_maker(data: DemonstrationDataset) -> BatchMaker:
-        # The dataset's names for the model's cameras, in the model's order (--camera-map renames them).
-        return BatchMaker(data, config, tokenizer, normalization, dataset_cameras, device, cfg.shift_pixels)
 
-    make_batch = batch_maker(dataset)
-    traj_weight = 0.0 if cfg.variant == "no_traj" else cfg.traj_weight
-    traj_scale = trajectory_scale(dataset.trajectories).to(device) if cfg.loss == "mse" else None
+def initial_model(cfg: TrainConfig) -> tuple[OASIS, OasisConfig, str | None, dict[str, Any] | None]:
+    """The model to train, its config, its tokenizer and its LoRA settings: from scratch (no tokenizer yet, it is
+    built from the tasks; no LoRA) or from the ``init`` checkpoint, with LoRA on its VLM."""
+    if not cfg.init:
+        config = OasisConfig.from_yaml(cfg.model_config)
+        return build_model(config, cfg.variant, cfg.seed), config, None, None
+    loaded = load_checkpoint(cfg.init)
+    if cfg.variant == "no_traj":
+        raise ValueError("the w/o Traj. ablation trains from scratch; drop --init")
+    model: OASIS = loaded.model
+    model.requires_grad_(True)
+    model.depth.requires_grad_(not loaded.config.depth.frozen)
+    wrapped = apply_lora(model.vlm, cfg.lora_rank, cfg.lora_alpha)  # freezes the VLM's own weights
+    return model, loaded.config, loaded.tokenizer_json, {"rank": cfg.lora_rank, "alpha": cfg.lora_alpha,
+                                                         "wrapped": wrapped}  # fmt: skip
 
+
+def adamw(model: nn.Module, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, list[nn.Parameter]]:
+    """AdamW over the trainable parameters (and those parameters), decay on matrices only."""
     trainable = [p for p in model.parameters() if p.requires_grad]
     decay = [p for p in trainable if p.ndim >= 2]
     no_decay = [p for p in trainable if p.ndim < 2]  # norms, biases, queries' scales: AdamW convention
@@ -237,104 +313,85 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True,
         [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
         lr=cfg.lr, betas=(0.9, 0.95),
     )  # fmt: skip
-    start_step = 0
-    history: list[tuple[int, float, float, float]] = []
-    if cfg.resume:
-        meta = load_train_state(cfg, model, optimizer)
-        start_step = int(meta["step"])
-        history = [tuple(h) for h in meta.get("history", [])]  # type: ignore[misc]
+    return optimizer, trainable
 
-    net: nn.Module = model
-    if world > 1:
-        net = nn.parallel.DistributedDataParallel(
-            model, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True
-        )
 
-    if stages and not cfg.resume:
-        ctx = StageContext(cfg, net, config, tokenizer, normalization, dataset, device, rank, stream, progress)
-        for stage in stages:
-            stage.run(ctx)
-        if rank == 0:
-            save_train_state(cfg, 0, model, optimizer, {"history": history})
+def traj_weight(cfg: TrainConfig) -> float:
+    """lambda of the loss: none for the w/o Traj. ablation, which has no trajectory."""
+    return 0.0 if cfg.variant == "no_traj" else cfg.traj_weight
 
-    def index_batches(data: DemonstrationDataset, first: int):  # type: ignore[no-untyped-def]
-        sampler = DistributedSampler(data, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)
-        return _batches(sampler, process_batch(cfg.batch_size), first)
 
-    batches = index_batches(dataset, max(0, start_step - cfg.pretrain_steps))
-    if pretrain is not None:
-        make_pretrain_batch = batch_maker(pretrain)
-        pretrain_batches = index_batches(pretrain, min(start_step, cfg.pretrain_steps))
-    bar = tqdm(total=cfg.steps, initial=start_step, desc="train", unit="step", file=stream, mininterval=2.0,
-               disable=not progress or rank != 0, dynamic_ncols=True)  # fmt: skip
-    running: list[float] = []
-    loss_value = float("nan")
-    for step in range(start_step, cfg.steps):
-        for group in optimizer.param_groups:
+def fit(run: Run, stream: TextIO, progress: bool) -> list[float]:
+    """Steps ``run.start_step`` to ``steps`` (the curriculum's first ``pretrain_steps`` on its dataset), the state
+    saved every ``save_every``; appends to ``run.history`` and returns this call's losses."""
+    cfg = run.cfg
+    lam = traj_weight(cfg)
+    traj_scale = trajectory_scale(run.dataset.trajectories).to(run.device) if cfg.loss == "mse" else None
+    make_batch = run.batch_maker(run.dataset)
+    batches = run.index_batches(run.dataset, max(0, run.start_step - cfg.pretrain_steps))
+    if run.pretrain is not None:
+        make_pretrain_batch = run.batch_maker(run.pretrain)
+        pretrain_batches = run.index_batches(run.pretrain, min(run.start_step, cfg.pretrain_steps))
+    bar = tqdm(total=cfg.steps, initial=run.start_step, desc="train", unit="step", file=stream, mininterval=2.0,
+               disable=not progress or run.rank != 0, dynamic_ncols=True)  # fmt: skip
+    losses: list[float] = []
+    for step in range(run.start_step, cfg.steps):
+        for group in run.optimizer.param_groups:
             group["lr"] = lr_at(step, cfg)
         # Augmentation noise is a function of (seed, step, rank) alone, so a resumed run draws the same.
-        generator = torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 64 + rank)
+        generator = torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 64 + run.rank)
         if step < cfg.pretrain_steps:
             batch = make_pretrain_batch(next(pretrain_batches), generator)
         else:
             batch = make_batch(next(batches), generator)
-        out = net(*batch["inputs"])
-        parts = oasis_loss(
-            out, batch["trajectory"], batch["actions"], lam=traj_weight, kind=cfg.loss, traj_scale=traj_scale
-        )
-        optimizer.zero_grad(set_to_none=True)
-        parts.total.backward()
-        if cfg.grad_clip:
-            torch.nn.utils.clip_grad_norm_(trainable, cfg.grad_clip)
-        optimizer.step()
-        loss_value = float(parts.total.detach())
-        running.append(loss_value)
-        history.append((step + 1, loss_value, float(parts.trajectory.detach()), float(parts.actions.detach())))
+        parts = optimizer_step(run, batch, lam, traj_scale)
+        losses.append(float(parts.total.detach()))
+        run.history.append((step + 1, losses[-1], float(parts.trajectory.detach()), float(parts.actions.detach())))
         bar.update(1)
         if step % 10 == 0 or step + 1 == cfg.steps:
-            bar.set_postfix(loss=f"{np.mean(running[-50:]):.4f}", traj=f"{history[-1][2]:.3f}",
-                            act=f"{history[-1][3]:.3f}", lr=f"{lr_at(step, cfg):.2e}", refresh=False)  # fmt: skip
-        if rank == 0 and cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps:
-            save_train_state(cfg, step + 1, model, optimizer, {"history": history})
+            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", traj=f"{run.history[-1][2]:.3f}",
+                            act=f"{run.history[-1][3]:.3f}", lr=f"{lr_at(step, cfg):.2e}", refresh=False)  # fmt: skip
+        if run.rank == 0 and cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps:
+            save_train_state(cfg, step + 1, run.model, run.optimizer, {"history": run.history})
     bar.close()
+    return losses
 
-    if rank == 0:
-        save_train_state(cfg, cfg.steps, model, optimizer, {"history": history})
-    merge_lora(model)
-    model.eval()
-    cameras = camera_record(config, dataset, dataset_cameras)
-    action_space = default_action_space(cfg.action_frame)
-    out: Path | None = None
-    if rank == 0 and cfg.variant == "oasis":
-        # The ablation's forward is not OASIS's, so a checkpoint of it would be served wrongly: it stays in memory.
-        provenance = {
-            "kind": "trained",
-            "variant": cfg.variant,
-            "dataset": Path(cfg.dataset).name,
-            "dataset_episodes": len(dataset.episodes),
-            "dataset_frames": len(dataset),
-            "dataset_seeds": dataset.episode_seeds(),
-            "tasks": sorted(dataset.tasks.values()),
-            "pretrain_dataset": Path(cfg.pretrain_dataset).name if cfg.pretrain_dataset else None,
-            "pretrain_steps": cfg.pretrain_steps,
-            "steps": cfg.steps,
-            "batch_size": cfg.batch_size,
-            "lr": cfg.lr,
-            "warmup_steps": cfg.warmup,
-            "traj_weight": traj_weight,
-            "loss": cfg.loss,
-            "pose_source": cfg.pose_source,
-            "seed": cfg.seed,
-            "init": Path(cfg.init).name if cfg.init else None,
-            "lora": lora,
-            "final_loss": float(np.mean(running[-50:])) if running else None,
-            "wall_s": round(time.perf_counter() - started, 1),
-        }
-        out = save_checkpoint(cfg.out, model, config, tokenizer_json=tokenizer_json, normalization=normalization,
-                              action_space=action_space, cameras=cameras, train=provenance)  # fmt: skip
-    if world > 1:
-        dist.barrier()
-        dist.destroy_process_group()
-    wall = time.perf_counter() - started
-    return TrainResult(out, cfg.steps, loss_value, wall, history, model, config, tokenizer_json, normalization,
-                       action_space, cameras)  # fmt: skip
+
+def optimizer_step(run: Run, batch: dict[str, Any], lam: float, traj_scale: torch.Tensor | None) -> LossParts:
+    """One forward, backward and AdamW step on ``batch``; L = lam L_traj + L_act."""
+    out = run.net(*batch["inputs"])
+    parts = oasis_loss(out, batch["trajectory"], batch["actions"], lam=lam, kind=run.cfg.loss, traj_scale=traj_scale)
+    run.optimizer.zero_grad(set_to_none=True)
+    parts.total.backward()
+    if run.cfg.grad_clip:
+        torch.nn.utils.clip_grad_norm_(run.trainable, run.cfg.grad_clip)
+    run.optimizer.step()
+    return parts
+
+
+def provenance(run: Run, losses: list[float], wall_s: float) -> dict[str, Any]:
+    """The checkpoint's ``train`` record: what the model was trained on and how."""
+    cfg, dataset = run.cfg, run.dataset
+    return {
+        "kind": "trained",
+        "variant": cfg.variant,
+        "dataset": Path(cfg.dataset).name,
+        "dataset_episodes": len(dataset.episodes),
+        "dataset_frames": len(dataset),
+        "dataset_seeds": dataset.episode_seeds(),
+        "tasks": sorted(dataset.tasks.values()),
+        "pretrain_dataset": Path(cfg.pretrain_dataset).name if cfg.pretrain_dataset else None,
+        "pretrain_steps": cfg.pretrain_steps,
+        "steps": cfg.steps,
+        "batch_size": cfg.batch_size,
+        "lr": cfg.lr,
+        "warmup_steps": cfg.warmup,
+        "traj_weight": traj_weight(cfg),
+        "loss": cfg.loss,
+        "pose_source": cfg.pose_source,
+        "seed": cfg.seed,
+        "init": Path(cfg.init).name if cfg.init else None,
+        "lora": run.lora,
+        "final_loss": float(np.mean(losses[-50:])) if losses else None,
+        "wall_s": round(wall_s, 1),
+    }
