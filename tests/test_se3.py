@@ -1,4 +1,4 @@
-"""Property tests for the numpy SE(3) module and its torch twin."""
+"""Property tests for the SE(3) module (oasis_client.se3), the one the client, training and the policy share."""
 
 from __future__ import annotations
 
@@ -6,12 +6,10 @@ import math
 
 import numpy as np
 import pytest
-import torch
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from oasis_client import se3
-from oasis_server.model import geometry as tg
 
 settings.register_profile("se3", max_examples=60, deadline=None)
 settings.load_profile("se3")
@@ -304,99 +302,3 @@ def test_shape_and_frame_errors() -> None:
         se3.relative_actions(np.eye(4)[None])
     with pytest.raises(ValueError, match="zero quaternion"):
         se3.matrix_from_quat(np.zeros(4))
-    with pytest.raises(ValueError, match="expected shape"):
-        tg.pose_to_matrix(torch.zeros(5))
-    with pytest.raises(TypeError, match="torch.Tensor"):
-        tg.so3_exp(np.zeros(3))  # type: ignore[arg-type]
-
-
-# ---------------------------------------------------------------- torch twin
-
-
-def t(a: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(a))
-
-
-@given(
-    st.one_of(rotvecs(0.0, 1e-6), rotvecs(0.0, math.pi - 1e-6), rotvecs(math.pi - 1e-6, math.pi - 1e-9)),
-)
-def test_torch_so3_matches_numpy(rotvec: np.ndarray) -> None:
-    rot = se3.so3_exp(rotvec)
-    np.testing.assert_allclose(tg.so3_exp(t(rotvec)).numpy(), rot, atol=1e-12)
-    np.testing.assert_allclose(tg.so3_log(t(rot)).numpy(), se3.so3_log(rot), atol=1e-9)
-    np.testing.assert_allclose(tg.quat_from_matrix(t(rot)).numpy(), se3.quat_from_matrix(rot), atol=1e-9)
-
-
-@given(unit_axes())
-def test_torch_log_at_exactly_pi_matches_numpy(axis: np.ndarray) -> None:
-    rot = se3.so3_exp(math.pi * axis)
-    np.testing.assert_allclose(tg.so3_log(t(rot)).numpy(), se3.so3_log(rot), atol=1e-7)
-
-
-@pytest.mark.parametrize("frame", ["ee", "base"])
-@given(sequence=pose_sequences(), camera=poses(), actions=action_chunks(), alpha=st.floats(0.0, 1.0))
-def test_torch_se3_matches_numpy(
-    frame: str, sequence: np.ndarray, camera: np.ndarray, actions: np.ndarray, alpha: float
-) -> None:
-    pairs = [
-        (tg.relative_actions(t(sequence), frame), se3.relative_actions(sequence, frame)),
-        (tg.apply_actions(t(sequence[0]), t(actions), frame), se3.apply_actions(sequence[0], actions, frame)),
-        (tg.interpolate(t(sequence[0]), t(sequence[1]), alpha), se3.interpolate(sequence[0], sequence[1], alpha)),
-        (tg.world_to_camera(t(sequence), t(camera)), se3.world_to_camera(sequence, camera)),
-        (tg.camera_to_world(t(sequence), t(camera)), se3.camera_to_world(sequence, camera)),
-        (tg.inverse(t(sequence)), se3.inverse(sequence)),
-        (tg.compose(t(camera), t(sequence)), se3.compose(camera, sequence)),
-        (tg.matrix_to_pose(t(sequence)), se3.matrix_to_pose(sequence)),
-        (tg.pose_to_matrix(t(actions)), se3.pose_to_matrix(actions)),
-        (tg.matrix_from_quat(t(se3.quat_from_matrix(camera[:3, :3]))), camera[:3, :3]),
-        (tg.skew(t(actions[:, 3:])), se3.skew(actions[:, 3:])),
-    ]
-    for got, expected in pairs:
-        assert got.dtype == torch.float64
-        np.testing.assert_allclose(got.numpy(), expected, atol=1e-6)
-
-
-def test_torch_preserves_dtype_and_batch() -> None:
-    pose6 = torch.randn(2, 3, 9, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float32)
-    T = tg.pose_to_matrix(pose6)
-    assert T.shape == (2, 3, 9, 4, 4) and T.dtype == torch.float32
-    for frame in ("ee", "base"):
-        actions = tg.relative_actions(T, frame)
-        assert actions.shape == (2, 3, 8, 6) and actions.dtype == torch.float32
-        back = tg.apply_actions(T[..., 0, :, :], actions, frame)
-        torch.testing.assert_close(back, T[..., 1:, :, :], atol=2e-5, rtol=0)
-    rot64 = se3.so3_exp(pose6[..., 3:].double().numpy())
-    log32 = tg.so3_log(torch.from_numpy(rot64).float())
-    assert log32.dtype == torch.float32
-    torch.testing.assert_close(log32, t(se3.so3_log(rot64)).float(), atol=1e-4, rtol=0)
-
-
-@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-5, 1e-3])
-def test_torch_gradients_finite_near_zero(scale: float) -> None:
-    direction = torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64)
-    rotvec = (scale * direction).requires_grad_(True)
-    (tg.so3_log(tg.so3_exp(rotvec)) * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)).sum().backward()
-    assert rotvec.grad is not None and torch.isfinite(rotvec.grad).all()
-    # log(exp(v)) = v near zero, so its gradient is the weight vector itself.
-    torch.testing.assert_close(rotvec.grad, torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
-
-    pose6 = torch.cat([torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64), scale * direction])
-    pose6 = pose6.repeat(3, 1).requires_grad_(True)
-    for frame in ("ee", "base"):
-        sequence = torch.cat([torch.eye(4, dtype=torch.float64)[None], tg.pose_to_matrix(pose6)])
-        (grad,) = torch.autograd.grad(tg.relative_actions(sequence, frame).square().sum(), pose6)
-        assert torch.isfinite(grad).all()
-
-    identity = torch.eye(3, dtype=torch.float64).requires_grad_(True)
-    tg.so3_log(identity).sum().backward()
-    assert identity.grad is not None and torch.isfinite(identity.grad).all()
-
-
-@pytest.mark.parametrize("rotvec", [[0.0, 0.0, 0.0], [2e-7, -1e-7, 3e-7], [0.4, -1.2, 0.7], [0.0, 2.5, 0.1]])
-def test_torch_gradients_match_finite_differences(rotvec: list[float]) -> None:
-    v = torch.tensor(rotvec, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(tg.so3_exp, (v,), eps=1e-8, atol=1e-6)
-    rot = tg.so3_exp(v.detach())
-    # Perturb only along the rotation manifold: log(R exp(d)) as a function of d.
-    d = torch.zeros(3, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda d: tg.so3_log(rot @ tg.so3_exp(d)), (d,), eps=1e-8, atol=1e-6)

@@ -10,7 +10,8 @@ Conventions used everywhere in OASIS serve:
   previous end-effector frame); frame ``"base"`` is ``[p_h - p_{h-1}, log(R_h R_{h-1}^T)]`` (motion expressed in
   the base frame, rotation applied on the left).
 
-``oasis_server.model.geometry`` implements the same functions in torch; the two agree to float64 precision.
+The server has no other: training's targets (``oasis_server.train.dataset``) and the policy's absolute targets
+(``oasis_server.policy``) are computed with it too.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The OASIS network and nothing else: config, parts, loss, parameter accounting.
 
-Names are imported lazily so that `oasis_server.model.geometry` (or the config) does not drag timm and
-transformers into processes that never build the network.
+Names are imported lazily so that the config does not drag timm and transformers into processes that never build
+the network.
 """
 
 from __future__ import annotations
