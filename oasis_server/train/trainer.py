@@ -7,6 +7,9 @@ From scratch (default) every part trains except the frozen depth model; from an 
 Training state (weights, AdamW moments, RNG, step) is saved every ``save_every`` steps beside ``out`` as
 ``<stem>.train.safetensors`` + ``<stem>.train.json`` (no pickle); ``resume`` continues from it bit-exactly.
 The final model is exported to ``out`` as the single-file checkpoint (see :mod:`oasis_server.train.export`).
+
+Stages given to :func:`train` run before the first step (the mock recipe's pointing stage is one:
+:mod:`oasis_server.train.mock_recipe.stage`); the trainer knows only the :class:`Stage` protocol, not them.
 """
 
 from __future__ import annotations
