@@ -4,11 +4,11 @@
 # Unlike oasis-tiny its depth model trains: trained from scratch, there are no DA3 weights worth freezing, and the
 # predictor reads the depth tokens most (a frozen random network only carries what chance put in it).
 # 7 px patches (an 8x8 grid on the 56 px input) instead of oasis-tiny's 14: a 4 cm block is ~3 px here, and on a
-# 4x4 grid a from-scratch model did not learn where it is (see the README's Training section); depth on the
+# 4x4 grid a from-scratch model did not learn where it is (see docs/training-log.md); depth on the
 # third-person view only and 2 predictor layers pay for part of the longer sequences.
 # The instruction needs three things a pretrained VLM would not (each off in the paper's config): the bare
 # instruction as the prompt, unit-scale word embeddings, and the predictor's queries started from the mean
-# language state. Without them the model ignored the words entirely (see the README's Training section).
+# language state. Without them the model ignored the words entirely (see docs/training-log.md).
 # The words also scale and shift the towers' patch embeddings (instruction_film, off in the paper's config): without
 # it a from-scratch model never learned which block a colour names (benchmarks/grounding.py). And the predictor's
 # queries start from the state too (heads.state_queries, off in the paper's config): without it the trajectory is as

@@ -27,7 +27,7 @@ cameras:
     device: 1
     reconnect: false
 safety:
-  # These bind, not the arm (README, "Tuning the tracking"): at connect the adapter refuses a speed cap
+  # These bind, not the arm (docs/robot-client.md, "Tuning the tracking"): at connect the adapter refuses a speed cap
   # (dynamics_factor velocity x franky's 1.7 m/s, 2.5 rad/s) below them, and warns on an acceleration below
   # their speed x control_hz (8 m/s^2, 16 rad/s^2 here).
   max_step_translation_m: 0.02  # 0.4 m/s at 20 Hz (the arm: 0.85 m/s, 9.1 m/s^2)

@@ -1,5 +1,5 @@
 # Kinova Gen3 (7 DoF) with the Robotiq 2F-85, driven through the Kortex API (Kinova's kortex_api wheel, see
-# README). Base frame: the arm's base (x forward, y left, z up); poses are the tool frame Kortex reports.
+# docs/robot-client.md). Base frame: the arm's base (x forward, y left, z up); poses are the tool frame Kortex reports.
 # Load with RobotConfig.from_yaml; the adapter block is KinovaSettings (oasis_client/robots/kinova.py).
 robot: kinova
 control_hz: 20.0

@@ -3,7 +3,7 @@
 robot: mock
 # 10 Hz: the scripted expert moves 3 cm a tick, so the policy's 8-step chunk spans most of a reach, and the
 # chunks of "push left", "push right" and "put" from one start differ by 5-9 cm instead of 2.5-5 cm at 20 Hz:
-# enough for a tiny model trained from scratch to learn to read the instruction (see the README's Training).
+# enough for a tiny model trained from scratch to learn to read the instruction (see docs/training-log.md).
 control_hz: 10.0
 cameras:
   # Third-person, over the robot's shoulder: 15 cm behind the base, 0.7 m up, looking at (0.5, 0, 0.02).

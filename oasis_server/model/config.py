@@ -168,7 +168,7 @@ class OasisConfig(StrictModel):
     prompt: PromptStyle = "prismatic"
     # Off in the paper. On: the prompt (the mean of the LLM's states over it, run alone) scales and shifts each
     # trainable tower's patch embeddings per channel (FiLM, zero-initialised; `model/film.py`). From scratch,
-    # attention alone never learned which of several blocks a colour names (README, Training).
+    # attention alone never learned which of several blocks a colour names (docs/training-log.md).
     instruction_film: bool = False
     featurizer: VisionTowerConfig = Field(default_factory=_dino_l_reg4)
     fused_featurizer: VisionTowerConfig = Field(default_factory=_siglip_so400m)

@@ -1,7 +1,7 @@
 """Instruction FiLM: the prompt's words scale and shift each vision tower's patch embeddings, per channel.
 
 Off in the paper (a pretrained VLM already grounds words in pixels). Trained from scratch, the tiny model had
-only attention to tell which of several blocks a colour names, and never learned it (README, Training); RT-1
+only attention to tell which of several blocks a colour names, and never learned it (docs/training-log.md); RT-1
 conditions its image tokenizer on the instruction the same way. Zero-initialised, so the model starts out exactly
 as without it.
 """

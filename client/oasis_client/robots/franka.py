@@ -75,7 +75,7 @@ class DynamicsFactor:
         return cls(*(float(part) for part in parts))
 
 
-# What the committed config uses (see the README's "Tuning the tracking"): the velocity cap leaves the safety
+# What the committed config uses (see "Tuning the tracking" in docs/robot-client.md): the velocity cap leaves the safety
 # clamp's speed headroom to catch up, and the acceleration lets the arm follow that speed within one tick.
 DEFAULT_DYNAMICS = DynamicsFactor(velocity=0.5, acceleration=0.7, jerk=0.7)
 
