@@ -18,7 +18,8 @@ first from its own ``record:`` block, as above), the rest on ``dataset``.
 
 ``pointing: {robot: CONFIG, steps: N, scenes: K, until: A}`` is a stage before either
 (:mod:`oasis_server.train.mock_recipe.pointing`): up to N steps on the first frames of K scenes of that mock robot
-config, the trajectory put at the named block, ending early once held-out scenes are pointed at right A of the time (optional).
+config, the trajectory put at the named block, ending early once held-out scenes are pointed at right A of the
+time (optional).
 """
 
 from __future__ import annotations
