@@ -147,25 +147,33 @@ def _serve_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-sessions", type=int, default=8, help="concurrent sessions (more get 'busy')")
     parser.add_argument("--max-frame-mb", type=float, default=8.0, help="largest frame accepted, MiB (default 8)")
     parser.add_argument(
-        "--request-timeout-s", type=float, default=10.0,
+        "--request-timeout-s",
+        type=float,
+        default=10.0,
         help="close a connection whose request (or WebSocket upgrade) is not complete this long after it began "
         "(default 10)",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--max-connections-per-ip", type=int, default=32,
+        "--max-connections-per-ip",
+        type=int,
+        default=32,
         help="open connections from one client address; more get HTTP 429 (default 32; robots behind one NAT "
         "share an address)",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--threads", type=int, default=0,
+        "--threads",
+        type=int,
+        default=0,
         help="torch CPU threads (default 0: torch's choice; 1 is fastest for small models on a busy CPU)",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--openpi-keys", default="libero", metavar="libero|droid|FILE",
+        "--openpi-keys",
+        default="libero",
+        metavar="libero|droid|FILE",
         help="observation keys of the openpi endpoint /: 'libero' (default: openpi's LIBERO example, its 8-value "
         "state mapped to ours, the reply's gripper -1 open..+1 closed) or a YAML/JSON file with images (list), "
         "state, layout (oasis|libero) and prompt; 'droid' is refused: its client executes joint velocities",
-    )  # fmt: skip
+    )
     add_rerun_argument(parser)
     return parser
 
@@ -258,9 +266,15 @@ def serve_main(argv: list[str] | None = None) -> int:
         log.info(
             "oasis-serve: ready at ws://%s/v1/stream (openpi: ws://%s/) model %s (%d params, sha256 %s) "
             "device %s dtype %s%s",
-            base, base, meta.name, meta.params, meta.sha256[:12], policy.device,
-            str(policy.dtype).removeprefix("torch."), _describe_viz(viz),
-        )  # fmt: skip
+            base,
+            base,
+            meta.name,
+            meta.params,
+            meta.sha256[:12],
+            policy.device,
+            str(policy.dtype).removeprefix("torch."),
+            _describe_viz(viz),
+        )
 
     try:
         exit_code = run_server(settings, load_policy, sock, on_ready=on_ready, viz=viz)
@@ -297,9 +311,13 @@ def _train_parser() -> argparse.ArgumentParser:
         help="steps of that stage, the trajectory put at the named block, before any other (default 0)",
     )
     parser.add_argument("--pointing-scenes", type=int, help="scenes it renders (default 1500)")
-    parser.add_argument("--pointing-until", type=float, metavar="SHARE",
-                        help="end that stage early once its held-out scenes are pointed at right this often "
-                        "(checked every 250 steps; default 0: all its steps)")  # fmt: skip
+    parser.add_argument(
+        "--pointing-until",
+        type=float,
+        metavar="SHARE",
+        help="end that stage early once its held-out scenes are pointed at right this often "
+        "(checked every 250 steps; default 0: all its steps)",
+    )
     parser.add_argument("--resume", action="store_true", default=None, help="continue from the saved training state")
     parser.add_argument(
         "--batch-size", type=int, help="samples per optimizer step, split across torchrun's processes (default 32)"
@@ -367,8 +385,10 @@ def train_main(argv: list[str] | None = None) -> int:
     try:
         result = train(cfg, progress=not args.quiet)
     except KeyboardInterrupt:
-        print("oasis-train: interrupted (the last saved training state is beside --out: continue with --resume)",
-              file=sys.stderr)  # fmt: skip
+        print(
+            "oasis-train: interrupted (the last saved training state is beside --out: continue with --resume)",
+            file=sys.stderr,
+        )
         return 130
     except mistakes as exc:
         return _fail("oasis-train", exc)

@@ -77,18 +77,27 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="mock scene seed; episode i uses seed + i (default 0)")
     run.add_argument("--token", help="bearer token for the server (default: env OASIS_TOKEN)")
     run.add_argument("--jpeg", action="store_true", help="send JPEG images (slow links) instead of raw ones")
-    run.add_argument("--max-steps", type=int, help="control ticks per episode at most (default: the mock's "
-                     "episode length; unlimited on a real robot)")  # fmt: skip
     run.add_argument(
-        "--camera-map", nargs="+", default=[], metavar="SERVER=ROBOT",
+        "--max-steps",
+        type=int,
+        help="control ticks per episode at most (default: the mock's episode length; unlimited on a real robot)",
+    )
+    run.add_argument(
+        "--camera-map",
+        nargs="+",
+        default=[],
+        metavar="SERVER=ROBOT",
         help="feed the model's camera SERVER from the robot's camera ROBOT (default: same names, else in order)",
-    )  # fmt: skip
+    )
     run.add_argument(
-        "--connect-timeout", type=float, default=300.0, metavar="SECONDS",
+        "--connect-timeout",
+        type=float,
+        default=300.0,
+        metavar="SECONDS",
         help="how long to wait for the server: at start-up for its hello (it may still be loading), and when it is "
         "down as an episode starts, for it to come back (the arm holds and the client reconnects with capped "
         "backoff; a real checkpoint takes minutes to load); then the run ends, saying so (default 300)",
-    )  # fmt: skip
+    )
     add_rerun_argument(run)
     run.set_defaults(func=run_command)
 
@@ -106,16 +115,30 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--seed", type=int, default=0, help="first scene seed (default 0)")
     record.add_argument("--config", help="mock robot config YAML (default: configs/robot/mock.yaml)")
     record.add_argument("--fps", type=int, help="dataset frame rate (default: the robot's control_hz)")
-    record.add_argument("--noise", type=float, default=0.0, metavar="METRES",
-                        help="push the arm off the expert's path by up to this much now and then, recording the "
-                        "expert's corrections (DART-style; train with --pose-source action; default 0)")  # fmt: skip
-    record.add_argument("--hover-noise", type=float, default=0.0, metavar="METRES",
-                        help="send the arm up to this far beside the points the expert descends onto now and "
-                        "then, kept to the bottom, recording the way back (train with --pose-source action; "
-                        "default 0)")  # fmt: skip
-    record.add_argument("--tasks-per-scene", type=int, default=1, metavar="K",
-                        help="record each scene K times with K different tasks of its family, from the same start "
-                        "pose, so the instruction is what tells them apart (default 1)")  # fmt: skip
+    record.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        metavar="METRES",
+        help="push the arm off the expert's path by up to this much now and then, recording the expert's corrections "
+        "(DART-style; train with --pose-source action; default 0)",
+    )
+    record.add_argument(
+        "--hover-noise",
+        type=float,
+        default=0.0,
+        metavar="METRES",
+        help="send the arm up to this far beside the points the expert descends onto now and then, kept to the "
+        "bottom, recording the way back (train with --pose-source action; default 0)",
+    )
+    record.add_argument(
+        "--tasks-per-scene",
+        type=int,
+        default=1,
+        metavar="K",
+        help="record each scene K times with K different tasks of its family, from the same start pose, so the "
+        "instruction is what tells them apart (default 1)",
+    )
     record.add_argument(
         "--family-weight",
         action="append",
@@ -365,9 +388,13 @@ def run_command(args: argparse.Namespace) -> int:
     cameras = map_cameras(hello.cameras, [c.name for c in config.cameras], args.camera_map)
     log.info(
         "server %s: model %s (%s params), cameras %s, chunk %d, action frame %s",
-        hello.server, hello.model.get("name"), hello.model.get("params"), hello.cameras, hello.chunk_size,
+        hello.server,
+        hello.model.get("name"),
+        hello.model.get("params"),
+        hello.cameras,
+        hello.chunk_size,
         hello.action_space.get("frame"),
-    )  # fmt: skip
+    )
 
     with contextlib.ExitStack() as stack:
         robot = make_robot(config, args.seed, stack)
@@ -376,12 +403,15 @@ def run_command(args: argparse.Namespace) -> int:
         # Fixed cameras' calibration, under the names the server knows them by (wrist cameras have none).
         robot_extrinsics = {cam.name: cam.extrinsic for cam in config.cameras if cam.extrinsic is not None}
         client_hello = wire.ClientHello(
-            client=f"oasis-robot {__version__}", robot=config.robot, control_hz=config.control_hz,
+            client=f"oasis-robot {__version__}",
+            robot=config.robot,
+            control_hz=config.control_hz,
             camera_extrinsics={
                 server_name: np.asarray(robot_extrinsics[robot_name], dtype=np.float64)
-                for server_name, robot_name in cameras.items() if robot_name in robot_extrinsics
+                for server_name, robot_name in cameras.items()
+                if robot_name in robot_extrinsics
             },
-        )  # fmt: skip
+        )
         stream = StreamClient(
             args.server, token=token, client_hello=client_hello, connect_timeout_s=args.connect_timeout
         )
@@ -456,10 +486,21 @@ def run_episodes(
                 input(f"episode {index + 1}/{args.episodes}: reset the scene, then press Enter ")
         log.info("episode %d/%d: %r", index + 1, args.episodes, instruction)
         runner = EpisodeRunner(
-            robot, stream, executor, instruction, viz, status, cameras=cameras,
-            jpeg_quality=JPEG_QUALITY if args.jpeg else None, simulated=simulated, max_steps=args.max_steps,
-            episode=index + 1, episodes=args.episodes, first_tick=first_tick, server_wait_s=args.connect_timeout,
-        )  # fmt: skip
+            robot,
+            stream,
+            executor,
+            instruction,
+            viz,
+            status,
+            cameras=cameras,
+            jpeg_quality=JPEG_QUALITY if args.jpeg else None,
+            simulated=simulated,
+            max_steps=args.max_steps,
+            episode=index + 1,
+            episodes=args.episodes,
+            first_tick=first_tick,
+            server_wait_s=args.connect_timeout,
+        )
         try:
             summary = runner.run()
         except ServerUnavailable as e:

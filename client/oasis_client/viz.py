@@ -133,17 +133,22 @@ def add_rerun_argument(parser: argparse.ArgumentParser) -> None:
         help=f"Rerun visualisation: {RERUN_USAGE} (default: off)",
     )
     parser.add_argument(
-        "--rerun-port", type=int, metavar="PORT",
+        "--rerun-port",
+        type=int,
+        metavar="PORT",
         help=f"--rerun serve: port of Rerun's gRPC server, which carries the data (default {RerunSink.grpc_port})",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--rerun-web-port", type=int, metavar="PORT",
+        "--rerun-web-port",
+        type=int,
+        metavar="PORT",
         help=f"--rerun serve: port of Rerun's web viewer, on every interface (default {RerunSink.web_port})",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--rerun-bind", metavar="ADDRESS",
+        "--rerun-bind",
+        metavar="ADDRESS",
         help=f"--rerun serve: IPv4 address the gRPC server binds (default {RerunSink.bind}; it has no auth)",
-    )  # fmt: skip
+    )
 
 
 def rerun_sink(args: argparse.Namespace) -> RerunSink:
@@ -208,8 +213,9 @@ def open_stream(rec: rr.RecordingStream, sink: RerunSink) -> str | None:
             log.warning(
                 "--rerun serve: Rerun's gRPC server binds %s:%d without auth: anyone who can reach it sees the "
                 "cameras; firewall the port or keep the default 127.0.0.1 and use an SSH tunnel",
-                sink.bind, sink.grpc_port,
-            )  # fmt: skip
+                sink.bind,
+                sink.grpc_port,
+            )
         # A browser elsewhere reaches both ports through a tunnel (the gRPC one only that way on loopback).
         print(
             f"Rerun viewer: {viewer_url}\n  (from another machine: ssh -L {sink.web_port}:localhost:{sink.web_port} "
