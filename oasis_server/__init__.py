@@ -12,8 +12,9 @@ def checkpoint_to_load(ckpt: str | None, bundled: Path = BUNDLED_CHECKPOINT) -> 
     """``--ckpt`` as given, or the bundled checkpoint where none is; a ValueError names the file that is missing."""
     if ckpt is None:
         if not bundled.is_file():
-            raise ValueError(f"no --ckpt given, and this install has no bundled checkpoint ({bundled.name}): "
-                             "pass --ckpt FILE")  # fmt: skip
+            raise ValueError(
+                f"no --ckpt given, and this install has no bundled checkpoint ({bundled.name}): pass --ckpt FILE"
+            )
         return str(bundled)
     if not Path(ckpt).is_file():
         raise ValueError(f"--ckpt {ckpt}: no such file")

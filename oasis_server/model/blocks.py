@@ -35,8 +35,9 @@ def sincos_2d(grid_h: int, grid_w: int, dim: int) -> torch.Tensor:
     """
     quarter = dim // 4
     freqs = 1.0 / 100.0 ** (torch.arange(quarter, dtype=torch.float32) / max(1, quarter))
-    rows, cols = torch.meshgrid(torch.arange(grid_h, dtype=torch.float32), torch.arange(grid_w, dtype=torch.float32),
-                                indexing="ij")  # fmt: skip
+    rows, cols = torch.meshgrid(
+        torch.arange(grid_h, dtype=torch.float32), torch.arange(grid_w, dtype=torch.float32), indexing="ij"
+    )
     rows, cols = rows.reshape(-1, 1) * freqs, cols.reshape(-1, 1) * freqs
     codes = torch.cat([rows.sin(), rows.cos(), cols.sin(), cols.cos()], dim=1)
     return F.pad(codes, (0, dim - codes.shape[1]))

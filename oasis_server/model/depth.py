@@ -126,8 +126,11 @@ class DinoV2Backbone(nn.Module):
             self._pos_cache[(grid_h, grid_w)] = (key, out.detach())
         return out
 
-    def forward(self, pixels: torch.Tensor, condition: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                ) -> list[tuple[torch.Tensor, torch.Tensor]]:  # fmt: skip
+    def forward(
+        self,
+        pixels: torch.Tensor,
+        condition: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """(B, S, 3, H, W) ImageNet-normalised -> per out_layer (tokens (B, S, N, C) normed, cls (B, S, C) raw).
 
         ``condition``, if given, maps the patch embeddings (B*S, N, C) first (the instruction FiLM)."""
@@ -251,8 +254,9 @@ class DepthAnything3(nn.Module):
             "T3": [cfg.features],
         }[cfg.taps]
 
-    def features(self, pixels: torch.Tensor,
-                 condition: Callable[[torch.Tensor], torch.Tensor] | None = None) -> list[torch.Tensor]:  # fmt: skip
+    def features(
+        self, pixels: torch.Tensor, condition: Callable[[torch.Tensor], torch.Tensor] | None = None
+    ) -> list[torch.Tensor]:
         """(B, S, 3, H, W) -> list of (B, S * N_i, C_i) token sets, views joined on the sequence axis
         (``condition``: see :meth:`DinoV2Backbone.forward`)."""
         b, s = pixels.shape[:2]

@@ -119,8 +119,7 @@ class OASIS(nn.Module):
         text = self.vlm.llm(input_ids=input_ids, attention_mask=attention_mask, use_cache=False)
         return masked_mean(text.last_hidden_state, attention_mask)
 
-    def instruction_offset(self, h3d: torch.Tensor, keep: torch.Tensor | None,
-                           prompt_len: int) -> torch.Tensor | None:  # fmt: skip
+    def instruction_offset(self, h3d: torch.Tensor, keep: torch.Tensor | None, prompt_len: int) -> torch.Tensor | None:
         """The queries' start offset under ``heads.instruction_queries``: the mean of h_l (the first ``prompt_len``
         entries of h3D) over the prompt's unpadded tokens, (B, D); None when the option is off."""
         if not self.config.heads.instruction_queries:

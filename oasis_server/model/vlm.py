@@ -43,8 +43,12 @@ def build_tower(cfg: VisionTowerConfig, image_size: int) -> VisionTransformer:
     return tower
 
 
-def tower_tokens(tower: VisionTransformer, tap: int, pixels: torch.Tensor,
-                 condition: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:  # fmt: skip
+def tower_tokens(
+    tower: VisionTransformer,
+    tap: int,
+    pixels: torch.Tensor,
+    condition: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> torch.Tensor:
     """(B, 3, S, S) -> (B, N, C): block `tap`'s output, prefix tokens dropped, no final norm.
 
     Same result as `get_intermediate_layers(x, n={tap})[0]` (timm's `forward_intermediates`, step by step), but
@@ -106,8 +110,9 @@ class PrismaticVLM(nn.Module):
         if cfg.llm.embedding_init_std is not None:
             nn.init.normal_(self.llm.embed_tokens.weight, std=cfg.llm.embedding_init_std)
 
-    def patch_embeddings(self, pixels: torch.Tensor, film: InstructionFiLM | None = None,
-                         cond: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    def patch_embeddings(
+        self, pixels: torch.Tensor, film: InstructionFiLM | None = None, cond: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """(B, V, 6, S, S): per view 3 DINO- then 3 SigLIP-normalised channels -> (B, V * N, D_llm).
 
         With ``film`` (and ``cond`` (B, D_llm), the prompt's condition) each tower's patch embeddings
@@ -123,9 +128,14 @@ class PrismaticVLM(nn.Module):
         patches = self.projector(torch.cat([dino, siglip], dim=-1))  # towers joined on channels, DINO first
         return patches.reshape(b, v * patches.shape[1], -1)  # views joined on the sequence axis
 
-    def forward(self, pixels: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None,
-                film: InstructionFiLM | None = None, cond: torch.Tensor | None = None,
-                ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    def forward(
+        self,
+        pixels: torch.Tensor,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+        film: InstructionFiLM | None = None,
+        cond: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (h_l (B, T, D_llm) at the T prompt tokens, h_v (B, V * N, D_llm) at the patches).
 
         The patches go in after prompt token 0 (`<|im_start|>`): [tok0, patches, tok1...]. `attention_mask`
