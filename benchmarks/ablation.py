@@ -80,8 +80,9 @@ def main(argv: list[str] | None = None) -> int:
             continue
         changes: dict[str, object] = {"variant": variant, "out": str(work / f"{variant}.safetensors")}
         if variant == "no_traj" and base.pointing_steps:  # in one replace: TrainConfig refuses no_traj with pointing
-            changes.update(steps=base.steps + base.pointing_steps, pointing_steps=0, pointing_robot=None,
-                           pointing_until=0.0)  # fmt: skip
+            changes.update(
+                steps=base.steps + base.pointing_steps, pointing_steps=0, pointing_robot=None, pointing_until=0.0
+            )
         cfg = dataclasses.replace(base, **changes)  # type: ignore[arg-type]
         print(f"training {label} ({cfg.pointing_steps} pointing steps, then {cfg.steps})", file=sys.stderr)
         result = train(cfg)

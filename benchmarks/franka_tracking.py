@@ -126,8 +126,11 @@ def start_sim(log_dir: str) -> subprocess.Popen:
     with open(Path(log_dir) / "sim.log", "wb") as log:
         return subprocess.Popen(
             [executable, "--simulator", "mujoco", "--hostname", SIM_HOST],
-            stdout=log, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent,
-        )  # fmt: skip
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
 
 
 def main() -> None:
@@ -147,9 +150,10 @@ def main() -> None:
     # the velocity factors (these paths do not rotate, so it changes nothing measured).
     rotation = config.safety.max_step_rotation_rad * min(1.0, args.baseline / tuned.velocity)
     baseline = replace(
-        config, safety=replace(config.safety, max_step_rotation_rad=rotation),
+        config,
+        safety=replace(config.safety, max_step_rotation_rad=rotation),
         adapter=dict(config.adapter, dynamics_factor=args.baseline),
-    )  # fmt: skip
+    )
     settings = {f"baseline {args.baseline}": baseline, "config": config}
     print(f"{args.config.name}: control_hz {hz:g}, safety clamp {clamp_speed:.2f} m/s, dynamics_factor {tuned}")
     print(f"clock: {args.clock}; error = |measured at tick k+1 - target of tick k|, mm (ticks of motion)")

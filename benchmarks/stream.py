@@ -38,10 +38,17 @@ class FixedDelayPolicy:
 
         self.compute_s = compute_s
         self.metadata = PolicyMetadata(
-            name=f"fixed-delay-{compute_s * 1e3:.0f}ms", sha256="0" * 64, params=0, cameras=CAMERAS,
-            image_size=(224, 224), chunk_size=8, state_dim=7, action_dim=7, trajectory_frame=CAMERAS[0],
+            name=f"fixed-delay-{compute_s * 1e3:.0f}ms",
+            sha256="0" * 64,
+            params=0,
+            cameras=CAMERAS,
+            image_size=(224, 224),
+            chunk_size=8,
+            state_dim=7,
+            action_dim=7,
+            trajectory_frame=CAMERAS[0],
             action_space={"frame": "ee", "rotation": "axis_angle", "gripper": {"open": 0.0, "close": 1.0}},
-        )  # fmt: skip
+        )
 
     def infer(self, batch: list) -> list:
         from oasis_server.policy import PolicyOutput
@@ -61,9 +68,11 @@ def serve(rate_hz: float, compute_ms: float) -> None:
     sock = bind_socket("127.0.0.1", 0)
     print(f"PORT {sock.getsockname()[1]}", flush=True)
     run_server(
-        ServerSettings(port=0, rate_hz=rate_hz), lambda: FixedDelayPolicy(compute_ms / 1e3), sock,
+        ServerSettings(port=0, rate_hz=rate_hz),
+        lambda: FixedDelayPolicy(compute_ms / 1e3),
+        sock,
         on_ready=lambda policy: print("READY", flush=True),
-    )  # fmt: skip
+    )
 
 
 def rss_mb(pid: int) -> float:
@@ -87,8 +96,9 @@ def main() -> None:
 
     server = subprocess.Popen(
         [sys.executable, __file__, "--serve", "--rate-hz", str(args.rate_hz), "--compute-ms", str(args.compute_ms)],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert server.stdout is not None
     port = 0
     for line in server.stdout:

@@ -34,9 +34,15 @@ CAMERAS = ["front", "wrist"]
 
 def _zeros_chunk(seq: int) -> wire.Chunk:
     return wire.Chunk(
-        seq, 0.0, 1, np.zeros((8, 7), np.float32), np.zeros((8, 6), np.float32), np.zeros((8, 7), np.float32),
-        wire.Timing(0.0, 0.0, 0.0, 0.0, 0.0), 0,
-    )  # fmt: skip
+        seq=seq,
+        t=0.0,
+        epoch=1,
+        actions=np.zeros((8, 7), np.float32),
+        trajectory=np.zeros((8, 6), np.float32),
+        targets=np.zeros((8, 7), np.float32),
+        timing=wire.Timing(0.0, 0.0, 0.0, 0.0, 0.0),
+        dropped=0,
+    )
 
 
 class NullPolicy:
@@ -46,11 +52,17 @@ class NullPolicy:
         from oasis_server.policy import PolicyMetadata
 
         self.metadata = PolicyMetadata(
-            name="null", sha256="0" * 64, params=0, cameras=CAMERAS, image_size=(224, 224), chunk_size=8,
-            state_dim=7, action_dim=7, action_space={"frame": "ee", "rotation": "axis_angle",
-                                                     "gripper": {"open": 0.0, "close": 1.0}},
+            name="null",
+            sha256="0" * 64,
+            params=0,
+            cameras=CAMERAS,
+            image_size=(224, 224),
+            chunk_size=8,
+            state_dim=7,
+            action_dim=7,
+            action_space={"frame": "ee", "rotation": "axis_angle", "gripper": {"open": 0.0, "close": 1.0}},
             trajectory_frame=CAMERAS[0],
-        )  # fmt: skip
+        )
 
     def infer(self, batch: list) -> list:
         from oasis_server.policy import PolicyOutput

@@ -44,8 +44,12 @@ def reply_path(p: dict[str, Any]) -> tuple[bytes, np.ndarray]:
     """Stand-in for the server's own per-chunk work: compose targets, pack the reply."""
     poses = se3.apply_actions(se3.pose_to_matrix(p["state"][:6].astype(np.float64)), p["actions"][:, :6])
     targets = np.concatenate([se3.matrix_to_pose(poses), p["actions"][:, 6:]], axis=1).astype(np.float32)
-    reply = {"type": "chunk", "actions": p["actions"].tobytes(), "trajectory": p["trajectory"].tobytes(),
-             "targets": targets.tobytes()}  # fmt: skip
+    reply = {
+        "type": "chunk",
+        "actions": p["actions"].tobytes(),
+        "trajectory": p["trajectory"].tobytes(),
+        "targets": targets.tobytes(),
+    }
     return msgpack.packb(reply), targets
 
 

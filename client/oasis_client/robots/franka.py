@@ -134,12 +134,12 @@ class MotionLimits:
         it the arm reaches the clamp's speed within one tick and stops within half a tick's motion of any target.
         """
         refusals, warnings = [], []
-        for what, unit, arm_speed, clamp_speed, acceleration, key in (
-            ("translation", "m", self.arm_speed_m_s, self.clamp_speed_m_s, self.arm_acceleration_m_s2,
-             "max_step_translation_m"),
-            ("rotation", "rad", self.arm_rotation_rad_s, self.clamp_rotation_rad_s,
-             self.arm_rotation_acceleration_rad_s2, "max_step_rotation_rad"),
-        ):  # fmt: skip
+        translation = (self.arm_speed_m_s, self.clamp_speed_m_s, self.arm_acceleration_m_s2)
+        rotation = (self.arm_rotation_rad_s, self.clamp_rotation_rad_s, self.arm_rotation_acceleration_rad_s2)
+        for what, unit, (arm_speed, clamp_speed, acceleration), key in (
+            ("translation", "m", translation, "max_step_translation_m"),
+            ("rotation", "rad", rotation, "max_step_rotation_rad"),
+        ):
             if arm_speed < clamp_speed:
                 refusals.append(
                     f"the arm's {what} speed limit {arm_speed:.3f} {unit}/s (dynamics_factor velocity) is below the "
@@ -268,10 +268,14 @@ class FrankaRobot:
             log.warning("franka: %s", warning)
         log.info(
             "franka: %s binds: clamp %.3f m/s, %.3f rad/s; arm %.3f m/s, %.3f rad/s, %.2f m/s^2, %.2f rad/s^2",
-            "the arm's acceleration" if warnings else "the safety clamp", limits.clamp_speed_m_s,
-            limits.clamp_rotation_rad_s, limits.arm_speed_m_s, limits.arm_rotation_rad_s, limits.arm_acceleration_m_s2,
+            "the arm's acceleration" if warnings else "the safety clamp",
+            limits.clamp_speed_m_s,
+            limits.clamp_rotation_rad_s,
+            limits.arm_speed_m_s,
+            limits.arm_rotation_rad_s,
+            limits.arm_acceleration_m_s2,
             limits.arm_rotation_acceleration_rad_s2,
-        )  # fmt: skip
+        )
         return None
 
     def get_observation(self) -> RobotObservation:

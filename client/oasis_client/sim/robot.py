@@ -79,11 +79,14 @@ class MockSettings:
             )
         unknown = [f for f in self.families if f not in FAMILIES]
         if not self.families or unknown or len(set(self.families)) != len(self.families):
-            raise ValueError(f"mock robot: adapter.families must be distinct names from {list(FAMILIES)}, "
-                             f"got {self.families}")  # fmt: skip
+            raise ValueError(
+                f"mock robot: adapter.families must be distinct names from {list(FAMILIES)}, got {self.families}"
+            )
         if "stack" in self.families and counts[0] < 2:
-            raise ValueError(f"mock robot: adapter.families has stack, which needs two blocks in every scene: "
-                             f"raise blocks_per_scene's min to 2 (got {counts}) or drop stack")  # fmt: skip
+            raise ValueError(
+                f"mock robot: adapter.families has stack, which needs two blocks in every scene: "
+                f"raise blocks_per_scene's min to 2 (got {counts}) or drop stack"
+            )
 
     @classmethod
     def from_adapter(cls, adapter: dict[str, Any]) -> MockSettings:

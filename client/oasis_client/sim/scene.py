@@ -343,8 +343,12 @@ class MockTaskSuite:
         if family == "stack":
             return [MockTask(family, top, target_color=bottom) for top in colors for bottom in colors if top != bottom]
         if family == "push":
-            return [MockTask(family, c, direction=d) for c in colors for d in DIRECTIONS
-                    if push_is_clear(scene, scene.index(c), d)]  # fmt: skip
+            return [
+                MockTask(family, c, direction=d)
+                for c in colors
+                for d in DIRECTIONS
+                if push_is_clear(scene, scene.index(c), d)
+            ]
         raise ValueError(f"unknown task family {family!r}; known: {list(FAMILIES)}")
 
 
