@@ -172,9 +172,13 @@ def start_oasis_serve(*args: str, env: dict[str, str] | None = None) -> ServedPr
     full_env.pop("OASIS_TOKEN", None)  # only the test decides whether the server wants a token
     full_env.update(env or {})
     proc = subprocess.Popen(
-        [str(executable), "--port", "0", *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE, text=True, env=full_env,
-    )  # fmt: skip
+        [str(executable), "--port", "0", *args],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=full_env,
+    )
     assert proc.stderr is not None
     return ServedProcess(proc, StreamLines(proc, proc.stderr))
 
@@ -219,10 +223,17 @@ class StandInPolicy:
         from oasis_server.policy import PolicyMetadata  # imported late: oasis_server.policy imports torch
 
         self.metadata = PolicyMetadata(
-            name="stand-in", sha256="0" * 64, params=0, cameras=list(cameras), image_size=(224, 224), chunk_size=8,
-            state_dim=7, action_dim=7, trajectory_frame=cameras[0],
+            name="stand-in",
+            sha256="0" * 64,
+            params=0,
+            cameras=list(cameras),
+            image_size=(224, 224),
+            chunk_size=8,
+            state_dim=7,
+            action_dim=7,
+            trajectory_frame=cameras[0],
             action_space={"frame": "ee", "rotation": "axis_angle", "gripper": {"open": 0.0, "close": 1.0}},
-        )  # fmt: skip
+        )
         self.delay_s = delay_s
         self.gate = threading.Event()
         self.gate.set()

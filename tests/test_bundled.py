@@ -49,12 +49,16 @@ def test_served_without_ckpt_it_does_the_mock_tasks(served: Callable[..., Any]) 
     with served(None, "--threads", "1") as server:
         name = re.search(r"ready at ws://\S+ .*model (\S+)", server.log())
         assert name is not None and name.group(1) == "oasis-tiny-mock", server.log()
+        flags = ["--episodes", str(EPISODES), "--seed", str(UNSEEN_SEED), "--quiet"]
         result = subprocess.run(
-            [str(ROBOT_CLI), "run", "--robot", "mock", "--server", server.ws_url, "--episodes", str(EPISODES),
-             "--seed", str(UNSEEN_SEED), "--quiet"],
-            capture_output=True, text=True, timeout=600, cwd=REPO, stdin=subprocess.DEVNULL,
+            [str(ROBOT_CLI), "run", "--robot", "mock", "--server", server.ws_url, *flags],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            cwd=REPO,
+            stdin=subprocess.DEVNULL,
             env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"},
-        )  # fmt: skip
+        )
     assert result.returncode == 0, result.stderr
     print("\n" + result.stdout)
     overall = re.search(r"^overall +(\d+)/(\d+) \d+% +(\d+)/\d+ \d+% +(\d+)/\d+ \d+%$", result.stdout, re.M)

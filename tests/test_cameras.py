@@ -129,8 +129,9 @@ def test_a_camera_that_stops_is_reported_once_and_keeps_its_last_frame_with_its_
     assert [r.levelname for r in lost] == ["ERROR"] and "stopped delivering frames" in lost[0].message
 
 
-def test_reconnect_reopens_a_source_that_stopped(video_file: Path, caplog: pytest.LogCaptureFixture,
-                                                 monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+def test_reconnect_reopens_a_source_that_stopped(
+    video_file: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setattr(cameras, "REOPEN_BACKOFF_S", 0.01)
     caplog.set_level("INFO", logger="oasis_client.cameras")
     with OpenCVCamera(str(video_file), reconnect=True) as camera:

@@ -31,9 +31,15 @@ class DemoRun:
 
     def __init__(self, env: dict[str, str]) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-c", WITH_DEFAULT_SIGINT, str(DEMO)], cwd=REPO, env=env, start_new_session=True,
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        )  # fmt: skip
+            [sys.executable, "-c", WITH_DEFAULT_SIGINT, str(DEMO)],
+            cwd=REPO,
+            env=env,
+            start_new_session=True,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         assert self.proc.stdout is not None
         self._stdout = StreamLines(self.proc, self.proc.stdout)
 

@@ -31,8 +31,9 @@ def instructions(dockerfile: Path) -> list[tuple[str, str]]:
     lines = [line.strip() for line in text.splitlines()]
     return [
         (line.split(None, 1)[0].upper(), line.split(None, 1)[1] if " " in line else "")
-        for line in lines if line and not line.startswith("#")
-    ]  # fmt: skip
+        for line in lines
+        if line and not line.startswith("#")
+    ]
 
 
 def arg_default(dockerfile: Path, name: str) -> str:
@@ -110,8 +111,15 @@ def test_the_entrypoint_serves_on_oasis_port_and_the_healthcheck_sees_it_ready(t
     assert subprocess.run(healthcheck, env=env, capture_output=True, timeout=30).returncode != 0  # nothing there yet
     # The image's ENTRYPOINT as it stands; the arguments stand in for its CMD (a local checkpoint, loopback, CPU).
     command = [*exec_form(SERVER, "ENTRYPOINT"), "--ckpt", str(tiny_checkpoint), "--host", "127.0.0.1"]
-    proc = subprocess.Popen(command, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+    proc = subprocess.Popen(
+        command,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     lines: list[str] = []
     ready = threading.Event()
 

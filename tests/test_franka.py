@@ -400,9 +400,14 @@ def test_episode_summary_reports_the_tracking_error_at_the_clamp_speed(at_home: 
             # sync: each chunk runs whole, 8 targets a step apart from the frame's state, as a fast chunk starts.
             executor = ChunkExecutor(config.control_hz, "sync", safety=Safety(config.safety))
             runner = EpisodeRunner(
-                robot, stream, executor, "ramp", cameras={"front": "cam_high", "wrist": "cam_wrist"},
-                max_steps=20, on_tick=records.append,
-            )  # fmt: skip
+                robot,
+                stream,
+                executor,
+                "ramp",
+                cameras={"front": "cam_high", "wrist": "cam_wrist"},
+                max_steps=20,
+                on_tick=records.append,
+            )
             summary = runner.run()
         finally:
             stream.close()
@@ -474,9 +479,14 @@ def test_too_little_acceleration_is_warned_naming_both_numbers() -> None:
     # dynamics_factor {velocity: 0.5, acceleration: 0.3} against franky's limits: the speeds fit, the
     # accelerations (3.9 m/s^2, 7.5 rad/s^2) are below the clamp's speed x control_hz (8 m/s^2, 16 rad/s^2).
     limits = MotionLimits(
-        arm_speed_m_s=0.85, arm_rotation_rad_s=1.25, arm_acceleration_m_s2=3.9, arm_rotation_acceleration_rad_s2=7.5,
-        clamp_speed_m_s=0.4, clamp_rotation_rad_s=0.8, control_hz=20.0,
-    )  # fmt: skip
+        arm_speed_m_s=0.85,
+        arm_rotation_rad_s=1.25,
+        arm_acceleration_m_s2=3.9,
+        arm_rotation_acceleration_rad_s2=7.5,
+        clamp_speed_m_s=0.4,
+        clamp_rotation_rad_s=0.8,
+        control_hz=20.0,
+    )
     refusals, warnings = limits.problems()
     assert refusals == [] and len(warnings) == 2, warnings
     assert "translation acceleration limit 3.90 m/s^2" in warnings[0] and "8.00 m/s^2 needed" in warnings[0]
@@ -621,7 +631,7 @@ def test_a_camera_that_stops_delivering_holds_the_arm_through_the_runner(
                 status=status,
                 max_steps=100_000,
                 on_tick=on_tick,
-            ),  # fmt: skip
+            ),
             camera,
             fault,
             measure=lambda: at_home.get_observation().pose,
@@ -638,8 +648,11 @@ def test_a_camera_that_stops_delivering_holds_the_arm_through_the_runner(
     assert moving > 0.002  # it was under way: over 1 cm/s in the 0.2 s before the hold (commanded: 4 cm/s)
     # Braking overshoots by a few mm; then the arm rests where it held, and stays there.
     assert position_error(rest, held_at) < 1e-3
-    settled = [pose for record, pose in zip(run.records[run.hold : run.cleared], run.poses[run.hold : run.cleared])
-               if record.time >= run.records[run.hold].time + 0.5]  # fmt: skip
+    settled = [
+        pose
+        for record, pose in zip(run.records[run.hold : run.cleared], run.poses[run.hold : run.cleared])
+        if record.time >= run.records[run.hold].time + 0.5
+    ]
     assert settled and max(position_error(pose, rest) for pose in settled) < 1e-3
     at_home.arm.poll_motion()
     assert not at_home.arm.has_errors

@@ -66,9 +66,7 @@ def read_response(sock: socket.socket) -> bytes:
 
 @contextlib.contextmanager
 def ws_session(url: str, source: str = "127.0.0.1") -> Iterator[websockets.sync.client.ClientConnection]:
-    with websockets.sync.client.connect(
-        url, compression=None, open_timeout=10, source_address=(source, 0)
-    ) as ws:  # fmt: skip
+    with websockets.sync.client.connect(url, compression=None, open_timeout=10, source_address=(source, 0)) as ws:
         ws.recv(timeout=10)  # the hello: the session is up
         yield ws
 

@@ -51,8 +51,9 @@ def _write(root: Path, lengths: list[int], video: bool = False) -> dict[str, lis
                 writer.add_frame({"front": front, "hand": hand}, state, action)
                 for key, value in (("front", front), ("hand", hand), ("state", state), ("action", action)):
                     written[key].append(np.asarray(value))
-            writer.save_episode(["put the red block in the bowl", "push the blue block to the left"][e % 2],
-                                {"seed": 100 + e})  # fmt: skip
+            writer.save_episode(
+                ["put the red block in the bowl", "push the blue block to the left"][e % 2], {"seed": 100 + e}
+            )
     return written
 
 
@@ -68,8 +69,8 @@ def test_written_dataset_has_the_lerobot_v3_layout(tmp_path: Path) -> None:
     assert np.allclose(front["info"]["camera.extrinsic"], _extrinsic())
     assert front["info"]["camera.intrinsics"] == K
     assert info["features"]["observation.images.hand"]["info"]["camera.extrinsic"] is None
-    assert set(info["features"]) >= {"observation.state", "action", "timestamp", "frame_index", "episode_index",
-                                     "index", "task_index"}  # fmt: skip
+    columns = {"observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index"}
+    assert set(info["features"]) >= columns
 
     data = pq.read_table(root / "data/chunk-000/file-000.parquet")
     assert data.column("index").to_pylist() == list(range(15))
@@ -181,10 +182,11 @@ def test_state_and_action_are_read_by_their_names(tmp_path: Path) -> None:
     root = tmp_path / "ds"
     written = _write(root, [4])
     state = np.stack(written["state"])
-    for names in (["ee.x", "ee.y", "ee.z", "ee.wx", "ee.wy", "ee.wz", "ee.gripper_pos"],  # LeRobot's EE processors
-                  ["eef_pos_0", "eef_pos_1", "eef_pos_2", "eef_axis_angle_0", "eef_axis_angle_1", "eef_axis_angle_2",
-                   "gripper"],
-                  {"motors": ["x", "y", "z", "rx", "ry", "rz", "gripper"]}):  # fmt: skip
+    for names in (
+        ["ee.x", "ee.y", "ee.z", "ee.wx", "ee.wy", "ee.wz", "ee.gripper_pos"],  # LeRobot's EE processors
+        ["eef_pos_0", "eef_pos_1", "eef_pos_2", "eef_axis_angle_0", "eef_axis_angle_1", "eef_axis_angle_2", "gripper"],
+        {"motors": ["x", "y", "z", "rx", "ry", "rz", "gripper"]},
+    ):
         _rename(root, "observation.state", names)
         assert np.allclose(DemonstrationDataset(root, load_images=False).states, state, atol=1e-6), names
     # By name, not by position: a gripper stored first is still the gripper.
@@ -193,20 +195,28 @@ def test_state_and_action_are_read_by_their_names(tmp_path: Path) -> None:
     assert np.allclose(permuted, state[:, [1, 2, 3, 4, 5, 6, 0]], atol=1e-6)
 
 
-@pytest.mark.parametrize(("key", "names"), [
-    ("observation.state", ["joint_0", "joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "gripper"]),
-    ("observation.state", ["x", "y", "z", "qx", "qy", "qz", "qw"]),
-    ("observation.state", ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]),
-    ("action", ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos", "wrist_roll.pos",
-                "elbow_roll.pos", "gripper.pos"]),
-])  # fmt: skip
-def test_a_state_or_action_of_another_layout_is_refused_naming_what_it_holds(tmp_path: Path, key: str,
-                                                                             names: list[str]) -> None:  # fmt: skip
+ARM_MOTORS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "elbow_roll", "gripper"]
+
+
+@pytest.mark.parametrize(
+    ("key", "names"),
+    [
+        ("observation.state", ["joint_0", "joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "gripper"]),
+        ("observation.state", ["x", "y", "z", "qx", "qy", "qz", "qw"]),
+        ("observation.state", ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]),
+        ("action", [f"{motor}.pos" for motor in ARM_MOTORS]),
+    ],
+)
+def test_a_state_or_action_of_another_layout_is_refused_naming_what_it_holds(
+    tmp_path: Path, key: str, names: list[str]
+) -> None:
     root = tmp_path / "ds"
     _write(root, [3])
     _rename(root, key, names)
-    message = (rf"meta/info.json: {re.escape(key)} names {re.escape(str(names))}: expected an end-effector pose "
-               r"named \['x', 'y', 'z', 'rx', 'ry', 'rz', 'gripper'\]")  # fmt: skip
+    message = (
+        rf"meta/info.json: {re.escape(key)} names {re.escape(str(names))}: expected an end-effector pose "
+        r"named \['x', 'y', 'z', 'rx', 'ry', 'rz', 'gripper'\]"
+    )
     with pytest.raises(DatasetError, match=message):
         DemonstrationDataset(root, load_images=False)
     _rename(root, key, None)  # no names at all: nothing says what the numbers are
@@ -277,8 +287,10 @@ def test_family_weights_record_more_scenes_of_one_family_and_name_a_bad_weight(t
     assert [e["seed"] for e in ds.episodes] == [500, 501, 502, 503, 504]  # one scene each, as without weights
     info = json.loads((tmp_path / "demos/meta/info.json").read_text())
     assert info["oasis"]["recording"]["family_weights"] == {"stack": 2}
-    for weights, message in [({"stak": 2}, r"name \['stak'\], which this robot does not pose"),
-                             ({"stack": 0}, r"whole numbers of at least 1, got \{'stack': 0\}")]:  # fmt: skip
+    for weights, message in [
+        ({"stak": 2}, r"name \['stak'\], which this robot does not pose"),
+        ({"stack": 0}, r"whole numbers of at least 1, got \{'stack': 0\}"),
+    ]:
         with pytest.raises(ValueError, match=message):
             record_episodes(robot, 1, tmp_path / "bad", seed=0, progress=False, family_weights=weights)
     assert not (tmp_path / "bad").exists()
@@ -286,8 +298,9 @@ def test_family_weights_record_more_scenes_of_one_family_and_name_a_bad_weight(t
 
 def test_perturbed_recording_keeps_the_experts_commands_and_shows_the_way_back(tmp_path: Path) -> None:
     clean = record_episodes(MockRobot(_small_mock_config(), seed=3), 3, tmp_path / "clean", seed=500, progress=False)
-    noisy = record_episodes(MockRobot(_small_mock_config(), seed=3), 3, tmp_path / "noisy", seed=500, progress=False,
-                            noise_m=0.04)  # fmt: skip
+    noisy = record_episodes(
+        MockRobot(_small_mock_config(), seed=3), 3, tmp_path / "noisy", seed=500, progress=False, noise_m=0.04
+    )
     assert noisy.episodes == 3 and noisy.failed == 0 and noisy.frames > clean.frames  # the way back takes ticks
     ds = DemonstrationDataset(tmp_path / "noisy", pose_source="action", action_frame="base")
     # The arm left the expert's path (measured vs the previous tick's command), by up to about noise_m ...
@@ -313,8 +326,9 @@ def test_record_rejects_negative_noise(tmp_path: Path) -> None:
 
 def test_hover_offsets_show_the_gripper_beside_its_target_on_the_way_down_and_at_the_bottom(tmp_path: Path) -> None:
     config = _small_mock_config()
-    hover = record_episodes(MockRobot(config, seed=3), 6, tmp_path / "hover", seed=500, progress=False,
-                            hover_noise_m=0.04)  # fmt: skip
+    hover = record_episodes(
+        MockRobot(config, seed=3), 6, tmp_path / "hover", seed=500, progress=False, hover_noise_m=0.04
+    )
     assert hover.episodes == 6 and hover.failed == 0
     ds = DemonstrationDataset(tmp_path / "hover", pose_source="action", action_frame="base")
     # Only horizontally: the arm stands beside the expert's previous command, by up to hover_noise_m ...
@@ -348,8 +362,12 @@ def test_tasks_per_scene_records_each_scene_with_different_instructions_from_one
     assert summary.per_family == {"put_in_bowl": 3, "push": 2, "stack": 0}
     ds = DemonstrationDataset(tmp_path / "demos")
     assert [(e["seed"], e["family"], e["scene_task"]) for e in ds.episodes] == [
-        (500, "put_in_bowl", 0), (500, "put_in_bowl", 1), (500, "put_in_bowl", 2), (501, "push", 0), (501, "push", 1)
-    ]  # fmt: skip
+        (500, "put_in_bowl", 0),
+        (500, "put_in_bowl", 1),
+        (500, "put_in_bowl", 2),
+        (501, "push", 0),
+        (501, "push", 1),
+    ]
     starts = np.r_[0, np.flatnonzero(np.diff(ds.episode_index)) + 1]
     instructions = [ds.instruction(int(i)) for i in starts]
     assert len(set(instructions[:3])) == 3 and len(set(instructions[3:])) == 2
@@ -378,8 +396,8 @@ def test_progress_is_redrawn_on_a_terminal_and_a_line_per_tenth_in_a_log(tmp_pat
     record_episodes(MockRobot(_small_mock_config(), seed=3), 12, tmp_path / "log", seed=500, stream=log)
     lines = log.getvalue().splitlines()
     assert "\r" not in log.getvalue() and len(lines) == 10, lines  # one per tenth of 12: not 12, not one long line
-    assert [int(re.match(r"record (\d+)/12 episodes, \d+ frames", line)[1]) for line in lines] == [
-        2, 3, 4, 5, 6, 8, 9, 10, 11, 12]  # fmt: skip
+    counts = [int(re.match(r"record (\d+)/12 episodes, \d+ frames", line)[1]) for line in lines]
+    assert counts == [2, 3, 4, 5, 6, 8, 9, 10, 11, 12]
     record_episodes(MockRobot(_small_mock_config(), seed=3), 2, tmp_path / "tty", seed=500, stream=terminal)
     redraws = terminal.getvalue()
     assert redraws.startswith("\rrecord 1/2 episodes") and "\rrecord 2/2 episodes" in redraws

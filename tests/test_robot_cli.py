@@ -38,9 +38,14 @@ def cli_env(**extra: str) -> dict[str, str]:
 def run_cli(*args: str, env: dict[str, str] | None = None, cwd: Path = REPO) -> subprocess.CompletedProcess[str]:
     assert ROBOT_CLI.exists(), f"{ROBOT_CLI} missing: install the client (pip install -e client)"
     return subprocess.run(
-        [str(ROBOT_CLI), *args], capture_output=True, text=True, timeout=TIMEOUT_S, env=env or cli_env(), cwd=cwd,
+        [str(ROBOT_CLI), *args],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+        env=env or cli_env(),
+        cwd=cwd,
         stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+    )
 
 
 def fields(line: str) -> dict[str, str]:
@@ -112,10 +117,8 @@ def test_mock_episode_against_the_real_server_ticks_at_control_hz(server: Any) -
 
 def test_sync_mode_with_jpeg_and_a_rerun_recording(server: Any, tmp_path: Path) -> None:
     rrd = tmp_path / "robot.rrd"
-    result = run_cli(
-        "run", "--server", address(server), "--robot", "mock", "--mode", "sync", "--jpeg", "--max-steps", "30",
-        "--episodes", "2", "--rerun", "save", str(rrd),
-    )  # fmt: skip
+    flags = ["--mode", "sync", "--jpeg", "--max-steps", "30", "--episodes", "2", "--rerun", "save", str(rrd)]
+    result = run_cli("run", "--server", address(server), "--robot", "mock", *flags)
     assert result.returncode == 0, result.stderr
     lines = summary_lines(result.stdout)
     assert [line.split(":")[0] for line in lines] == ["episode 1/2", "episode 2/2"]
@@ -141,8 +144,12 @@ def test_sync_mode_with_jpeg_and_a_rerun_recording(server: Any, tmp_path: Path) 
 def test_ctrl_c_or_sigterm_holds_the_robot_disconnects_and_exits_130(server: Any, stop_signal: int) -> None:
     proc = subprocess.Popen(
         [str(ROBOT_CLI), "run", "--server", address(server), "--robot", "mock", "--max-steps", "5000"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True, env=cli_env(),
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        env=cli_env(),
+    )
     lines: list[str] = []
     cond = threading.Condition()
 
@@ -207,9 +214,14 @@ class LiveCli:
 
     def __init__(self, *args: str) -> None:
         self.proc = subprocess.Popen(
-            [str(ROBOT_CLI), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-            text=True, env=cli_env(), cwd=REPO,
-        )  # fmt: skip
+            [str(ROBOT_CLI), *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            env=cli_env(),
+            cwd=REPO,
+        )
         assert self.proc.stderr is not None
         self._stderr = StreamLines(self.proc, self.proc.stderr)
 
@@ -244,10 +256,8 @@ def test_a_server_down_at_the_episode_boundary_is_waited_for_and_the_next_episod
 ) -> None:
     with served(tiny_checkpoint, "--rate-hz", "10") as first:
         port = first.port
-        cli = LiveCli(
-            "run", "--server", f"ws://127.0.0.1:{port}", "--robot", "mock", "--episodes", "2", "--max-steps", "30",
-            "--connect-timeout", "240",
-        )  # fmt: skip
+        flags = ["--episodes", "2", "--max-steps", "30", "--connect-timeout", "240"]
+        cli = LiveCli("run", "--server", f"ws://127.0.0.1:{port}", "--robot", "mock", *flags)
         cli.wait_for_line(r"episode 1: first command")
         first.stop(signal.SIGKILL)  # mid-episode 1: the outage runs past its end
     cli.wait_for_line(
@@ -275,10 +285,8 @@ def test_a_server_down_at_the_episode_boundary_is_waited_for_and_the_next_episod
 
 def test_a_server_down_past_connect_timeout_ends_the_run_saying_so(standin_server: Any) -> None:
     with standin_server() as server:
-        cli = LiveCli(
-            "run", "--server", address(server), "--robot", "mock", "--episodes", "2", "--max-steps", "50",
-            "--connect-timeout", "3",
-        )  # fmt: skip
+        flags = ["--episodes", "2", "--max-steps", "50", "--connect-timeout", "3"]
+        cli = LiveCli("run", "--server", address(server), "--robot", "mock", *flags)
         cli.wait_for_line(r"episode 1: first command")
         server.stop()
         cli.wait_for_line(r"link lost")  # episode 1 holds: the outage began before its end
@@ -308,19 +316,26 @@ def test_bad_configs_and_arguments_are_one_line_and_exit_2(tmp_path: Path) -> No
     unreachable = f"ws://127.0.0.1:{free_port()}"
     typo = tmp_path / "typo.yaml"
     typo.write_text(MOCK_CONFIG.read_text() + "\ncontrol_rate: 30\n")
-    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(typo)),
-                       r"bad robot config: .*unknown keys \['control_rate'\]")  # fmt: skip
-    for key, value, expected in [("control_hz: 10.0", "control_hz: fast", "control_hz: expected a number, got 'fast'"),
-                                 ("    width: 112", "    width: '112'",
-                                  "cameras[0].width: expected an integer, got '112'"),
-                                 ("  watchdog_s: 0.5", "  watchdog_s: soon",
-                                  "safety.watchdog_s: expected a number, got 'soon'"),
-                                 ("  advance_on_command: true", "  advance_on_command: sure",
-                                  "adapter.advance_on_command: expected true or false, got 'sure'")]:  # fmt: skip
+    assert_clean_error(
+        run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(typo)),
+        r"bad robot config: .*unknown keys \['control_rate'\]",
+    )
+    for key, value, expected in [
+        ("control_hz: 10.0", "control_hz: fast", "control_hz: expected a number, got 'fast'"),
+        ("    width: 112", "    width: '112'", "cameras[0].width: expected an integer, got '112'"),
+        ("  watchdog_s: 0.5", "  watchdog_s: soon", "safety.watchdog_s: expected a number, got 'soon'"),
+        (
+            "  advance_on_command: true",
+            "  advance_on_command: sure",
+            "adapter.advance_on_command: expected true or false, got 'sure'",
+        ),
+    ]:
         wrong = tmp_path / "wrong.yaml"
         wrong.write_text(MOCK_CONFIG.read_text().replace(key, value, 1))
-        for command in (["run", "--server", unreachable, "--robot", "mock"], ["record", "--expert", "--out",
-                                                                              str(tmp_path / "never")]):  # fmt: skip
+        for command in (
+            ["run", "--server", unreachable, "--robot", "mock"],
+            ["record", "--expert", "--out", str(tmp_path / "never")],
+        ):
             result = run_cli(*command, "--config", str(wrong))
             assert_clean_error(result, rf"bad robot config: {re.escape(f'{wrong}: {expected}')}$")
             assert len(result.stderr.splitlines()) == 1, result.stderr
@@ -329,17 +344,23 @@ def test_bad_configs_and_arguments_are_one_line_and_exit_2(tmp_path: Path) -> No
     result = run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(broken))
     assert_clean_error(result, rf"{re.escape(str(broken))}: not valid YAML: .* \(line 3, column 1\)$")
     assert len(result.stderr.splitlines()) == 1, result.stderr
-    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(FRANKA_CONFIG)),
-                       r"configures robot 'franka', not --robot mock")  # fmt: skip
+    assert_clean_error(
+        run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(FRANKA_CONFIG)),
+        r"configures robot 'franka', not --robot mock",
+    )
     missing = tmp_path / "missing.yaml"
-    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(missing)),
-                       r"no such file")  # fmt: skip
-    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--instruction", "dance"),
-                       r"--instruction for the mock: not a mock task instruction")  # fmt: skip
+    assert_clean_error(
+        run_cli("run", "--server", unreachable, "--robot", "mock", "--config", str(missing)), r"no such file"
+    )
+    assert_clean_error(
+        run_cli("run", "--server", unreachable, "--robot", "mock", "--instruction", "dance"),
+        r"--instruction for the mock: not a mock task instruction",
+    )
     assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "franka"), r"--instruction is required")
     assert_clean_error(run_cli("run", "--server", "http://example", "--robot", "mock"), r"ws:// or wss://")
-    assert_clean_error(run_cli("run", "--server", unreachable, "--robot", "mock", "--episodes", "0"),
-                       r"--episodes must be at least 1")  # fmt: skip
+    assert_clean_error(
+        run_cli("run", "--server", unreachable, "--robot", "mock", "--episodes", "0"), r"--episodes must be at least 1"
+    )
 
 
 def test_an_arm_that_cannot_be_connected_is_one_line_and_exit_2(standin_server: Any, tmp_path: Path) -> None:
@@ -361,8 +382,8 @@ def test_an_arm_that_cannot_be_connected_is_one_line_and_exit_2(standin_server: 
     path = tmp_path / "franka.yaml"
     path.write_text(yaml.safe_dump(config))
     with standin_server() as server:
-        result = run_cli("run", "--server", address(server), "--robot", "franka", "--config", str(path),
-                         "--instruction", "pick", "--connect-timeout", "5")  # fmt: skip
+        flags = ["--config", str(path), "--instruction", "pick", "--connect-timeout", "5"]
+        result = run_cli("run", "--server", address(server), "--robot", "franka", *flags)
     assert_clean_error(result, rf"franka: cannot connect to {re.escape(host)}")
 
 
@@ -409,8 +430,9 @@ def test_record_logs_progress_without_carriage_returns_and_stores_video_the_trai
     # stderr is a pipe here, as in a log file: progress lines, each on its own, no "\r" redraws.
     runs = {}
     for name, extra in (("png", []), ("video", ["--video"])):
-        runs[name] = run_cli("record", "--expert", "--out", str(tmp_path / name), "--episodes", "2", "--seed", "3",
-                             *extra)  # fmt: skip
+        runs[name] = run_cli(
+            "record", "--expert", "--out", str(tmp_path / name), "--episodes", "2", "--seed", "3", *extra
+        )
         assert runs[name].returncode == 0, runs[name].stderr
         assert "\r" not in runs[name].stderr and "\x1b" not in runs[name].stderr
         assert re.search(r"^record 2/2 episodes, \d+ frames", runs[name].stderr, re.M), runs[name].stderr

@@ -82,9 +82,11 @@ def test_saved_recording_holds_every_inference_as_sent(served, tiny_checkpoint, 
         with websockets.sync.client.connect(running.ws_url + "/", compression=None, open_timeout=30) as ws:
             ws.recv(timeout=30)  # the metadata map
             openpi_obs = {
-                "observation/image": image(3), "observation/wrist_image": image(4),
-                "observation/state": np.array([0, 0, 0, 0, 0, 0, 0.04, -0.04]), "prompt": INSTRUCTION,  # LIBERO's
-            }  # fmt: skip
+                "observation/image": image(3),
+                "observation/wrist_image": image(4),
+                "observation/state": np.array([0, 0, 0, 0, 0, 0, 0.04, -0.04]),
+                "prompt": INSTRUCTION,  # LIBERO's
+            }
             ws.send(wire.packb(openpi_obs))
             openpi_reply = wire.unpackb(ws.recv(timeout=60))
         assert server_hello.rerun_recording_id == ready.group(1)
@@ -97,10 +99,18 @@ def test_saved_recording_holds_every_inference_as_sent(served, tiny_checkpoint, 
     assert [r.recording_id for r in _reader(path).recordings()] == [server_hello.rerun_recording_id]
     entities = {chunk.entity_path for chunk in _reader(path).stream()}
     expected = {
-        "/world/camera", "/world/camera/image", "/world/camera/pred/path", "/world/camera/pred/waypoints",
-        "/world/camera/pred/axes", "/world/targets/path", "/world/targets/waypoints", "/world/ee", "/cameras/wrist",
-        "/timing", "/state/gripper",
-    }  # fmt: skip
+        "/world/camera",
+        "/world/camera/image",
+        "/world/camera/pred/path",
+        "/world/camera/pred/waypoints",
+        "/world/camera/pred/axes",
+        "/world/targets/path",
+        "/world/targets/waypoints",
+        "/world/ee",
+        "/cameras/wrist",
+        "/timing",
+        "/state/gripper",
+    }
     assert expected <= entities, f"missing {sorted(expected - entities)}"
 
     trajectories = [c.trajectory for c in chunks] + [openpi_reply["trajectory"]]
@@ -151,11 +161,19 @@ def test_hello_has_no_recording_id_when_visualisation_is_off(standin_server) -> 
 
 def test_hello_recording_id_round_trips_and_is_checked() -> None:
     hello = wire.ServerHello(
-        server="oasis-serve test", model={"name": "m", "sha256": "0" * 64, "params": 1}, chunk_size=8, state_dim=7,
-        action_dim=7, cameras=["front"], image_size=[224, 224], rate_hz=20.0,
+        server="oasis-serve test",
+        model={"name": "m", "sha256": "0" * 64, "params": 1},
+        chunk_size=8,
+        state_dim=7,
+        action_dim=7,
+        cameras=["front"],
+        image_size=[224, 224],
+        rate_hz=20.0,
         action_space={"frame": "ee", "rotation": "axis_angle", "gripper": {"open": 0.0, "close": 1.0}},
-        trajectory_frame="front", max_frame_bytes=1 << 20, rerun_recording_id="5b0c1c5e-recording",
-    )  # fmt: skip
+        trajectory_frame="front",
+        max_frame_bytes=1 << 20,
+        rerun_recording_id="5b0c1c5e-recording",
+    )
     decoded = wire.decode_server_message(wire.encode(hello))
     assert isinstance(decoded, wire.ServerHello) and decoded.rerun_recording_id == "5b0c1c5e-recording"
     with pytest.raises(wire.ProtocolError, match="'rerun_recording_id' must be a string"):
@@ -169,11 +187,10 @@ def test_robot_client_logs_into_the_servers_recording(served, tiny_checkpoint, t
     server_rrd, robot_rrd = tmp_path / "serve.rrd", tmp_path / "robot.rrd"
     with served(tiny_checkpoint, "--rate-hz", "10", "--rerun", "save", str(server_rrd)) as running:
         recording_id = running.wait_for_log(r"Rerun recording (\S+) saved to", 10).group(1)
-        result = subprocess.run(
-            [str(Path(sys.executable).with_name("oasis-robot")), "run", "--server", running.ws_url,
-             "--robot", "mock", "--max-steps", "10", "--rerun", "save", str(robot_rrd), "--quiet"],
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
+        robot_cli = str(Path(sys.executable).with_name("oasis-robot"))
+        flags = ["--max-steps", "10", "--rerun", "save", str(robot_rrd), "--quiet"]
+        command = [robot_cli, "run", "--server", running.ws_url, "--robot", "mock", *flags]
+        result = subprocess.run(command, capture_output=True, text=True, timeout=120)
         assert result.returncode == 0, result.stderr
         assert running.stop() == 0
     assert [r.recording_id for r in _reader(robot_rrd).recordings()] == [recording_id]

@@ -173,10 +173,20 @@ def test_inference_viz_records_what_it_was_given(tmp_path: Path) -> None:
     assert recording_ids(path) == [recording_id]
     assert _reader(path).blueprints(), "the default blueprint must be in the file"
     expected = {
-        "/world", "/world/camera", "/world/camera/image", "/cameras/wrist", "/world/camera/pred/path",
-        "/world/camera/pred/waypoints", "/world/camera/pred/axes", "/world/targets/path", "/world/targets/axes",
-        "/world/ee", "/state/gripper", "/viz/dropped", "/timing",
-    }  # fmt: skip
+        "/world",
+        "/world/camera",
+        "/world/camera/image",
+        "/cameras/wrist",
+        "/world/camera/pred/path",
+        "/world/camera/pred/waypoints",
+        "/world/camera/pred/axes",
+        "/world/targets/path",
+        "/world/targets/axes",
+        "/world/ee",
+        "/state/gripper",
+        "/viz/dropped",
+        "/timing",
+    }
     assert expected <= entity_paths(path)
 
     steps = range(len(frames))
