@@ -22,9 +22,8 @@ from typing import Any, NoReturn, TextIO
 import numpy as np
 import yaml
 
-from oasis_client.robots.base import RobotConfig
 from oasis_client.sim.episodes import MODES, Mode, run_simulated
-from oasis_client.sim.robot import MockRobot
+from oasis_client.sim.robot import MockRobot, RobotConfig
 from oasis_client.sim.scoring import (
     EXPERT,
     ZERO,

@@ -140,9 +140,8 @@ def load_recipe(path: str | None, overrides: dict[str, Any],
 
 def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = True) -> Path:
     """Record the recipe's mock demonstrations into ``dataset`` unless a dataset already exists there."""
-    from oasis_client.robots.base import RobotConfig
     from oasis_client.sim.demonstrations import RECORDER_VERSION, record_episodes
-    from oasis_client.sim.robot import MockRobot
+    from oasis_client.sim.robot import MockRobot, RobotConfig
 
     root = Path(dataset)
     info = root / "meta" / "info.json"

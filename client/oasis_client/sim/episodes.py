@@ -24,7 +24,7 @@ from oasis_client.safety import Safety
 from oasis_client.sim.robot import GRIPPER_HALF_CLOSED, MockRobot
 from oasis_client.sim.scene import BLOCK_SIZE
 
-__all__ = ["MODES", "ExpertPolicy", "InProcessStream", "Mode", "Plan", "run_simulated", "zero_action"]
+__all__ = ["MODES", "ExpertPolicy", "ExpertStepper", "InProcessStream", "Mode", "Plan", "run_simulated", "zero_action"]
 
 PUSH_HEIGHT_MAX = 2 * BLOCK_SIZE  # a closing or closed gripper below this is pushing
 NO_TIME = wire.Timing(queue_ms=0.0, preprocess_ms=0.0, model_ms=0.0, postprocess_ms=0.0, server_ms=0.0)
@@ -138,6 +138,22 @@ class ExpertPolicy:
             keep = np.array([descending, descending and not pushing, False])
             target[:3, 3] += self.hover.step(robot.expert_hovering, keep)
         return _OneStep(target, gripper)
+
+
+class ExpertStepper:
+    """The scripted expert one clamped command at a time, outside an episode: for the research tools that stop it
+    at a state of their own (``train/mock_recipe``). Episodes go through :func:`run_expert`."""
+
+    def __init__(self, robot: MockRobot) -> None:
+        self.robot = robot
+        self.safety = Safety(robot.config.safety)
+
+    def step(self) -> None:
+        """Send the expert's target for the robot's current state, clamped (the mock advances one period)."""
+        obs = self.robot.get_observation(render=False)
+        target, gripper = self.robot.expert_target(obs)
+        pose, safe_gripper, _ = self.safety.clamp(target, gripper, obs.pose, obs.gripper)
+        self.robot.send_target(pose, safe_gripper)
 
 
 def run_simulated(

@@ -39,6 +39,9 @@ from oasis_client.sim.scene import (
     sample_scene,
 )
 
+# RobotConfig too: the config a MockRobot is built from (the server takes the simulator from here, not robots/)
+__all__ = ["GRIPPER_HALF_CLOSED", "MockRobot", "MockSettings", "RobotConfig"]
+
 GRIPPER_HALF_CLOSED = 0.5
 FULL_FINGER_GAP = 0.08
 MAX_SUBSTEP_M = 0.005  # contact is resolved at least this finely along a motion

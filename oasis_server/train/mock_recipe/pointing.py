@@ -148,18 +148,16 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
 def carry_frame(robot, instruction: str, max_ticks: int = 100):  # type: ignore[no-untyped-def]
     """The observation (rendered) once the scripted expert, posed ``instruction`` in the current scene from its start,
     holds the block at carry height; None if it does not get there in ``max_ticks``."""
-    from oasis_client.safety import Safety
+    from oasis_client.sim.episodes import ExpertStepper
     from oasis_client.sim.expert import CARRY_HEIGHT
 
     robot.retask(instruction)
-    safety = Safety(robot.config.safety)
+    expert = ExpertStepper(robot)
     for _ in range(max_ticks):
         obs = robot.get_observation(render=False)
         if robot.scene.held is not None and obs.pose[2, 3] > CARRY_HEIGHT - POSITION_SLACK:
             return robot.get_observation()
-        target, gripper = robot.expert_target(obs)
-        pose, safe_gripper, _ = safety.clamp(target, gripper, obs.pose, obs.gripper)
-        robot.send_target(pose, safe_gripper)
+        expert.step()
     return None
 
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oasis_client.safety import Safety
+from oasis_client.sim.episodes import ExpertStepper
 from oasis_client.sim.robot import MockRobot
 from oasis_client.sim.scoring import EXPERT
 from oasis_server.policy import Observation, PolicyLike
@@ -47,12 +47,9 @@ def policy_end_point(policy: PolicyLike) -> EndPoint:
 
 def expert_end_point(robot: MockRobot) -> np.ndarray:
     """Drive the scripted expert for 8 ticks, read the arm, and start the episode over."""
-    safety = Safety(robot.config.safety)
+    expert = ExpertStepper(robot)
     for _ in range(HORIZON):
-        obs = robot.get_observation(render=False)
-        target, gripper = robot.expert_target(obs)
-        pose, safe_gripper, _ = safety.clamp(target, gripper, obs.pose, obs.gripper)
-        robot.send_target(pose, safe_gripper)
+        expert.step()
     reached = robot.get_observation(render=False).pose[:3, 3].copy()
     robot.retask(robot.task)
     return reached

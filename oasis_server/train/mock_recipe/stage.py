@@ -83,8 +83,7 @@ class PointingStage:
 
 def _render(ctx: StageContext) -> tuple[PointingSamples, PointingSamples]:
     """The stage's training samples and its held-out ones, rendered by the ``pointing_robot`` mock."""
-    from oasis_client.robots.base import RobotConfig
-    from oasis_client.sim.robot import MockRobot
+    from oasis_client.sim.robot import MockRobot, RobotConfig
 
     cfg = ctx.cfg
     robot_config = RobotConfig.from_yaml(cfg.pointing_robot or "")
