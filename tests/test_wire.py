@@ -96,6 +96,43 @@ def test_every_message_round_trips() -> None:
         assert repr(back) == repr(msg)
 
 
+def test_every_message_is_exactly_its_documented_map() -> None:
+    """The bytes on the wire: each message's map, keys in this order, optional keys left out as documented."""
+    image, state = np.zeros((2, 2, 3), np.uint8), np.arange(7, dtype=np.float32)
+    actions, trajectory = np.ones((8, 7), np.float32), np.ones((8, 6), np.float32)
+    timing = {"queue_ms": 1.0, "preprocess_ms": 2.0, "model_ms": 3.0, "postprocess_ms": 4.0, "server_ms": 10.5}
+    hello = dict(server="s", model={"name": "m"}, chunk_size=8, state_dim=7, action_dim=7, cameras=["front"],
+                 image_size=[56, 56], rate_hz=20.0, action_space={"frame": "ee"}, trajectory_frame="front",
+                 max_frame_bytes=1 << 20)  # fmt: skip
+    cases = [
+        (wire.ServerHello(**hello), {**hello, "extrinsics": {}, "intrinsics": {}, "openpi": {}, "protocol": 1,
+                                     "type": "hello"}),
+        (wire.ServerHello(**hello, rerun_recording_id="r"), {**hello, "extrinsics": {}, "intrinsics": {},
+                                                             "rerun_recording_id": "r", "openpi": {}, "protocol": 1,
+                                                             "type": "hello"}),
+        (wire.ClientHello("c", "mock", 20.0), {"client": "c", "robot": "mock", "control_hz": 20.0,
+                                               "camera_extrinsics": {}, "type": "hello"}),
+        (wire.Reset("pick"), {"instruction": "pick", "episode": None, "type": "reset"}),
+        (wire.ResetAck(2, "pick"), {"epoch": 2, "instruction": "pick", "type": "reset"}),
+        (wire.Obs(3, 1.25, {"front": image, "wrist": wire.Jpeg(b"\xff\xd8")}, state),
+         {"type": "obs", "seq": 3, "t": 1.25, "images": {"front": image, "wrist": {"jpeg": b"\xff\xd8"}},
+          "state": state}),
+        (wire.Obs(3, 1.25, {"front": image}, state.astype(np.float64), "go", True),
+         {"type": "obs", "seq": 3, "t": 1.25, "images": {"front": image}, "state": state, "instruction": "go",
+          "sync": True}),
+        (wire.Chunk(3, 1.25, 2, actions, trajectory.astype(np.float64), actions, wire.Timing(**timing), 4),
+         {"type": "chunk", "seq": 3, "t": 1.25, "epoch": 2, "actions": actions, "trajectory": trajectory,
+          "targets": actions, "timing": timing, "dropped": 4}),
+        (wire.Error("busy", "full"), {"code": "busy", "message": "full", "fatal": False, "type": "error"}),
+        (wire.Error("busy", "full", seq=2, fatal=True), {"code": "busy", "message": "full", "seq": 2, "fatal": True,
+                                                         "type": "error"}),
+        (wire.Ping(2.5), {"t": 2.5, "type": "ping"}),
+        (wire.Pong(2.5, 1e9), {"t": 2.5, "server_time": 1e9, "type": "pong"}),
+    ]  # fmt: skip
+    for msg, expected in cases:
+        assert wire.encode(msg) == wire.packb(expected), msg
+
+
 def test_obs_state_list_is_accepted_as_float32() -> None:
     obs = wire.decode_client_message(wire.packb(obs_dict(state=[0, 1, 2, 3, 4, 5, 1])))
     assert isinstance(obs, wire.Obs) and obs.state.dtype == np.float32 and obs.state[6] == 1.0
