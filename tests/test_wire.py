@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tracemalloc
 
@@ -131,6 +132,23 @@ def test_every_message_is_exactly_its_documented_map() -> None:
     ]  # fmt: skip
     for msg, expected in cases:
         assert wire.encode(msg) == wire.packb(expected), msg
+
+
+def test_a_chunk_is_checked_inside_its_timing_and_across_its_arrays() -> None:
+    chunk = wire.Chunk(3, 1.0, 1, np.zeros((8, 7)), np.zeros((8, 6)), np.zeros((8, 7)), wire.Timing(1, 2, 3, 4, 5), 0)
+    frame = chunk.to_dict()
+    del frame["timing"]["model_ms"]
+    error = refused(wire.packb(frame), wire.decode_server_message)
+    assert (error.message, error.seq) == ("chunk is missing 'timing.model_ms' (float)", 3)
+    frame = {**chunk.to_dict(), "trajectory": np.zeros((7, 6), np.float32)}
+    error = refused(wire.packb(frame), wire.decode_server_message)
+    assert error.message == "'trajectory' must have shape 8x6, got [7, 6]"
+
+
+def test_decoded_messages_are_frozen() -> None:
+    ping = wire.decode_client_message(wire.encode(wire.Ping(2.5)))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        ping.t = 3.0  # type: ignore[misc]
 
 
 def test_obs_state_list_is_accepted_as_float32() -> None:
