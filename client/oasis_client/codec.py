@@ -256,8 +256,7 @@ class Int(Kind):
             raise ProtocolError(self.code, f"'{name}' must be an int, got {type(value).__name__}", at.seq)
         return int(value)
 
-    def encode(self, value: Any) -> int:
-        return int(value)
+    encode = staticmethod(int)  # the builtin itself: an encode is a call per field
 
 
 class Float(Kind):
@@ -274,8 +273,7 @@ class Float(Kind):
             raise ProtocolError(self.code, f"'{name}' must be finite, got {value}", at.seq)
         return value
 
-    def encode(self, value: Any) -> float:
-        return float(value)
+    encode = staticmethod(float)
 
 
 class Bool(Kind):
