@@ -557,10 +557,14 @@ def decode_fields(cls: type[_M], d: dict[str, Any], at: Decoding | None = None, 
 
     Keys the message does not know are ignored (newer peers may send more). Raises ``ProtocolError``.
     """
-    fields = _fields(cls)
+    fields = _COMPILED.get(cls) or _fields(cls)
     if at is None:
         at = Decoding(fields.tag)
-    values = fields.defaults.copy()
+    # The fields are set straight into the new message's __dict__ (the frozen __init__ would spend a call to
+    # object.__setattr__ on each, a third of a small message's decode); it is only returned once all are checked.
+    msg = object.__new__(cls)
+    values = msg.__dict__
+    values.update(fields.defaults)  # the constants (the type tag) and plain defaults
     for name, decode, kind, what, required, nil_is_default, factory in fields.reads:
         raw = d.get(name, _ABSENT)
         if raw is _ABSENT or (raw is None and nil_is_default):
@@ -572,10 +576,6 @@ def decode_fields(cls: type[_M], d: dict[str, Any], at: Decoding | None = None, 
         values[name] = value = decode(raw, prefix + name if prefix else name, at)
         if name == "seq":
             at.seq = value
-    # Every field is checked: set them without the frozen __init__'s object.__setattr__ per field (a third of a
-    # small message's decode). The constants (the type tag) come with the defaults.
-    msg = object.__new__(cls)
-    msg.__dict__.update(values)
     if fields.post_init is not None:
         fields.post_init(msg)
     return msg
