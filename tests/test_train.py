@@ -839,7 +839,8 @@ def test_the_pointing_stage_is_the_mock_recipes_plugged_into_the_trainer_not_par
         train(cfg, progress=False)  # a config that asks for the stage does not silently train without it
     assert stages(cfg.replace(pointing_steps=0, pointing_robot=None)) == []
     research = "oasis_server.train.mock_recipe"
-    probe = f"import sys, oasis_server.train.trainer, oasis_server.cli; print([m for m in sys.modules if {research!r} in m])"
+    loads = "import sys, oasis_server.train.trainer, oasis_server.cli"
+    probe = f"{loads}; print([m for m in sys.modules if {research!r} in m])"
     loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, timeout=120)
     assert loaded.stdout.strip() == "[]"  # the trainer's core does not import the research code
 

@@ -13,23 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from oasis_client.codec import (
-    Decoding,
-    ErrorCode,
-    Float,
-    FloatArray,
-    Int,
-    Kind,
-    ListOf,
-    MapOf,
-    Message,
-    ProtocolError,
-    Text,
-    brief,
-    packb,
-    unpackb,
-    wire_field,
-)
+from oasis_client.codec import ErrorCode, ProtocolError, brief, packb, unpackb
+from oasis_client.fields import Decoding, Float, FloatArray, Int, Kind, ListOf, MapOf, Message, Text, wire_field
 
 PROTOCOL_VERSION = 1
 
@@ -94,7 +79,7 @@ def _camera_matrices(value: Kind, size: int) -> MapOf:
 
 _NAME = Text(256)  # names and ids: client, robot, episode, recording
 
-# --- messages: each one's fields, in order, are its map's keys (codec.encode_fields / decode_fields) -------
+# --- messages: each one's fields, in order, are its map's keys (fields.encode_fields / decode_fields) -------
 
 
 @dataclass(frozen=True)
