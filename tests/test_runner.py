@@ -21,17 +21,11 @@ from camera_faults import FAULTS, NO_FAULT, FaultyCamera
 
 from oasis_client import cameras, wire
 from oasis_client.cameras import decode_jpeg
+from oasis_client.clock import Pacer
 from oasis_client.executor import ChunkArrival, ChunkExecutor, Command, Hold
+from oasis_client.report import EpisodeSummary, StatusLine, hold_kind
 from oasis_client.robots.base import FrameSource, RobotConfig, RobotObservation
-from oasis_client.runner import (
-    EpisodeRunner,
-    EpisodeSummary,
-    Pacer,
-    ServerUnavailable,
-    StatusLine,
-    TickRecord,
-    hold_kind,
-)
+from oasis_client.runner import EpisodeRunner, ServerUnavailable, TickRecord
 from oasis_client.safety import Safety
 from oasis_client.se3 import matrix_to_pose
 from oasis_client.sim.robot import MockRobot

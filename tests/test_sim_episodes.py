@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from oasis_client.clock import SimulatedClock
 from oasis_client.executor import ChunkExecutor
 from oasis_client.robots.base import RobotConfig
-from oasis_client.runner import EpisodeRunner, SimulatedClock
+from oasis_client.runner import EpisodeRunner
 from oasis_client.safety import Safety
 from oasis_client.sim.episodes import InProcessStream, run_expert, run_simulated, zero_action
 from oasis_client.sim.robot import MockRobot

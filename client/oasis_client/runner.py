@@ -19,25 +19,22 @@ from __future__ import annotations
 
 import logging
 import math
-import re
-import sys
 import threading
 import time
-from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
-from typing import Any, Protocol, TextIO, cast
+from dataclasses import dataclass
+from typing import Any, Protocol, cast
 
 import numpy as np
 
 from oasis_client import wire
+from oasis_client.clock import Clock, Pacer
 from oasis_client.executor import ChunkArrival, ChunkExecutor, Command, Hold
+from oasis_client.report import EpisodeSummary, StatusLine, hold_kind
 from oasis_client.robots.base import Robot, RobotObservation
 from oasis_client.viz import ExecutionViz
 
 log = logging.getLogger("oasis_client.runner")
-
-SPIN_S = 0.001  # the last stretch before a deadline is spun, not slept: sleep overshoots by up to a millisecond
 
 
 class ServerUnavailable(TimeoutError):
@@ -77,70 +74,6 @@ class SimulatedRobot(Robot, Protocol):
         ...
 
 
-class Clock(Protocol):
-    """When the ticks are: :class:`Pacer` in real time, :class:`SimulatedClock` in a simulation's own time."""
-
-    simulated: bool
-    late: int  # stalls that re-anchored the schedule
-
-    def wait(self) -> float: ...
-
-
-class SimulatedClock:
-    """A simulation's own time at ``hz``: tick ``k`` is at ``k / hz``, returned at once (no sleeping)."""
-
-    simulated = True
-
-    def __init__(self, hz: float) -> None:
-        if hz <= 0:
-            raise ValueError(f"simulated clock: hz must be positive, got {hz}")
-        self.hz = float(hz)
-        self.late = 0
-        self._ticks = 0
-
-    def now(self) -> float:
-        """The time of the tick being run (the robot's observation clock in a simulated episode)."""
-        return max(self._ticks - 1, 0) / self.hz
-
-    def wait(self) -> float:
-        self._ticks += 1
-        return self.now()
-
-
-class Pacer:
-    """Absolute-deadline pacing at ``hz``: a tick up to two periods late is caught up (the next one fires at once,
-    so the average rate holds through a hiccup); a longer stall re-anchors the schedule instead of bursting."""
-
-    simulated = False
-
-    def __init__(self, hz: float, spin_s: float = SPIN_S) -> None:
-        if hz <= 0:
-            raise ValueError(f"pacer: hz must be positive, got {hz}")
-        self.period = 1.0 / hz
-        self.spin_s = spin_s
-        self.late = 0  # stalls that re-anchored the schedule (their slots were skipped)
-        self._deadline: float | None = None
-
-    def wait(self) -> float:
-        """Wait for the next deadline (the first returns at once); returns the clock at the tick."""
-        if self._deadline is None:
-            now = time.monotonic()
-            self._deadline = now + self.period
-            return now
-        remaining = self._deadline - time.monotonic()
-        if remaining > self.spin_s:
-            time.sleep(remaining - self.spin_s)
-        while time.monotonic() < self._deadline:
-            pass
-        now = time.monotonic()
-        self._deadline += self.period
-        if now > self._deadline + self.period:
-            # Catching up more than one slot would fire a burst of ticks back to back: skip them instead.
-            self.late += 1
-            self._deadline = now + self.period
-        return now
-
-
 @dataclass(frozen=True)
 class TickRecord:
     """What happened at one control tick (for tests and tools watching the loop)."""
@@ -151,101 +84,6 @@ class TickRecord:
     accepted: tuple[ChunkArrival, ...]  # chunks the executor took this tick
     sent_seq: int | None  # the frame sent this tick
     connected: bool
-
-
-@dataclass
-class EpisodeSummary:
-    """One episode as the operator wants to read it."""
-
-    episode: int
-    instruction: str
-    steps: int = 0  # control ticks
-    commands: int = 0
-    hold_ticks: int = 0
-    holds: int = 0  # times the arm stopped after it had started moving
-    hold_reasons: Counter[str] = field(default_factory=Counter)  # reason kind -> times
-    chunks: int = 0  # accepted by the executor
-    chunks_refused: int = 0
-    frames_sent: int = 0
-    safety_events: int = 0
-    late_ticks: int = 0
-    latencies_ms: list[float] = field(default_factory=list)  # capture -> chunk arrival, per accepted chunk
-    # |measured position at tick k+1 - target sent at tick k|, for every command followed by a tick
-    tracking_mm: list[float] = field(default_factory=list)
-    first_command_s: float | None = None  # episode start -> first command
-    wall_s: float = 0.0  # first tick -> last tick
-    success: bool | None = None  # None: the robot cannot tell
-    stopped: str = ""  # "success" | "episode over" | "step limit" | "stopped" | "interrupted"
-
-    @property
-    def rate_hz(self) -> float:
-        return (self.steps - 1) / self.wall_s if self.steps > 1 and self.wall_s > 0 else float("nan")
-
-    @property
-    def mean_latency_ms(self) -> float:
-        return float(np.mean(self.latencies_ms)) if self.latencies_ms else float("nan")
-
-    def tracking_stats_mm(self) -> tuple[float, float, float]:
-        """Mean, p95 and max of :attr:`tracking_mm` (NaN without commands)."""
-        if not self.tracking_mm:
-            return math.nan, math.nan, math.nan
-        errors = np.asarray(self.tracking_mm)
-        return float(errors.mean()), float(np.percentile(errors, 95)), float(errors.max())
-
-    def line(self, episodes: int | None = None) -> str:
-        """The one-line summary printed after each episode."""
-        of = f"/{episodes}" if episodes else ""
-        success = "n/a" if self.success is None else ("yes" if self.success else "no")
-        reasons = ", ".join(f"{kind} x{n}" for kind, n in self.hold_reasons.most_common()) or "-"
-        first = "n/a" if self.first_command_s is None else f"{self.first_command_s:.2f}"
-        track_mean, track_p95, track_max = self.tracking_stats_mm()
-        return (
-            f"episode {self.episode}{of}: success={success} stopped={self.stopped} steps={self.steps} "
-            f"commands={self.commands} holds={self.holds} hold_ticks={self.hold_ticks} chunks={self.chunks} "
-            f"mean_latency_ms={self.mean_latency_ms:.1f} rate_hz={self.rate_hz:.2f} late_ticks={self.late_ticks} "
-            f"first_command_s={first} wall_s={self.wall_s:.2f} tracking_mean_mm={track_mean:.1f} "
-            f"tracking_p95_mm={track_p95:.1f} tracking_max_mm={track_max:.1f} hold_reasons=[{reasons}] "
-            f"instruction={self.instruction!r}"
-        )
-
-
-def hold_kind(reason: str) -> str:
-    """A hold reason without its numbers, for counting: ``"watchdog: no fresh chunk for 512 ms"`` -> ``"watchdog"``."""
-    head = reason.split(":", 1)[0].split(" (", 1)[0]
-    return re.sub(r"\d+", "N", head).strip()
-
-
-class StatusLine:
-    """A live status: rewritten in place on a terminal, a plain line every ``interval_s`` otherwise."""
-
-    def __init__(
-        self, stream: TextIO = sys.stderr, interactive: bool | None = None, interval_s: float | None = None
-    ) -> None:
-        self.stream = stream
-        self.interactive = stream.isatty() if interactive is None else interactive
-        self.interval_s = interval_s if interval_s is not None else (0.25 if self.interactive else 2.0)
-        self._next = -math.inf
-        self._width = 0
-
-    def update(self, now: float, text: str) -> None:
-        if now < self._next:
-            return
-        self._next = now + self.interval_s
-        if self.interactive:
-            # Pad over the previous text: a shorter line must not leave its tail on screen.
-            self.stream.write("\r" + text.ljust(self._width))
-            self._width = len(text)
-        else:
-            self.stream.write(text + "\n")
-        self.stream.flush()
-
-    def finish(self) -> None:
-        """End the live line so the next output starts on a fresh one."""
-        if self.interactive and self._width:
-            self.stream.write("\n")
-            self.stream.flush()
-        self._width = 0
-        self._next = -math.inf
 
 
 class EpisodeRunner:

@@ -18,8 +18,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from oasis_client import se3, wire
+from oasis_client.clock import SimulatedClock
 from oasis_client.executor import MODES, ChunkArrival, ChunkExecutor, Mode
-from oasis_client.runner import EpisodeRunner, EpisodeSummary, SimulatedClock
+from oasis_client.report import EpisodeSummary
+from oasis_client.runner import EpisodeRunner
 from oasis_client.safety import Safety
 from oasis_client.sim.robot import GRIPPER_HALF_CLOSED, MockRobot
 from oasis_client.sim.scene import BLOCK_SIZE
