@@ -28,12 +28,40 @@ def _nasty_values() -> list[Any]:
     deep_list = b"\x91" * DEEP_DEPTH + b"\xa3<f4"  # [[[... "<f4" ...]]]
     deep_map = b"\x81\xa1k" * DEEP_DEPTH + b"\x00"  # {"k": {"k": ... 0}}
     return [
-        None, True, False, 0, -1, 2**64 - 1, -(2**63), 1.5, float("nan"), float("inf"), "", "obs", "x" * 5000,
-        b"", b"\xff\xd8\xff", b"\x00" * 3000, [], [1, 2, 3], [[[[1.0]]]], {}, {"a": {"b": {"c": []}}},
-        {"jpeg": b"\xff\xd8\x00"}, {b"__ndarray__": True}, {"__npgeneric__": True, "data": [1], "dtype": "<f4"},
-        np.eye(4), np.zeros((2, 2, 2), np.uint8), np.zeros(8), np.array(["ab"]), np.zeros((0, 3), np.float32),
-        np.float32(2.5), np.int64(-3), Raw(deep_list), Raw(deep_map),
-    ]  # fmt: skip
+        None,
+        True,
+        False,
+        0,
+        -1,
+        2**64 - 1,
+        -(2**63),
+        1.5,
+        float("nan"),
+        float("inf"),
+        "",
+        "obs",
+        "x" * 5000,
+        b"",
+        b"\xff\xd8\xff",
+        b"\x00" * 3000,
+        [],
+        [1, 2, 3],
+        [[[[1.0]]]],
+        {},
+        {"a": {"b": {"c": []}}},
+        {"jpeg": b"\xff\xd8\x00"},
+        {b"__ndarray__": True},
+        {"__npgeneric__": True, "data": [1], "dtype": "<f4"},
+        np.eye(4),
+        np.zeros((2, 2, 2), np.uint8),
+        np.zeros(8),
+        np.array(["ab"]),
+        np.zeros((0, 3), np.float32),
+        np.float32(2.5),
+        np.int64(-3),
+        Raw(deep_list),
+        Raw(deep_map),
+    ]
 
 
 def _spell_out(obj: Any, str_keys: bool) -> Any:
@@ -41,8 +69,12 @@ def _spell_out(obj: Any, str_keys: bool) -> Any:
     if isinstance(obj, np.ndarray):
         k = (lambda s: s) if str_keys else (lambda s: s.encode())
         array = np.ascontiguousarray(obj)
-        return {k("__ndarray__"): True, k("data"): array.tobytes(), k("dtype"): array.dtype.str,
-                k("shape"): list(array.shape)}  # fmt: skip
+        return {
+            k("__ndarray__"): True,
+            k("data"): array.tobytes(),
+            k("dtype"): array.dtype.str,
+            k("shape"): list(array.shape),
+        }
     if isinstance(obj, dict):
         return {key: _spell_out(value, str_keys) for key, value in obj.items()}
     if isinstance(obj, list):

@@ -21,10 +21,18 @@ from oasis_client.connection import AuthenticationError, PolicyClient, ServerErr
 from oasis_client.streaming import StreamClient
 
 HELLO = wire.ServerHello(
-    server="scripted", model={"name": "m", "sha256": "0" * 64, "params": 0}, chunk_size=8, state_dim=7, action_dim=7,
-    cameras=["front"], image_size=[224, 224], rate_hz=20.0, action_space={"frame": "ee"}, trajectory_frame="front",
+    server="scripted",
+    model={"name": "m", "sha256": "0" * 64, "params": 0},
+    chunk_size=8,
+    state_dim=7,
+    action_dim=7,
+    cameras=["front"],
+    image_size=[224, 224],
+    rate_hz=20.0,
+    action_space={"frame": "ee"},
+    trajectory_frame="front",
     max_frame_bytes=1 << 20,
-)  # fmt: skip
+)
 FRONT = {"front": np.zeros((8, 8, 3), np.uint8)}
 STATE = np.zeros(7, np.float32)
 

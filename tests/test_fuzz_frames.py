@@ -34,8 +34,12 @@ def images(cameras: list[str]) -> dict[str, np.ndarray]:
 def libero_obs(cameras: list[str]) -> dict:
     first, second = images(cameras).values()
     state = np.array([0.4, 0, 0.3, 3.1, 0, 0, 0.04, -0.04])
-    return {"observation/image": first, "observation/wrist_image": second, "observation/state": state,
-            "prompt": "pick up the bowl"}  # fmt: skip
+    return {
+        "observation/image": first,
+        "observation/wrist_image": second,
+        "observation/state": state,
+        "prompt": "pick up the bowl",
+    }
 
 
 def valid_obs(cameras: list[str], seq: int) -> wire.Obs:
@@ -111,14 +115,20 @@ def test_the_issue_cases_are_refused_by_name_on_both_endpoints(server, peer) -> 
         envelope = {"__ndarray__": True, "data": b"", "dtype": "<f4", "shape": [0]}
         obs = valid_obs(cameras, 5).to_dict()
         native = {
-            "deep dtype": ({**obs, "state": {**envelope, "dtype": frame_fuzz.Raw(DEEP + b"\xa3<f4")}},
-                           "array 'state': dtype must be a short string like '<f4', got a list of 1"),
-            "deep shape": ({**obs, "state": {**envelope, "shape": frame_fuzz.Raw(DEEP + b"\x00")}},
-                           "array 'state': shape must hold non-negative ints, got a list of 1"),
+            "deep dtype": (
+                {**obs, "state": {**envelope, "dtype": frame_fuzz.Raw(DEEP + b"\xa3<f4")}},
+                "array 'state': dtype must be a short string like '<f4', got a list of 1",
+            ),
+            "deep shape": (
+                {**obs, "state": {**envelope, "shape": frame_fuzz.Raw(DEEP + b"\x00")}},
+                "array 'state': shape must hold non-negative ints, got a list of 1",
+            ),
             "list type": ({"type": []}, "unknown message type a list of 0"),
-            "bare extrinsics": ({**wire.ClientHello("c", "mock", 20.0).to_dict(), "camera_extrinsics": np.eye(4)},
-                                "'camera_extrinsics' must map camera names to 4x4 matrices, got an array"),
-        }  # fmt: skip
+            "bare extrinsics": (
+                {**wire.ClientHello("c", "mock", 20.0).to_dict(), "camera_extrinsics": np.eye(4)},
+                "'camera_extrinsics' must map camera names to 4x4 matrices, got an array",
+            ),
+        }
         for name, (frame, needle) in native.items():
             error = p.request(frame_fuzz.pack(frame))
             assert isinstance(error, wire.Error) and error.code == "bad_message", (name, error)

@@ -187,8 +187,12 @@ def test_libero_state_is_mapped_to_ours_with_its_gripper_convention(standin_serv
         # finger joints (left opens to +0.04 m, right to -0.04 m) -> gripper 0 open .. 1 closed
         for fingers, gripper in (((0.04, -0.04), 0.0), ((0.01, -0.01), 0.75), ((0.0, 0.0), 1.0), ((0.05, -0.05), 0.0)):
             state = np.array([0.1, 0.2, 0.3, 3.1, -0.1, 0.2, *fingers])
-            obs = {"observation/image": image, "observation/wrist_image": image, "observation/state": state,
-                   "prompt": "stack the bowls"}  # fmt: skip
+            obs = {
+                "observation/image": image,
+                "observation/wrist_image": image,
+                "observation/state": state,
+                "prompt": "stack the bowls",
+            }
             reply = standin_reply(running, obs)
             assert isinstance(reply, dict), reply
             np.testing.assert_allclose(reply["targets"][0], [0.1, 0.2, 0.3, 3.1, -0.1, 0.2, gripper], atol=1e-6)
@@ -201,14 +205,18 @@ def test_an_openpi_keys_file_feeds_the_policy_and_is_listed_in_metadata(standin_
     path.write_text("images: [cam/main, cam/hand]\nstate: robot/state\nlayout: oasis\nprompt: task\n")
     keys = OpenpiKeys.from_spec(str(path))
     as_json = tmp_path / "my-robot.json"  # JSON is YAML: the same layout
-    as_json.write_text(json.dumps({"images": ["cam/main", "cam/hand"], "state": "robot/state", "layout": "oasis",
-                                   "prompt": "task"}))  # fmt: skip
+    as_json.write_text(
+        json.dumps({"images": ["cam/main", "cam/hand"], "state": "robot/state", "layout": "oasis", "prompt": "task"})
+    )
     assert replace(OpenpiKeys.from_spec(str(as_json)), name=keys.name) == keys
     with standin_server(openpi=keys) as running:
         assert json.loads(running.get("/metadata")[1])["openpi"] == {
-            "keys": "file my-robot.yaml", "images": {"cam/main": "front", "cam/hand": "wrist"},
-            "state": "robot/state", "layout": "oasis", "prompt": "task",
-        }  # fmt: skip
+            "keys": "file my-robot.yaml",
+            "images": {"cam/main": "front", "cam/hand": "wrist"},
+            "state": "robot/state",
+            "layout": "oasis",
+            "prompt": "task",
+        }
         state = np.array([0.4, 0, 0.3, 3.1, 0, 0, 1], np.float32)
         image = np.zeros((8, 8, 3), np.uint8)
         reply = standin_reply(running, {"cam/main": image, "cam/hand": image, "robot/state": state, "task": "open"})
@@ -225,8 +233,13 @@ def test_cli_serves_an_openpi_keys_file_with_the_real_model(served, tiny_checkpo
     path.write_text("images: [front, hand]\nstate: robot/state\nlayout: oasis\n")
     with served(tiny_checkpoint, "--openpi-keys", str(path)) as running:
         listed = json.loads(running.get("/metadata")[1])["openpi"]
-        assert listed == {"keys": "file keys.yaml", "images": {"front": "third_person", "hand": "wrist"},
-                          "state": "robot/state", "layout": "oasis", "prompt": "prompt"}  # fmt: skip
+        assert listed == {
+            "keys": "file keys.yaml",
+            "images": {"front": "third_person", "hand": "wrist"},
+            "state": "robot/state",
+            "layout": "oasis",
+            "prompt": "prompt",
+        }
         rng = np.random.default_rng(2)
         obs = {key: rng.integers(0, 255, (56, 56, 3), dtype=np.uint8) for key in ("front", "hand")}
         obs.update({"robot/state": np.array([0.4, 0, 0.3, 3.1, 0, 0, 1.0]), "prompt": "open the drawer"})

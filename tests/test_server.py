@@ -138,8 +138,10 @@ def test_streaming_drops_add_up_exactly(server, peer) -> None:
     assert sum(c.dropped for c in chunks) + len(chunks) == sent
     assert [c.seq for c in chunks] == sorted(c.seq for c in chunks) and chunks[-1].seq == sent - 1
     after = server.get("/metrics")[1]
-    delta = {n: metric(after, n) - metric(before, n) for n in
-             ("oasis_frames_received_total", "oasis_frames_dropped_total", "oasis_frames_inferred_total")}  # fmt: skip
+    delta = {
+        n: metric(after, n) - metric(before, n)
+        for n in ("oasis_frames_received_total", "oasis_frames_dropped_total", "oasis_frames_inferred_total")
+    }
     assert delta == {
         "oasis_frames_received_total": sent,
         "oasis_frames_dropped_total": sum(c.dropped for c in chunks),

@@ -94,5 +94,12 @@ def test_a_simulated_clock_needs_a_robot_whose_world_advances_on_each_command(ro
     with pytest.raises(ValueError, match="advance_on_command must be off"):
         EpisodeRunner(robot, InProcessStream(zero_action), executor, "x", simulated=True)
     with pytest.raises(ValueError, match="success_ticks must be at least 1"):
-        EpisodeRunner(robot, InProcessStream(zero_action), executor, "x", simulated=True,
-                      clock=SimulatedClock(10.0), success_ticks=0)  # fmt: skip
+        EpisodeRunner(
+            robot,
+            InProcessStream(zero_action),
+            executor,
+            "x",
+            simulated=True,
+            clock=SimulatedClock(10.0),
+            success_ticks=0,
+        )

@@ -39,10 +39,17 @@ class SchedulePolicy:
         from oasis_server.policy import PolicyMetadata  # imported late: oasis_server.policy imports torch
 
         self.metadata = PolicyMetadata(
-            name="schedule", sha256="0" * 64, params=0, cameras=list(CAMERAS), image_size=(224, 224), chunk_size=8,
-            state_dim=7, action_dim=7, trajectory_frame=CAMERAS[0],
+            name="schedule",
+            sha256="0" * 64,
+            params=0,
+            cameras=list(CAMERAS),
+            image_size=(224, 224),
+            chunk_size=8,
+            state_dim=7,
+            action_dim=7,
+            trajectory_frame=CAMERAS[0],
             action_space={"frame": "ee", "rotation": "axis_angle", "gripper": {"open": 0.0, "close": 1.0}},
-        )  # fmt: skip
+        )
         self.stall_call, self.stall_s = stall_call, stall_s
         self.gate = threading.Event()  # never cleared here: the standin_server fixture sets it on its way out
         self.gate.set()

@@ -68,10 +68,18 @@ def test_every_message_round_trips() -> None:
     timing = wire.Timing(1.0, 2.0, 3.0, 4.0, 10.5)
     arrays = {"actions": np.ones((8, 7), np.float32), "trajectory": np.ones((8, 6), np.float32)}
     hello = wire.ServerHello(
-        server="s", model={"name": "m", "sha256": "ab", "params": 3}, chunk_size=8, state_dim=7, action_dim=7,
-        cameras=["front"], image_size=[224, 224], rate_hz=20.0, action_space={"frame": "ee"},
-        trajectory_frame="front", max_frame_bytes=1 << 20,
-    )  # fmt: skip
+        server="s",
+        model={"name": "m", "sha256": "ab", "params": 3},
+        chunk_size=8,
+        state_dim=7,
+        action_dim=7,
+        cameras=["front"],
+        image_size=[224, 224],
+        rate_hz=20.0,
+        action_space={"frame": "ee"},
+        trajectory_frame="front",
+        max_frame_bytes=1 << 20,
+    )
     client_msgs = [
         wire.ClientHello("c", "mock", 20.0, {"front": np.eye(4)}),
         wire.Reset("pick up the cube", episode="e1"),
@@ -102,34 +110,86 @@ def test_every_message_is_exactly_its_documented_map() -> None:
     image, state = np.zeros((2, 2, 3), np.uint8), np.arange(7, dtype=np.float32)
     actions, trajectory = np.ones((8, 7), np.float32), np.ones((8, 6), np.float32)
     timing = {"queue_ms": 1.0, "preprocess_ms": 2.0, "model_ms": 3.0, "postprocess_ms": 4.0, "server_ms": 10.5}
-    hello = dict(server="s", model={"name": "m"}, chunk_size=8, state_dim=7, action_dim=7, cameras=["front"],
-                 image_size=[56, 56], rate_hz=20.0, action_space={"frame": "ee"}, trajectory_frame="front",
-                 max_frame_bytes=1 << 20)  # fmt: skip
+    hello = dict(
+        server="s",
+        model={"name": "m"},
+        chunk_size=8,
+        state_dim=7,
+        action_dim=7,
+        cameras=["front"],
+        image_size=[56, 56],
+        rate_hz=20.0,
+        action_space={"frame": "ee"},
+        trajectory_frame="front",
+        max_frame_bytes=1 << 20,
+    )
     cases = [
-        (wire.ServerHello(**hello), {**hello, "extrinsics": {}, "intrinsics": {}, "openpi": {}, "protocol": 1,
-                                     "type": "hello"}),
-        (wire.ServerHello(**hello, rerun_recording_id="r"), {**hello, "extrinsics": {}, "intrinsics": {},
-                                                             "rerun_recording_id": "r", "openpi": {}, "protocol": 1,
-                                                             "type": "hello"}),
-        (wire.ClientHello("c", "mock", 20.0), {"client": "c", "robot": "mock", "control_hz": 20.0,
-                                               "camera_extrinsics": {}, "type": "hello"}),
+        (
+            wire.ServerHello(**hello),
+            {**hello, "extrinsics": {}, "intrinsics": {}, "openpi": {}, "protocol": 1, "type": "hello"},
+        ),
+        (
+            wire.ServerHello(**hello, rerun_recording_id="r"),
+            {
+                **hello,
+                "extrinsics": {},
+                "intrinsics": {},
+                "rerun_recording_id": "r",
+                "openpi": {},
+                "protocol": 1,
+                "type": "hello",
+            },
+        ),
+        (
+            wire.ClientHello("c", "mock", 20.0),
+            {"client": "c", "robot": "mock", "control_hz": 20.0, "camera_extrinsics": {}, "type": "hello"},
+        ),
         (wire.Reset("pick"), {"instruction": "pick", "episode": None, "type": "reset"}),
         (wire.ResetAck(2, "pick"), {"epoch": 2, "instruction": "pick", "type": "reset"}),
-        (wire.Obs(3, 1.25, {"front": image, "wrist": wire.Jpeg(b"\xff\xd8")}, state),
-         {"type": "obs", "seq": 3, "t": 1.25, "images": {"front": image, "wrist": {"jpeg": b"\xff\xd8"}},
-          "state": state}),
-        (wire.Obs(3, 1.25, {"front": image}, state.astype(np.float64), "go", True),
-         {"type": "obs", "seq": 3, "t": 1.25, "images": {"front": image}, "state": state, "instruction": "go",
-          "sync": True}),
-        (wire.Chunk(3, 1.25, 2, actions, trajectory.astype(np.float64), actions, wire.Timing(**timing), 4),
-         {"type": "chunk", "seq": 3, "t": 1.25, "epoch": 2, "actions": actions, "trajectory": trajectory,
-          "targets": actions, "timing": timing, "dropped": 4}),
+        (
+            wire.Obs(3, 1.25, {"front": image, "wrist": wire.Jpeg(b"\xff\xd8")}, state),
+            {
+                "type": "obs",
+                "seq": 3,
+                "t": 1.25,
+                "images": {"front": image, "wrist": {"jpeg": b"\xff\xd8"}},
+                "state": state,
+            },
+        ),
+        (
+            wire.Obs(3, 1.25, {"front": image}, state.astype(np.float64), "go", True),
+            {
+                "type": "obs",
+                "seq": 3,
+                "t": 1.25,
+                "images": {"front": image},
+                "state": state,
+                "instruction": "go",
+                "sync": True,
+            },
+        ),
+        (
+            wire.Chunk(3, 1.25, 2, actions, trajectory.astype(np.float64), actions, wire.Timing(**timing), 4),
+            {
+                "type": "chunk",
+                "seq": 3,
+                "t": 1.25,
+                "epoch": 2,
+                "actions": actions,
+                "trajectory": trajectory,
+                "targets": actions,
+                "timing": timing,
+                "dropped": 4,
+            },
+        ),
         (wire.Error("busy", "full"), {"code": "busy", "message": "full", "fatal": False, "type": "error"}),
-        (wire.Error("busy", "full", seq=2, fatal=True), {"code": "busy", "message": "full", "seq": 2, "fatal": True,
-                                                         "type": "error"}),
+        (
+            wire.Error("busy", "full", seq=2, fatal=True),
+            {"code": "busy", "message": "full", "seq": 2, "fatal": True, "type": "error"},
+        ),
         (wire.Ping(2.5), {"t": 2.5, "type": "ping"}),
         (wire.Pong(2.5, 1e9), {"t": 2.5, "server_time": 1e9, "type": "pong"}),
-    ]  # fmt: skip
+    ]
     for msg, expected in cases:
         assert wire.encode(msg) == wire.packb(expected), msg
 
@@ -184,9 +244,16 @@ def test_malformed_frames_are_refused_with_a_named_problem(data: bytes, needle: 
 
 @pytest.mark.parametrize(
     ("dtype", "needle"),
-    [("|O", "not allowed"), ("|V8", "not allowed"), ("<c8", "not allowed"), ("<M8[ns]", "not allowed"),
-     ("f4,i4", "not allowed"), ("nonsense", "not a numpy dtype"), ("|S0", "not allowed")],
-)  # fmt: skip
+    [
+        ("|O", "not allowed"),
+        ("|V8", "not allowed"),
+        ("<c8", "not allowed"),
+        ("<M8[ns]", "not allowed"),
+        ("f4,i4", "not allowed"),
+        ("nonsense", "not a numpy dtype"),
+        ("|S0", "not allowed"),
+    ],
+)
 def test_dangerous_or_bogus_dtypes_are_refused(dtype: str, needle: str) -> None:
     data = msgpack.packb({"type": "ping", "t": 0, "x": ndarray_map(b"\x00" * 8, dtype, [1])})
     assert needle in refused(data).message
@@ -271,8 +338,24 @@ _leaves = (
     | st.text(max_size=8)
     | st.binary(max_size=16)
 )
-_keys = st.sampled_from(["type", "seq", "t", "images", "state", "instruction", "sync", "__ndarray__", "data", "dtype",
-                         "shape", "jpeg", "front", "epoch"]) | st.text(max_size=4)  # fmt: skip
+_keys = st.sampled_from(
+    [
+        "type",
+        "seq",
+        "t",
+        "images",
+        "state",
+        "instruction",
+        "sync",
+        "__ndarray__",
+        "data",
+        "dtype",
+        "shape",
+        "jpeg",
+        "front",
+        "epoch",
+    ]
+) | st.text(max_size=4)
 _values = st.recursive(
     _leaves, lambda inner: st.lists(inner, max_size=4) | st.dictionaries(_keys, inner, max_size=5), max_leaves=20
 )
@@ -366,10 +449,20 @@ def test_fuzz_mutated_valid_frames_decode_or_raise_a_short_protocol_error() -> N
         wire.Ping(2.5).to_dict(),
     ]
     hello = wire.ServerHello(
-        server="s", model={"name": "m"}, chunk_size=8, state_dim=7, action_dim=7, cameras=["front"],
-        image_size=[56, 56], rate_hz=20.0, action_space={"frame": "ee"}, trajectory_frame="front",
-        max_frame_bytes=1 << 20, extrinsics={"front": np.eye(4).tolist()}, openpi={"keys": "libero"},
-    )  # fmt: skip
+        server="s",
+        model={"name": "m"},
+        chunk_size=8,
+        state_dim=7,
+        action_dim=7,
+        cameras=["front"],
+        image_size=[56, 56],
+        rate_hz=20.0,
+        action_space={"frame": "ee"},
+        trajectory_frame="front",
+        max_frame_bytes=1 << 20,
+        extrinsics={"front": np.eye(4).tolist()},
+        openpi={"keys": "libero"},
+    )
     server_frames = [
         hello.to_dict(),
         wire.ResetAck(1, "pick").to_dict(),

@@ -142,7 +142,7 @@ class PolicyClient:
                     compression=None,
                     max_size=MAX_REPLY_BYTES,
                     open_timeout=self.connect_timeout_s,
-                )  # fmt: skip
+                )
             )
         except InvalidStatus as e:
             if is_auth_refusal(e):

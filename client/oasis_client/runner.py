@@ -218,8 +218,9 @@ class EpisodeRunner:
         if down:
             log.warning(
                 "episode %d: the server is down: the arm holds while the client reconnects (waiting up to %.0f s)",
-                self.episode, self.server_wait_s,
-            )  # fmt: skip
+                self.episode,
+                self.server_wait_s,
+            )
         started = time.monotonic()
         try:
             number = self.client.reset(self.instruction, f"episode-{self.episode}", timeout_s=self.server_wait_s)

@@ -281,9 +281,13 @@ class StreamClient:
         while not self._closing.is_set():
             try:
                 async with websockets.asyncio.client.connect(
-                    self.url, additional_headers=auth_headers(self.token), compression=None,
-                    max_size=MAX_REPLY_BYTES, open_timeout=self.connect_timeout_s, close_timeout=1.0,
-                ) as ws:  # fmt: skip
+                    self.url,
+                    additional_headers=auth_headers(self.token),
+                    compression=None,
+                    max_size=MAX_REPLY_BYTES,
+                    open_timeout=self.connect_timeout_s,
+                    close_timeout=1.0,
+                ) as ws:
                     if await self._run_link(_Link(ws)):
                         delay = self.backoff_initial_s
             except InvalidStatus as e:

@@ -42,8 +42,9 @@ from oasis_server.policy import Observation, Policy, PolicyLike, PolicyOutput
 REPO = Path(__file__).resolve().parents[2]
 
 
-def run_policy_episode(robot: MockRobot, policy: PolicyLike, seed: int, family: str,
-                       mode: Mode = "sync") -> EpisodeResult:  # fmt: skip
+def run_policy_episode(
+    robot: MockRobot, policy: PolicyLike, seed: int, family: str, mode: Mode = "sync"
+) -> EpisodeResult:
     """One episode of ``policy`` driving ``robot`` through a ChunkExecutor in ``mode`` (stream: a new chunk every
     tick, as `oasis-robot run` gets from a server that keeps up)."""
     instruction = robot.reset(task=family, seed=seed)
@@ -52,8 +53,9 @@ def run_policy_episode(robot: MockRobot, policy: PolicyLike, seed: int, family: 
         return policy.infer([Observation(dict(images), state, instruction)])[0]
 
     metadata = policy.metadata
-    summary = run_simulated(robot, answer, instruction, mode=mode, chunk_size=metadata.chunk_size,
-                            cameras=metadata.cameras)  # fmt: skip
+    summary = run_simulated(
+        robot, answer, instruction, mode=mode, chunk_size=metadata.chunk_size, cameras=metadata.cameras
+    )
     return EpisodeResult(seed, family, instruction, bool(summary.success), summary.steps)
 
 
@@ -76,8 +78,12 @@ def evaluate(
             if progress:
                 rate = (i + 1) / (time.perf_counter() - started)
                 wins = sum(r.success for r in results[name])
-                print(f"\reval {name}: {i + 1}/{episodes} episodes, {wins} successes, {rate:.2f} ep/s",
-                      end="\n" if i + 1 == episodes else "", file=stream, flush=True)  # fmt: skip
+                print(
+                    f"\reval {name}: {i + 1}/{episodes} episodes, {wins} successes, {rate:.2f} ep/s",
+                    end="\n" if i + 1 == episodes else "",
+                    file=stream,
+                    flush=True,
+                )
     return results
 
 

@@ -91,8 +91,10 @@ def _record_spec(block: Any, where: str) -> RecordSpec:
         raise ValueError(f"{where}: {exc}") from None
 
 
-def load_recipe(path: str | None, overrides: dict[str, Any],
-                ) -> tuple[TrainConfig, RecordSpec | None, RecordSpec | None]:  # fmt: skip
+def load_recipe(
+    path: str | None,
+    overrides: dict[str, Any],
+) -> tuple[TrainConfig, RecordSpec | None, RecordSpec | None]:
     """TrainConfig from the recipe at ``path`` (if any) with ``overrides`` on top; dataset/config/out required.
     Also the record specs of the dataset and of the pretraining dataset, where the recipe has them."""
     data: dict[str, Any] = {}
@@ -171,8 +173,12 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
                 "or point --dataset elsewhere"
             )
         made = meta.get("oasis", {}).get("recording")  # absent in datasets from before it was stored
-        asked = {"noise_m": record.noise_m, "hover_noise_m": record.hover_noise_m,
-                 "tasks_per_scene": record.tasks_per_scene, "family_weights": record.family_weights}  # fmt: skip
+        asked = {
+            "noise_m": record.noise_m,
+            "hover_noise_m": record.hover_noise_m,
+            "tasks_per_scene": record.tasks_per_scene,
+            "family_weights": record.family_weights,
+        }
         defaults = {"noise_m": 0.0, "hover_noise_m": 0.0, "tasks_per_scene": 1, "family_weights": {}}
         changed = [k for k, v in asked.items() if made is not None and made.get(k, defaults[k]) != v]
         if changed:
@@ -197,14 +203,24 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
         raise ValueError(f"{record.robot}: a recipe can only record the mock robot's expert, not {config.robot!r}")
     robot = MockRobot(config, seed=record.seed)
     workers = record.workers or len(os.sched_getaffinity(0))
-    record_episodes(robot, record.episodes, root, seed=record.seed, progress=progress, noise_m=record.noise_m,
-                    hover_noise_m=record.hover_noise_m, tasks_per_scene=record.tasks_per_scene,
-                    family_weights=record.family_weights, workers=workers)  # fmt: skip
+    record_episodes(
+        robot,
+        record.episodes,
+        root,
+        seed=record.seed,
+        progress=progress,
+        noise_m=record.noise_m,
+        hover_noise_m=record.hover_noise_m,
+        tasks_per_scene=record.tasks_per_scene,
+        family_weights=record.family_weights,
+        workers=workers,
+    )
     return root
 
 
-def prepare_datasets(cfg: TrainConfig, record: RecordSpec | None, pretrain_record: RecordSpec | None,
-                     progress: bool = True) -> None:  # fmt: skip
+def prepare_datasets(
+    cfg: TrainConfig, record: RecordSpec | None, pretrain_record: RecordSpec | None, progress: bool = True
+) -> None:
     """Record what the recipe records (the pretraining dataset first) where it is not there yet."""
     if pretrain_record is not None and cfg.pretrain_dataset:
         prepare_dataset(cfg.pretrain_dataset, pretrain_record, progress)

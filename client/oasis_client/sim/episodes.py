@@ -73,9 +73,15 @@ class InProcessStream:
         if plan is not None:
             captured = 0.0 if t is None else t
             chunk = wire.Chunk(
-                seq=seq, t=captured, epoch=self._episode, actions=plan.actions, trajectory=plan.trajectory,
-                targets=plan.targets, timing=NO_TIME, dropped=0,
-            )  # fmt: skip
+                seq=seq,
+                t=captured,
+                epoch=self._episode,
+                actions=plan.actions,
+                trajectory=plan.trajectory,
+                targets=plan.targets,
+                timing=NO_TIME,
+                dropped=0,
+            )
             self._answer = ChunkArrival(chunk, received_at=captured, episode=self._episode)
         return seq
 
@@ -181,18 +187,34 @@ def run_simulated(
     observation_clock, robot.clock = robot.clock, clock.now
     try:
         runner = EpisodeRunner(
-            robot, InProcessStream(policy), executor, instruction, cameras={name: name for name in cameras},
-            simulated=True, clock=clock, success_ticks=success_ticks,
-        )  # fmt: skip
+            robot,
+            InProcessStream(policy),
+            executor,
+            instruction,
+            cameras={name: name for name in cameras},
+            simulated=True,
+            clock=clock,
+            success_ticks=success_ticks,
+        )
         return runner.run()
     finally:
         robot.clock = observation_clock
 
 
-def run_expert(robot: MockRobot, instruction: str, expert: ExpertPolicy | None = None,
-               cameras: Sequence[str] = (), success_ticks: int = 1) -> EpisodeSummary:  # fmt: skip
+def run_expert(
+    robot: MockRobot,
+    instruction: str,
+    expert: ExpertPolicy | None = None,
+    cameras: Sequence[str] = (),
+    success_ticks: int = 1,
+) -> EpisodeSummary:
     """The scripted expert's episode (``expert``: one with offsets or recording; default a plain one)."""
     return run_simulated(
-        robot, expert or ExpertPolicy(robot), instruction, chunk_size=1, cameras=cameras, crossfade_steps=0,
+        robot,
+        expert or ExpertPolicy(robot),
+        instruction,
+        chunk_size=1,
+        cameras=cameras,
+        crossfade_steps=0,
         success_ticks=success_ticks,
-    )  # fmt: skip
+    )

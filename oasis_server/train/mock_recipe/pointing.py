@@ -80,13 +80,27 @@ class PointingSamples:
         return len(self.prompts)
 
     def subset(self, rows: list[int]) -> PointingSamples:
-        return PointingSamples(self.views[rows], self.states[rows], [self.prompts[i] for i in rows], self.named[rows],
-                               self.named_patch[rows], self.target_patch[rows], [self.blocks[i] for i in rows],
-                               self.carrying[rows])  # fmt: skip
+        return PointingSamples(
+            self.views[rows],
+            self.states[rows],
+            [self.prompts[i] for i in rows],
+            self.named[rows],
+            self.named_patch[rows],
+            self.target_patch[rows],
+            [self.blocks[i] for i in rows],
+            self.carrying[rows],
+        )
 
 
-def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds: range,  # type: ignore[no-untyped-def]
-                   progress=None, carry_frames: bool = True) -> PointingSamples:  # fmt: skip
+def render_samples(  # type: ignore[no-untyped-def]
+    robot,
+    config: OasisConfig,
+    tokenizer,
+    normalize_state,
+    seeds: range,
+    progress=None,
+    carry_frames: bool = True,
+) -> PointingSamples:
     """First frames of the mock ``robot``'s scenes of ``seeds`` (and, with ``carry_frames``, one carry frame each);
     ``normalize_state`` maps (7,) state as training does."""
     from oasis_client.sim.scene import MockTask
@@ -94,8 +108,10 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
     views, states, prompts, named, targets, blocks, carrying = [], [], [], [], [], [], []
     camera = next((c for c in robot.config.cameras if c.name == config.trajectory_frame), None)
     if camera is None:
-        raise ValueError(f"pointing: the model's trajectory camera {config.trajectory_frame!r} is not one of the mock "
-                         f"robot's cameras {[c.name for c in robot.config.cameras]}")  # fmt: skip
+        raise ValueError(
+            f"pointing: the model's trajectory camera {config.trajectory_frame!r} is not one of the mock "
+            f"robot's cameras {[c.name for c in robot.config.cameras]}"
+        )
     intrinsics = np.diag([config.image_size / camera.width, config.image_size / camera.height, 1.0]) @ np.asarray(
         camera.intrinsics, dtype=np.float64
     )  # at the model's input size (resize_image stretches, no crop)
@@ -141,8 +157,16 @@ def render_samples(robot, config: OasisConfig, tokenizer, normalize_state, seeds
     if stacked.any():
         points_on = np.array([t for t in targets if t is not None])
         target_patches[stacked] = patch_index(points_on, intrinsics, config.image_size, patch)
-    return PointingSamples(torch.stack(views), torch.stack(states), prompts, named_t, torch.from_numpy(patches),
-                           torch.from_numpy(target_patches), blocks, torch.tensor(carrying))  # fmt: skip
+    return PointingSamples(
+        torch.stack(views),
+        torch.stack(states),
+        prompts,
+        named_t,
+        torch.from_numpy(patches),
+        torch.from_numpy(target_patches),
+        blocks,
+        torch.tensor(carrying),
+    )
 
 
 def carry_frame(robot, instruction: str, max_ticks: int = 100):  # type: ignore[no-untyped-def]
@@ -181,27 +205,49 @@ class PatchScorer(nn.Module):
         self.heads = nn.ModuleList(nn.Linear(width, 1) for _ in range(runs))
         self.target_heads = nn.ModuleList(nn.Linear(width, 1) for _ in range(runs))
 
-    def loss(self, h3d: torch.Tensor, starts: list[int], tokens: int, named_patch: torch.Tensor,
-             target_patch: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    def loss(
+        self,
+        h3d: torch.Tensor,
+        starts: list[int],
+        tokens: int,
+        named_patch: torch.Tensor,
+        target_patch: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Mean cross-entropy over the runs of h3D (B, L, D) at ``starts`` against ``named_patch`` (B,), plus the
         second score's mean against ``target_patch`` (B,; -1 where there is none) where given."""
-        loss = torch.stack([F.cross_entropy(head(h3d[:, a : a + tokens]).squeeze(-1), named_patch)
-                            for head, a in zip(self.heads, starts)]).mean()  # fmt: skip
+        loss = torch.stack(
+            [
+                F.cross_entropy(head(h3d[:, a : a + tokens]).squeeze(-1), named_patch)
+                for head, a in zip(self.heads, starts)
+            ]
+        ).mean()
         if target_patch is not None and bool((target_patch >= 0).any()):
-            loss = loss + torch.stack([F.cross_entropy(head(h3d[:, a : a + tokens]).squeeze(-1), target_patch,
-                                                       ignore_index=-1)
-                                       for head, a in zip(self.target_heads, starts)]).mean()  # fmt: skip
+            loss = (
+                loss
+                + torch.stack(
+                    [
+                        F.cross_entropy(head(h3d[:, a : a + tokens]).squeeze(-1), target_patch, ignore_index=-1)
+                        for head, a in zip(self.target_heads, starts)
+                    ]
+                ).mean()
+            )
         return loss
 
 
-def model_inputs(config: OasisConfig, samples: PointingSamples, rows: list[int], pad_id: int,
-                 device: torch.device | str = "cpu") -> tuple:  # type: ignore[type-arg]  # fmt: skip
+def model_inputs(
+    config: OasisConfig, samples: PointingSamples, rows: list[int], pad_id: int, device: torch.device | str = "cpu"
+) -> tuple:  # type: ignore[type-arg]
     """The model's inputs for ``rows``, normalised per tower as the trainer's batches are."""
     pixels = samples.views[rows].to(device).float() / 255.0
     vlm_pixels, depth = TowerInputs(config, device)(pixels)
     ids, mask = pad_prompts([samples.prompts[i] for i in rows], pad_id)
-    return (vlm_pixels, depth, ids.to(device), None if mask is None else mask.to(device),
-            samples.states[rows].to(device))  # fmt: skip
+    return (
+        vlm_pixels,
+        depth,
+        ids.to(device),
+        None if mask is None else mask.to(device),
+        samples.states[rows].to(device),
+    )
 
 
 def pointing_loss(trajectory: torch.Tensor, named: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -210,21 +256,35 @@ def pointing_loss(trajectory: torch.Tensor, named: torch.Tensor, scale: torch.Te
 
 
 @torch.no_grad()
-def accuracy(model: torch.nn.Module, config: OasisConfig, samples: PointingSamples, pad_id: int,
-             device: torch.device | str = "cpu") -> tuple[float, float]:  # fmt: skip
+def accuracy(
+    model: torch.nn.Module,
+    config: OasisConfig,
+    samples: PointingSamples,
+    pad_id: int,
+    device: torch.device | str = "cpu",
+) -> tuple[float, float]:
     """(how often the first trajectory step lies nearest the named block, its mean distance from it in metres)."""
     was_training = model.training
     model.eval()
     rows = list(range(len(samples)))
-    predicted = torch.cat([model(*model_inputs(config, samples, rows[k : k + 64], pad_id, device)).trajectory[:, 0, :3]
-                           for k in range(0, len(rows), 64)]).cpu()  # fmt: skip
+    predicted = torch.cat(
+        [
+            model(*model_inputs(config, samples, rows[k : k + 64], pad_id, device)).trajectory[:, 0, :3]
+            for k in range(0, len(rows), 64)
+        ]
+    ).cpu()
     model.train(was_training)
     return nearest_is_named(predicted, samples)
 
 
 @torch.no_grad()
-def carry_accuracy(model: torch.nn.Module, config: OasisConfig, samples: PointingSamples, pad_id: int,
-                   device: torch.device | str = "cpu") -> tuple[float, float] | None:  # fmt: skip
+def carry_accuracy(
+    model: torch.nn.Module,
+    config: OasisConfig,
+    samples: PointingSamples,
+    pad_id: int,
+    device: torch.device | str = "cpu",
+) -> tuple[float, float] | None:
     """:func:`accuracy` on the carry frames alone (None without any)."""
     rows = torch.nonzero(samples.carrying).flatten().tolist()
     if not rows:
@@ -234,8 +294,10 @@ def carry_accuracy(model: torch.nn.Module, config: OasisConfig, samples: Pointin
 
 def nearest_is_named(predicted: torch.Tensor, samples: PointingSamples) -> tuple[float, float]:
     """(how often ``predicted`` (N, 3) lies nearest the named block, its mean distance from it in metres)."""
-    hits = [np.allclose(blocks[np.argmin(np.linalg.norm(blocks - p, axis=1))], named)
-            for p, named, blocks in zip(predicted.numpy(), samples.named.numpy(), samples.blocks)]  # fmt: skip
+    hits = [
+        np.allclose(blocks[np.argmin(np.linalg.norm(blocks - p, axis=1))], named)
+        for p, named, blocks in zip(predicted.numpy(), samples.named.numpy(), samples.blocks)
+    ]
     return float(np.mean(hits)), float(torch.linalg.norm(predicted - samples.named, dim=1).mean())
 
 

@@ -108,8 +108,9 @@ def probe(robot: MockRobot, end_point: EndPoint, scenes: int, seed: int, shift_m
             robot.move_block(named.color, (0.0, -sign * shift_m))
         if len(moved) == 2:
             gains.append((moved[1] - moved[0]) / (2 * shift_m))
-    return ProbeResult(scenes, asked, heads, float(np.mean(spreads)), float(np.mean(gains)) if gains else float("nan"),
-                       len(gains))  # fmt: skip
+    return ProbeResult(
+        scenes, asked, heads, float(np.mean(spreads)), float(np.mean(gains)) if gains else float("nan"), len(gains)
+    )
 
 
 def format_probe(results: dict[str, ProbeResult]) -> str:

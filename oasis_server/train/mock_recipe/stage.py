@@ -44,19 +44,30 @@ class PointingStage:
             runs = len(plain.patch_token_starts(0, ctx.config.trajectory_frame))
             scorer = pointing.PatchScorer(ctx.config.heads.hidden_dim, runs).to(ctx.device)
         trainable = [p for p in ctx.net.parameters() if p.requires_grad]
-        optimizer = torch.optim.AdamW([*trainable, *scorer.parameters()], lr=pointing.LR,
-                                      weight_decay=cfg.weight_decay)  # fmt: skip
+        optimizer = torch.optim.AdamW([*trainable, *scorer.parameters()], lr=pointing.LR, weight_decay=cfg.weight_decay)
         order = torch.Generator().manual_seed(cfg.seed * 1_000_003 + ctx.rank)
-        bar = tqdm(total=cfg.pointing_steps, desc="point", unit="step", file=ctx.stream, mininterval=2.0,
-                   disable=not ctx.progress or ctx.rank != 0, dynamic_ncols=True)  # fmt: skip
+        bar = tqdm(
+            total=cfg.pointing_steps,
+            desc="point",
+            unit="step",
+            file=ctx.stream,
+            mininterval=2.0,
+            disable=not ctx.progress or ctx.rank != 0,
+            dynamic_ncols=True,
+        )
         step = 0
         while step < cfg.pointing_steps:
             rows = torch.randint(0, len(samples), (process_batch(cfg.batch_size),), generator=order).tolist()
             inputs = pointing.model_inputs(ctx.config, samples, rows, pad_id, ctx.device)
             out = ctx.net(*inputs)
             starts = plain.patch_token_starts(inputs[2].shape[1], ctx.config.trajectory_frame)
-            dense = scorer.loss(out.h3d, starts, ctx.config.tokens_per_image, samples.named_patch[rows].to(ctx.device),
-                                samples.target_patch[rows].to(ctx.device))  # fmt: skip
+            dense = scorer.loss(
+                out.h3d,
+                starts,
+                ctx.config.tokens_per_image,
+                samples.named_patch[rows].to(ctx.device),
+                samples.target_patch[rows].to(ctx.device),
+            )
             loss = pointing.pointing_loss(out.trajectory, samples.named[rows].to(ctx.device), scale)
             optimizer.zero_grad(set_to_none=True)
             (loss + pointing.PATCH_WEIGHT * dense).backward()
@@ -69,8 +80,7 @@ class PointingStage:
             step += 1
             bar.update(1)
             if step % 10 == 0:
-                bar.set_postfix(loss=f"{float(loss.detach()):.4f}", patch=f"{float(dense.detach()):.3f}",
-                                refresh=False)  # fmt: skip
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}", patch=f"{float(dense.detach()):.3f}", refresh=False)
             if cfg.pointing_until and step % POINTING_CHECK_EVERY == 0 and step < cfg.pointing_steps:
                 hits, _ = pointing.accuracy(plain, ctx.config, held_out, pad_id, ctx.device)
                 bar.set_postfix(loss=f"{float(loss.detach()):.4f}", held_out=f"{hits:.2f}", refresh=False)
@@ -92,8 +102,15 @@ def _render(ctx: StageContext) -> tuple[PointingSamples, PointingSamples]:
     robot = MockRobot(robot_config)
     seeds = range(pointing.SEED, pointing.SEED + cfg.pointing_scenes)
     held_out_seeds = range(pointing.HELD_OUT_SEED, pointing.HELD_OUT_SEED + pointing.HELD_OUT)
-    bar = tqdm(total=len(seeds) + pointing.HELD_OUT, desc="point: render", unit="scene", file=ctx.stream,
-               mininterval=2.0, disable=not ctx.progress or ctx.rank != 0, dynamic_ncols=True)  # fmt: skip
+    bar = tqdm(
+        total=len(seeds) + pointing.HELD_OUT,
+        desc="point: render",
+        unit="scene",
+        file=ctx.stream,
+        mininterval=2.0,
+        disable=not ctx.progress or ctx.rank != 0,
+        dynamic_ncols=True,
+    )
     normalize = ctx.normalization.normalize_state
     samples = pointing.render_samples(robot, ctx.config, ctx.tokenizer, normalize, seeds, bar.update)
     held_out = pointing.render_samples(robot, ctx.config, ctx.tokenizer, normalize, held_out_seeds, bar.update)
@@ -111,5 +128,9 @@ def _report(ctx: StageContext, model: torch.nn.Module, held_out: PointingSamples
     )
     carry = pointing.carry_accuracy(model, ctx.config, held_out, pad_id, ctx.device)
     if carry is not None:
-        print(f"point: on the {int(held_out.carrying.sum())} carry frames among them (the block to stack on) "
-              f"{carry[0]:.2f}, {100 * carry[1]:.1f} cm from it", file=ctx.stream, flush=True)  # fmt: skip
+        print(
+            f"point: on the {int(held_out.carrying.sum())} carry frames among them (the block to stack on) "
+            f"{carry[0]:.2f}, {100 * carry[1]:.1f} cm from it",
+            file=ctx.stream,
+            flush=True,
+        )
