@@ -225,8 +225,12 @@ ServerMessage = ServerHello | ResetAck | Chunk | Error | Pong
 
 _CLIENT_TYPES: dict[str, type[Message]] = {"hello": ClientHello, "reset": Reset, "obs": Obs, "ping": Ping}
 _SERVER_TYPES: dict[str, type[Message]] = {
-    "hello": ServerHello, "reset": ResetAck, "chunk": Chunk, "error": Error, "pong": Pong
-}  # fmt: skip
+    "hello": ServerHello,
+    "reset": ResetAck,
+    "chunk": Chunk,
+    "error": Error,
+    "pong": Pong,
+}
 
 
 def encode(msg: ClientMessage | ServerMessage) -> bytes:
