@@ -28,9 +28,16 @@ class BatchMaker:
     [0, 1] and normalised per tower, prompts are tokenised with the Policy's prompt and right-padded.
     """
 
-    def __init__(self, dataset: DemonstrationDataset, config: OasisConfig, tokenizer: Any,
-                 normalization: Normalization, cameras: list[str], device: torch.device,
-                 shift_pixels: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        dataset: DemonstrationDataset,
+        config: OasisConfig,
+        tokenizer: Any,
+        normalization: Normalization,
+        cameras: list[str],
+        device: torch.device,
+        shift_pixels: int = 0,
+    ) -> None:
         self.dataset = dataset
         self.device = device
         self.shift_pixels = shift_pixels
@@ -83,8 +90,10 @@ def load_dataset(cfg: TrainConfig, config: OasisConfig) -> tuple[DemonstrationDa
     the dataset's names of the model's cameras, in the model's order."""
     strangers = sorted(set(cfg.camera_map) - set(config.cameras))
     if strangers:
-        raise ValueError(f"camera_map (--camera-map MODEL=DATASET) names {strangers}, which are not cameras of the "
-                         f"model (it takes {list(config.cameras)})")  # fmt: skip
+        raise ValueError(
+            f"camera_map (--camera-map MODEL=DATASET) names {strangers}, which are not cameras of the "
+            f"model (it takes {list(config.cameras)})"
+        )
     dataset_cameras = [cfg.camera_map.get(name, name) for name in config.cameras]
     extrinsic = load_extrinsic(cfg.extrinsic) if cfg.extrinsic else None
     dataset = DemonstrationDataset(

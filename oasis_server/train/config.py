@@ -81,13 +81,16 @@ class TrainConfig(StrictModel):
         if bool(self.pretrain_steps) != bool(self.pretrain_dataset):
             raise ValueError("train config: pretrain_dataset and pretrain_steps go together (both set or neither)")
         if self.pointing_steps < 0 or self.pointing_scenes < 1:
-            raise ValueError(f"train config: pointing_steps must be >= 0 and pointing_scenes >= 1, got "
-                             f"{self.pointing_steps} and {self.pointing_scenes}")  # fmt: skip
+            raise ValueError(
+                f"train config: pointing_steps must be >= 0 and pointing_scenes >= 1, got "
+                f"{self.pointing_steps} and {self.pointing_scenes}"
+            )
         if bool(self.pointing_steps) != bool(self.pointing_robot):
             raise ValueError("train config: pointing_robot and pointing_steps go together (both set or neither)")
         if not 0.0 <= self.pointing_until <= 1.0:
-            raise ValueError(f"train config: pointing_until is a share of held-out scenes in [0, 1], got "
-                             f"{self.pointing_until}")  # fmt: skip
+            raise ValueError(
+                f"train config: pointing_until is a share of held-out scenes in [0, 1], got {self.pointing_until}"
+            )
         if self.pointing_steps and self.variant == "no_traj":
             raise ValueError(
                 "train config: the w/o Traj. ablation has no trajectory to point with: drop pointing_steps"

@@ -95,8 +95,10 @@ def pose_columns(feature: dict[str, Any], key: str, where: str) -> list[int]:
             columns.setdefault(role, i)  # a second "gripper" (the other finger) is the same command
     missing = [role for role in POSE_LAYOUT if role not in columns]
     if missing:
-        raise DatasetError(f"{where}: {key} names {names}: {expected}; {missing} not found (joint positions, "
-                           "quaternions and Euler angles are not read)")  # fmt: skip
+        raise DatasetError(
+            f"{where}: {key} names {names}: {expected}; {missing} not found (joint positions, "
+            "quaternions and Euler angles are not read)"
+        )
     return [columns[role] for role in POSE_LAYOUT]
 
 

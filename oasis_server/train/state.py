@@ -21,8 +21,9 @@ def train_state_paths(out: str | Path) -> tuple[Path, Path]:
     return out.with_name(f"{stem}.train.safetensors"), out.with_name(f"{stem}.train.json")
 
 
-def save_train_state(cfg: TrainConfig, step: int, model: nn.Module, optimizer: torch.optim.Optimizer,
-                     extra: dict[str, Any]) -> None:  # fmt: skip
+def save_train_state(
+    cfg: TrainConfig, step: int, model: nn.Module, optimizer: torch.optim.Optimizer, extra: dict[str, Any]
+) -> None:
     """Weights, AdamW state and RNG as safetensors; step, config and scalars as JSON."""
     tensors_path, json_path = train_state_paths(cfg.out)
     tensors_path.parent.mkdir(parents=True, exist_ok=True)

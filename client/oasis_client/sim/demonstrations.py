@@ -108,8 +108,14 @@ class HoverOffset:
     height, and a policy that arrived there 2-4 cm off stayed, its chunks saying "close next tick" at every re-plan.
     """
 
-    def __init__(self, max_m: float, rng: np.random.Generator, probability: float = 0.75, min_share: float = 0.3,
-                 ease: float = 0.6) -> None:  # fmt: skip
+    def __init__(
+        self,
+        max_m: float,
+        rng: np.random.Generator,
+        probability: float = 0.75,
+        min_share: float = 0.3,
+        ease: float = 0.6,
+    ) -> None:
         self.max_m = max_m
         self.rng = rng
         self.probability = probability
@@ -197,8 +203,9 @@ def record_scene(robot: MockRobot, job: SceneJob) -> SceneEpisodes:
     return episodes
 
 
-def _scene_results(robot: MockRobot, jobs: Iterator[SceneJob],
-                   workers: int) -> Iterator[tuple[SceneJob, SceneEpisodes]]:  # fmt: skip
+def _scene_results(
+    robot: MockRobot, jobs: Iterator[SceneJob], workers: int
+) -> Iterator[tuple[SceneJob, SceneEpisodes]]:
     """Each job with its ``record_scene``, in order; with ``workers`` > 1 in that many processes, a few scenes ahead."""
     if workers == 1:
         for job in jobs:
@@ -253,8 +260,10 @@ def _report(summary: RecordSummary, episodes: int, started: float, stream: TextI
     if not terminal and done < episodes and done * 10 // episodes == (done - 1) * 10 // episodes:
         return
     rate = done / (time.perf_counter() - started)
-    line = (f"record {done}/{episodes} episodes, {summary.frames} frames, {summary.failed} failed, "
-            f"{rate:.2f} ep/s, ETA {(episodes - done) / rate:.0f}s")  # fmt: skip
+    line = (
+        f"record {done}/{episodes} episodes, {summary.frames} frames, {summary.failed} failed, "
+        f"{rate:.2f} ep/s, ETA {(episodes - done) / rate:.0f}s"
+    )
     if terminal:
         print(f"\r{line}", end="" if done < episodes else "\n", file=stream, flush=True)
     else:
@@ -301,16 +310,36 @@ def record_episodes(
     fps = int(round(fps if fps is not None else robot.config.control_hz))
     started = time.perf_counter()
     families = family_cycle(robot.settings.families, family_weights or {})
-    summary = RecordSummary(Path(out_dir), episodes=0, frames=0, scenes=0, failed=0,
-                            per_family={family: 0 for family in robot.settings.families})  # fmt: skip
+    summary = RecordSummary(
+        Path(out_dir),
+        episodes=0,
+        frames=0,
+        scenes=0,
+        failed=0,
+        per_family={family: 0 for family in robot.settings.families},
+    )
     robot.connect()
     attempt = scenes_tried = 0
-    recording = {"noise_m": noise_m, "hover_noise_m": hover_noise_m, "tasks_per_scene": tasks_per_scene,
-                 "family_weights": dict(family_weights or {}), "recorder": RECORDER_VERSION}  # fmt: skip
-    jobs = (SceneJob(seed + j, families[j % len(families)], tasks_per_scene, noise_m, hover_noise_m)
-            for j in itertools.count())  # fmt: skip
-    with DatasetWriter(out_dir, fps, robot.config.cameras, robot_type=robot.config.robot, video=video,
-                       robot_settings=robot.config.adapter, recording=recording) as writer:  # fmt: skip
+    recording = {
+        "noise_m": noise_m,
+        "hover_noise_m": hover_noise_m,
+        "tasks_per_scene": tasks_per_scene,
+        "family_weights": dict(family_weights or {}),
+        "recorder": RECORDER_VERSION,
+    }
+    jobs = (
+        SceneJob(seed + j, families[j % len(families)], tasks_per_scene, noise_m, hover_noise_m)
+        for j in itertools.count()
+    )
+    with DatasetWriter(
+        out_dir,
+        fps,
+        robot.config.cameras,
+        robot_type=robot.config.robot,
+        video=video,
+        robot_settings=robot.config.adapter,
+        recording=recording,
+    ) as writer:
         results = _scene_results(robot, jobs, workers)
         while summary.episodes < episodes:
             if attempt >= max_attempts_factor * episodes:
