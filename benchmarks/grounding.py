@@ -40,8 +40,16 @@ def zero_state(state: np.ndarray) -> np.ndarray:
     return np.zeros_like(state)  # the arm's state is not given: the frame alone decides
 
 
-def run_variant(config: OasisConfig, train: PointingSamples, test: PointingSamples, steps: int, locate: int,
-                every: int, lr: float, patch: bool) -> None:  # fmt: skip
+def run_variant(
+    config: OasisConfig,
+    train: PointingSamples,
+    test: PointingSamples,
+    steps: int,
+    locate: int,
+    every: int,
+    lr: float,
+    patch: bool,
+) -> None:
     torch.manual_seed(0)
     model = build_random_model(config, 0).train()
     runs = len(model.patch_token_starts(0, config.trajectory_frame))
@@ -69,17 +77,23 @@ def run_variant(config: OasisConfig, train: PointingSamples, test: PointingSampl
         if step % every == 0 or step == steps:
             hits, errors, spread = evaluate(model, config, test, mean, std)
             model.train()
-            print(f"  step {step:5d}  nearest-is-named {hits:.2f}  error {100 * errors:.1f} cm (scene mean "
-                  f"{100 * spread:.1f} cm)  {time.perf_counter() - started:.0f} s", flush=True)  # fmt: skip
+            print(
+                f"  step {step:5d}  nearest-is-named {hits:.2f}  error {100 * errors:.1f} cm (scene mean "
+                f"{100 * spread:.1f} cm)  {time.perf_counter() - started:.0f} s",
+                flush=True,
+            )
 
 
 @torch.no_grad()
-def evaluate(model: torch.nn.Module, config: OasisConfig, test: PointingSamples, mean: torch.Tensor,
-             std: torch.Tensor) -> tuple[float, float, float]:  # fmt: skip
+def evaluate(
+    model: torch.nn.Module, config: OasisConfig, test: PointingSamples, mean: torch.Tensor, std: torch.Tensor
+) -> tuple[float, float, float]:
     model.eval()
     rows = list(range(len(test)))
-    predicted = torch.cat([model(*model_inputs(config, test, rows[k : k + 64], 0)).trajectory[:, 0, :3]
-                           for k in range(0, len(rows), 64)]) * std + mean  # fmt: skip
+    batches = [
+        model(*model_inputs(config, test, rows[k : k + 64], 0)).trajectory[:, 0, :3] for k in range(0, len(rows), 64)
+    ]
+    predicted = torch.cat(batches) * std + mean
     hits, error = pointing.nearest_is_named(predicted, test)
     middles = np.array([blocks.mean(axis=0) for blocks in test.blocks])
     spread = np.linalg.norm(middles - test.named.numpy(), axis=1).mean()
@@ -112,8 +126,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--variants: {variant!r} is not plain or film, optionally +locate and +patch")
         config = base.replace(instruction_film="film" in parts)
         print(f"{variant} (instruction_film {config.instruction_film}):", flush=True)
-        run_variant(config, train, test, args.steps, args.locate if "locate" in parts else 0, args.every, args.lr,
-                    "patch" in parts)  # fmt: skip
+        locate = args.locate if "locate" in parts else 0
+        run_variant(config, train, test, args.steps, locate, args.every, args.lr, "patch" in parts)
     return 0
 
 
