@@ -60,8 +60,14 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 class OasisWithoutTrajectory(OASIS):
     """The paper's *w/o Traj.* ablation: no trajectory supervision; the decoder cross-attends to [h3D, state]."""
 
-    def forward(self, vlm_pixels: torch.Tensor, depth_pixels: torch.Tensor, input_ids: torch.Tensor,
-                attention_mask: torch.Tensor | None, state: torch.Tensor) -> OasisOutput:  # fmt: skip
+    def forward(
+        self,
+        vlm_pixels: torch.Tensor,
+        depth_pixels: torch.Tensor,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None,
+        state: torch.Tensor,
+    ) -> OasisOutput:
         h3d, keep = self.encode(vlm_pixels, depth_pixels, input_ids, attention_mask)
         offset = self.instruction_offset(h3d, keep, input_ids.shape[1])
         state_token = self.decoder.state_proj(state.to(h3d.dtype))[:, None]
@@ -115,8 +121,17 @@ class TrainResult:
     def policy(self, device: str = "cpu") -> Policy:
         """Serve the trained model in-process (in float32)."""
         tokenizer = tokenizer_from_json(self.tokenizer_json)
-        return Policy(self.model, self.config, tokenizer, self.normalization, self.action_space, self.cameras,
-                      name=self.config.name, device=device, dtype="float32")  # fmt: skip
+        return Policy(
+            model=self.model,
+            config=self.config,
+            tokenizer=tokenizer,
+            normalization=self.normalization,
+            action_space=self.action_space,
+            cameras=self.cameras,
+            name=self.config.name,
+            device=device,
+            dtype="float32",
+        )
 
 
 def distributed() -> tuple[int, int, int]:
@@ -202,27 +217,48 @@ class Run:
     history: list[tuple[int, float, float, float]]  # (step, total, trajectory, actions), resumed with the state
 
     def batch_maker(self, data: DemonstrationDataset) -> BatchMaker:
-        return BatchMaker(data, self.config, self.tokenizer, self.normalization, self.dataset_cameras, self.device,
-                          self.cfg.shift_pixels)  # fmt: skip
+        return BatchMaker(
+            dataset=data,
+            config=self.config,
+            tokenizer=self.tokenizer,
+            normalization=self.normalization,
+            cameras=self.dataset_cameras,
+            device=self.device,
+            shift_pixels=self.cfg.shift_pixels,
+        )
 
     def index_batches(self, data: DemonstrationDataset, first: int):  # type: ignore[no-untyped-def]
-        sampler = DistributedSampler(data, num_replicas=self.world, rank=self.rank, shuffle=True, seed=self.cfg.seed,
-                                     drop_last=True)  # fmt: skip
+        sampler = DistributedSampler(
+            data, num_replicas=self.world, rank=self.rank, shuffle=True, seed=self.cfg.seed, drop_last=True
+        )
         return _batches(sampler, process_batch(self.cfg.batch_size), first)
 
 
-def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True,
-          stages: Sequence[Stage] = ()) -> TrainResult:  # fmt: skip
+def train(
+    cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True, stages: Sequence[Stage] = ()
+) -> TrainResult:
     """Run (or resume) training and export the final checkpoint to ``cfg.out``. ``stages`` run first (not on a
     resume); a config with ``pointing_steps`` needs the mock recipe's (``mock_recipe.stage.stages(cfg)``)."""
     started = time.perf_counter()
     if cfg.pointing_steps and not stages:
-        raise ValueError("train config: pointing_steps asks for the mock recipe's pointing stage: pass "
-                         "stages=oasis_server.train.mock_recipe.stage.stages(cfg) to train()")  # fmt: skip
+        raise ValueError(
+            "train config: pointing_steps asks for the mock recipe's pointing stage: pass "
+            "stages=oasis_server.train.mock_recipe.stage.stages(cfg) to train()"
+        )
     run = prepare(cfg, stages)
     if stages and not cfg.resume:
-        ctx = StageContext(cfg, run.net, run.config, run.tokenizer, run.normalization, run.dataset, run.device,
-                           run.rank, stream, progress)  # fmt: skip
+        ctx = StageContext(
+            cfg=cfg,
+            net=run.net,
+            config=run.config,
+            tokenizer=run.tokenizer,
+            normalization=run.normalization,
+            dataset=run.dataset,
+            device=run.device,
+            rank=run.rank,
+            stream=stream,
+            progress=progress,
+        )
         for stage in stages:
             stage.run(ctx)
         if run.rank == 0:
@@ -237,15 +273,33 @@ def train(cfg: TrainConfig, stream: TextIO = sys.stderr, progress: bool = True,
     out: Path | None = None
     if run.rank == 0 and cfg.variant == "oasis":
         # The ablation's forward is not OASIS's, so a checkpoint of it would be served wrongly: it stays in memory.
-        out = save_checkpoint(cfg.out, run.model, run.config, tokenizer_json=run.tokenizer_json,
-                              normalization=run.normalization, action_space=action_space, cameras=cameras,
-                              train=provenance(run, losses, time.perf_counter() - started))  # fmt: skip
+        out = save_checkpoint(
+            cfg.out,
+            run.model,
+            run.config,
+            tokenizer_json=run.tokenizer_json,
+            normalization=run.normalization,
+            action_space=action_space,
+            cameras=cameras,
+            train=provenance(run, losses, time.perf_counter() - started),
+        )
     if run.world > 1:
         dist.barrier()
         dist.destroy_process_group()
     wall = time.perf_counter() - started
-    return TrainResult(out, cfg.steps, losses[-1] if losses else float("nan"), wall, run.history, run.model,
-                       run.config, run.tokenizer_json, run.normalization, action_space, cameras)  # fmt: skip
+    return TrainResult(
+        out=out,
+        steps=cfg.steps,
+        final_loss=losses[-1] if losses else float("nan"),
+        wall_s=wall,
+        history=run.history,
+        model=run.model,
+        config=run.config,
+        tokenizer_json=run.tokenizer_json,
+        normalization=run.normalization,
+        action_space=action_space,
+        cameras=cameras,
+    )
 
 
 def prepare(cfg: TrainConfig, stages: Sequence[Stage] = ()) -> Run:
@@ -282,11 +336,26 @@ def prepare(cfg: TrainConfig, stages: Sequence[Stage] = ()) -> Run:
         net = nn.parallel.DistributedDataParallel(
             model, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True
         )
-    return Run(cfg=cfg, rank=rank, world=world, device=device, model=model, net=net, config=config,
-               tokenizer_json=tokenizer_json, tokenizer=tokenizer_from_json(tokenizer_json),
-               normalization=normalization, dataset=dataset, dataset_cameras=dataset_cameras, pretrain=pretrain,
-               lora=lora, optimizer=optimizer, trainable=trainable, start_step=start_step,
-               history=history)  # type: ignore[arg-type]  # fmt: skip
+    return Run(
+        cfg=cfg,
+        rank=rank,
+        world=world,
+        device=device,
+        model=model,
+        net=net,
+        config=config,
+        tokenizer_json=tokenizer_json,
+        tokenizer=tokenizer_from_json(tokenizer_json),
+        normalization=normalization,
+        dataset=dataset,
+        dataset_cameras=dataset_cameras,
+        pretrain=pretrain,
+        lora=lora,
+        optimizer=optimizer,
+        trainable=trainable,
+        start_step=start_step,
+        history=history,  # type: ignore[arg-type]
+    )
 
 
 def initial_model(cfg: TrainConfig) -> tuple[OASIS, OasisConfig, str | None, dict[str, Any] | None]:
@@ -302,8 +371,8 @@ def initial_model(cfg: TrainConfig) -> tuple[OASIS, OasisConfig, str | None, dic
     model.requires_grad_(True)
     model.depth.requires_grad_(not loaded.config.depth.frozen)
     wrapped = apply_lora(model.vlm, cfg.lora_rank, cfg.lora_alpha)  # freezes the VLM's own weights
-    return model, loaded.config, loaded.tokenizer_json, {"rank": cfg.lora_rank, "alpha": cfg.lora_alpha,
-                                                         "wrapped": wrapped}  # fmt: skip
+    lora = {"rank": cfg.lora_rank, "alpha": cfg.lora_alpha, "wrapped": wrapped}
+    return model, loaded.config, loaded.tokenizer_json, lora
 
 
 def adamw(model: nn.Module, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, list[nn.Parameter]]:
@@ -313,8 +382,9 @@ def adamw(model: nn.Module, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, li
     no_decay = [p for p in trainable if p.ndim < 2]  # norms, biases, queries' scales: AdamW convention
     optimizer = torch.optim.AdamW(
         [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=cfg.lr, betas=(0.9, 0.95),
-    )  # fmt: skip
+        lr=cfg.lr,
+        betas=(0.9, 0.95),
+    )
     return optimizer, trainable
 
 
@@ -334,8 +404,16 @@ def fit(run: Run, stream: TextIO, progress: bool) -> list[float]:
     if run.pretrain is not None:
         make_pretrain_batch = run.batch_maker(run.pretrain)
         pretrain_batches = run.index_batches(run.pretrain, min(run.start_step, cfg.pretrain_steps))
-    bar = tqdm(total=cfg.steps, initial=run.start_step, desc="train", unit="step", file=stream, mininterval=2.0,
-               disable=not progress or run.rank != 0, dynamic_ncols=True)  # fmt: skip
+    bar = tqdm(
+        total=cfg.steps,
+        initial=run.start_step,
+        desc="train",
+        unit="step",
+        file=stream,
+        mininterval=2.0,
+        disable=not progress or run.rank != 0,
+        dynamic_ncols=True,
+    )
     losses: list[float] = []
     for step in range(run.start_step, cfg.steps):
         for group in run.optimizer.param_groups:
@@ -351,8 +429,13 @@ def fit(run: Run, stream: TextIO, progress: bool) -> list[float]:
         run.history.append((step + 1, losses[-1], float(parts.trajectory.detach()), float(parts.actions.detach())))
         bar.update(1)
         if step % 10 == 0 or step + 1 == cfg.steps:
-            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", traj=f"{run.history[-1][2]:.3f}",
-                            act=f"{run.history[-1][3]:.3f}", lr=f"{lr_at(step, cfg):.2e}", refresh=False)  # fmt: skip
+            bar.set_postfix(
+                loss=f"{np.mean(losses[-50:]):.4f}",
+                traj=f"{run.history[-1][2]:.3f}",
+                act=f"{run.history[-1][3]:.3f}",
+                lr=f"{lr_at(step, cfg):.2e}",
+                refresh=False,
+            )
         if run.rank == 0 and cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps:
             save_train_state(cfg, step + 1, run.model, run.optimizer, {"history": run.history})
     bar.close()
