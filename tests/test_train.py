@@ -57,8 +57,10 @@ def _states(length: int, phase: float) -> np.ndarray:
 
 
 def _cameras() -> list[CameraConfig]:
-    return [CameraConfig("cam_high", 28, 28, [[30, 0, 14], [0, 30, 14], [0, 0, 1]], _extrinsic().tolist()),
-            CameraConfig("cam_wrist", 28, 28, [[20, 0, 14], [0, 20, 14], [0, 0, 1]])]  # fmt: skip
+    return [
+        CameraConfig("cam_high", 28, 28, [[30, 0, 14], [0, 30, 14], [0, 0, 1]], _extrinsic().tolist()),
+        CameraConfig("cam_wrist", 28, 28, [[20, 0, 14], [0, 20, 14], [0, 0, 1]]),
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -89,8 +91,9 @@ def tiny_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _expected_targets(states: np.ndarray, commanded: np.ndarray, f: int, horizon: int, frame: str,
-                      source: str) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def _expected_targets(
+    states: np.ndarray, commanded: np.ndarray, f: int, horizon: int, frame: str, source: str
+) -> tuple[np.ndarray, np.ndarray]:
     """The sample at frame f built by hand, one pose at a time."""
     last = len(states) - 1
     poses = [se3.pose_to_matrix(states[min(f + h, last), :6]) for h in range(horizon + 1)]
@@ -203,8 +206,16 @@ def test_trajectory_scale_is_the_targets_spread_per_dim_with_a_floor() -> None:
 
 
 def _config(dataset: Path, model_config: Path, out: Path, **kw: object) -> TrainConfig:
-    base = dict(dataset=str(dataset), model_config=str(model_config), out=str(out), batch_size=4, lr=1e-3,
-                warmup_steps=2, save_every=2, threads=1)  # fmt: skip
+    base = dict(
+        dataset=str(dataset),
+        model_config=str(model_config),
+        out=str(out),
+        batch_size=4,
+        lr=1e-3,
+        warmup_steps=2,
+        save_every=2,
+        threads=1,
+    )
     return TrainConfig(**{**base, **kw})  # type: ignore[arg-type]
 
 
@@ -223,15 +234,24 @@ def test_training_exports_a_checkpoint_the_policy_serves(
     assert np.allclose(ckpt.cameras["intrinsics"]["cam_high"], [[30, 0, 14], [0, 30, 14], [0, 0, 1]])  # already 28 px
     stats = DemonstrationDataset(synthetic_dataset).normalization_stats()
     assert np.allclose(ckpt.normalization.action_q99, stats["action"]["q99"])
-    policy = Policy(ckpt.model, ckpt.config, tokenizer_from_json(ckpt.tokenizer_json), ckpt.normalization,
-                    ckpt.action_space, ckpt.cameras, device="cpu", dtype="float32")  # fmt: skip
+    policy = Policy(
+        model=ckpt.model,
+        config=ckpt.config,
+        tokenizer=tokenizer_from_json(ckpt.tokenizer_json),
+        normalization=ckpt.normalization,
+        action_space=ckpt.action_space,
+        cameras=ckpt.cameras,
+        device="cpu",
+        dtype="float32",
+    )
     obs = Observation({c: np.zeros((64, 48, 3), np.uint8) for c in CAMERAS}, np.zeros(7, np.float32), "stack it")
     out_chunk = policy.infer([obs])[0]
     assert out_chunk.actions.shape == (8, 7) and np.all(np.isfinite(out_chunk.targets))
     # Training batches are what the Policy feeds the model for the same frame (images, prompt, state).
     ds = DemonstrationDataset(synthetic_dataset)
-    maker = trainer.BatchMaker(ds, ckpt.config, tokenizer_from_json(ckpt.tokenizer_json), ckpt.normalization,
-                               CAMERAS, torch.device("cpu"))  # fmt: skip
+    maker = trainer.BatchMaker(
+        ds, ckpt.config, tokenizer_from_json(ckpt.tokenizer_json), ckpt.normalization, CAMERAS, torch.device("cpu")
+    )
     with torch.no_grad():
         trained_view = ckpt.model(*maker([3])["inputs"]).actions[0].numpy()
     sample = ds[3]
@@ -365,8 +385,13 @@ def test_without_trajectory_the_decoder_reads_h3d_and_the_predictor_is_unused(ti
     assert isinstance(ablated, OasisWithoutTrajectory)
     assert all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(), ablated.state_dict().values()))
     b, s = 2, config.image_size
-    inputs = (torch.randn(b, 2, 6, s, s), torch.randn(b, 2, 3, s, s), torch.randint(0, 250, (b, 12)), None,
-              torch.randn(b, 7))  # fmt: skip
+    inputs = (
+        torch.randn(b, 2, 6, s, s),
+        torch.randn(b, 2, 3, s, s),
+        torch.randint(0, 250, (b, 12)),
+        None,
+        torch.randn(b, 7),
+    )
     out = ablated.train()(*inputs)
     assert out.actions.shape == (b, 8, 7) and torch.equal(out.trajectory, torch.zeros(b, 8, 6))
     out.actions.sum().backward()
@@ -391,16 +416,26 @@ def test_evaluator_tells_the_expert_from_a_policy_that_never_moves() -> None:
 
 
 def test_oasis_train_cli_records_trains_and_resumes(tmp_path: Path, tiny_config: Path) -> None:
-    recipe = {"dataset": str(tmp_path / "demos"), "model_config": str(tiny_config), "batch_size": 4,
-              "warmup_steps": 1, "save_every": 2, "threads": 1,
-              "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 77,
-                         "image_size": 28}}  # fmt: skip
+    recipe = {
+        "dataset": str(tmp_path / "demos"),
+        "model_config": str(tiny_config),
+        "batch_size": 4,
+        "warmup_steps": 1,
+        "save_every": 2,
+        "threads": 1,
+        "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 77, "image_size": 28},
+    }
     (tmp_path / "recipe.yaml").write_text(yaml.safe_dump(recipe))
     out = tmp_path / "m.safetensors"
     exe = Path(sys.executable).with_name("oasis-train")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    first = subprocess.run([str(exe), "--recipe", str(tmp_path / "recipe.yaml"), "--out", str(out), "--steps", "2"],
-                           capture_output=True, text=True, timeout=180, env=env)  # fmt: skip
+    first = subprocess.run(
+        [str(exe), "--recipe", str(tmp_path / "recipe.yaml"), "--out", str(out), "--steps", "2"],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env=env,
+    )
     assert first.returncode == 0, first.stderr
     assert f"wrote {out} (2 steps" in first.stdout
     info = json.loads((tmp_path / "demos/meta/info.json").read_text())
@@ -419,9 +454,18 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(
 ) -> None:
     from oasis_server.train.recipe import load_recipe, prepare_dataset
 
-    recipe = {"dataset": str(tmp_path / "demos"), "model_config": "c.yaml", "out": "m.safetensors",
-              "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 77,
-                         "image_size": 28, "tasks_per_scene": 2}}  # fmt: skip
+    recipe = {
+        "dataset": str(tmp_path / "demos"),
+        "model_config": "c.yaml",
+        "out": "m.safetensors",
+        "record": {
+            "robot": str(REPO / "configs/robot/mock.yaml"),
+            "episodes": 2,
+            "seed": 77,
+            "image_size": 28,
+            "tasks_per_scene": 2,
+        },
+    }
     path = tmp_path / "recipe.yaml"
     path.write_text(yaml.safe_dump(recipe))
     cfg, record, pretrain_record = load_recipe(str(path), {})
@@ -471,11 +515,13 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(
     assert train_main(["--recipe", str(path), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "recorded at 10 fps" in err
-    for key, value, message in [("tasks_per_scene", 0, "tasks_per_scene must be at least 1, got 0"),
-                                ("noise_m", -0.01, "noise_m must be zero or positive"),
-                                ("hover_noise_m", -0.01, "hover_noise_m must be zero or positive"),
-                                ("episodes", 0, "episodes must be at least 1"),
-                                ("family_weights", [2], "family_weights must be a mapping")]:  # fmt: skip
+    for key, value, message in [
+        ("tasks_per_scene", 0, "tasks_per_scene must be at least 1, got 0"),
+        ("noise_m", -0.01, "noise_m must be zero or positive"),
+        ("hover_noise_m", -0.01, "hover_noise_m must be zero or positive"),
+        ("episodes", 0, "episodes must be at least 1"),
+        ("family_weights", [2], "family_weights must be a mapping"),
+    ]:
         path.write_text(yaml.safe_dump({**recipe, "record": {**recipe["record"], key: value}}))
         with pytest.raises(ValueError, match=f"recipe.yaml: record: {message}"):
             load_recipe(str(path), {})
@@ -484,12 +530,24 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(
 def test_recipe_pretrain_block_records_its_own_dataset_first(tmp_path: Path) -> None:
     from oasis_server.train.recipe import load_recipe, prepare_datasets
 
-    recipe = {"dataset": str(tmp_path / "suite"), "model_config": "c.yaml", "out": "m.safetensors", "steps": 10,
-              "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 1, "seed": 5, "image_size": 28},
-              "pretrain": {"dataset": str(tmp_path / "one"), "steps": 4,
-                           "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 2, "seed": 9,
-                                      "image_size": 28, "adapter": {"blocks_per_scene": [1, 1],
-                                                                    "families": ["put_in_bowl", "push"]}}}}  # fmt: skip
+    recipe = {
+        "dataset": str(tmp_path / "suite"),
+        "model_config": "c.yaml",
+        "out": "m.safetensors",
+        "steps": 10,
+        "record": {"robot": str(REPO / "configs/robot/mock.yaml"), "episodes": 1, "seed": 5, "image_size": 28},
+        "pretrain": {
+            "dataset": str(tmp_path / "one"),
+            "steps": 4,
+            "record": {
+                "robot": str(REPO / "configs/robot/mock.yaml"),
+                "episodes": 2,
+                "seed": 9,
+                "image_size": 28,
+                "adapter": {"blocks_per_scene": [1, 1], "families": ["put_in_bowl", "push"]},
+            },
+        },
+    }
     path = tmp_path / "recipe.yaml"
     path.write_text(yaml.safe_dump(recipe))
     cfg, record, pretrain_record = load_recipe(str(path), {})
@@ -524,10 +582,16 @@ def test_a_recipe_under_torchrun_records_once_and_trains_on_both_ranks(tiny_conf
     path = tmp_path / "recipe.yaml"
     path.write_text(yaml.safe_dump(recipe))
     torchrun = Path(sys.executable).with_name("torchrun")
-    result = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", "--no-python",
-                             str(Path(sys.executable).with_name("oasis-train")), "--recipe", str(path), "--quiet"],
-                            capture_output=True, text=True, timeout=300, cwd=tmp_path,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    oasis_train = Path(sys.executable).with_name("oasis-train")
+    flags = ["--standalone", "--nproc_per_node", "2", "--no-python"]
+    result = subprocess.run(
+        [str(torchrun), *flags, str(oasis_train), "--recipe", str(path), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.count("wrote ") == 1  # rank 0 writes the checkpoint
     assert DemonstrationDataset(tmp_path / "demos", load_images=False).episode_seeds() == [5, 6]  # recorded once
@@ -538,10 +602,11 @@ def test_ctrl_c_stops_oasis_train_with_a_resume_hint(
     synthetic_dataset: Path, tiny_config: Path, tmp_path: Path
 ) -> None:
     exe = Path(sys.executable).with_name("oasis-train")
-    cmd = [str(exe), "--dataset", str(synthetic_dataset), "--config", str(tiny_config), "--out",
-           str(tmp_path / "m.safetensors"), "--steps", "100000", "--batch-size", "2", "--threads", "1"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    flags = ["--out", str(tmp_path / "m.safetensors"), "--steps", "100000", "--batch-size", "2", "--threads", "1"]
+    cmd = [str(exe), "--dataset", str(synthetic_dataset), "--config", str(tiny_config), *flags]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
     try:
         assert proc.stderr is not None
         seen = ""
@@ -654,8 +719,9 @@ def test_carry_frames_hold_the_block_to_stack_and_name_the_one_to_stack_it_on(ti
     assert len(carried) == len(seeds) and len(samples) == len(first_frames) + len(seeds)  # one per scene
     assert torch.equal(samples.subset(torch.nonzero(~samples.carrying).flatten().tolist()).named, first_frames.named)
     for seed, row in zip(seeds, carried):
-        asked = MockTask.from_instruction(re.search(r"stack the \w+ block on the \w+ block",
-                                                    words.decode(samples.prompts[row]))[0])  # fmt: skip
+        asked = MockTask.from_instruction(
+            re.search(r"stack the \w+ block on the \w+ block", words.decode(samples.prompts[row]))[0]
+        )
         assert asked.family == "stack"
         robot.reset(task="put_in_bowl", seed=seed)
         base_from_camera = robot.camera_pose("cam_high")
@@ -703,8 +769,9 @@ def test_pointing_loss_pulls_the_trajectory_to_the_named_block(tiny_config: Path
     rows, scale = list(range(len(samples))), torch.full((3,), 0.1)
     losses = []
     for _ in range(30):
-        loss = pointing.pointing_loss(model(*pointing.model_inputs(config, samples, rows, 0)).trajectory,
-                                      samples.named[rows], scale)  # fmt: skip
+        loss = pointing.pointing_loss(
+            model(*pointing.model_inputs(config, samples, rows, 0)).trajectory, samples.named[rows], scale
+        )
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -721,8 +788,9 @@ def test_the_dense_term_scores_the_named_blocks_patch_highest(tiny_config: Path)
 
     config = OasisConfig.from_yaml(tiny_config)
     words = build_word_tokenizer(pointing.prompts(), config.prompt)
-    samples = pointing.render_samples(_mock_robot(), config, words, lambda state: state, range(3, 9),
-                                      carry_frames=False)  # fmt: skip
+    samples = pointing.render_samples(
+        _mock_robot(), config, words, lambda state: state, range(3, 9), carry_frames=False
+    )
     # One sample per scene, so each frame has one answer (telling a scene's blocks apart needs FiLM and more steps).
     rows = [i for i in range(len(samples)) if i == 0 or not np.array_equal(samples.blocks[i], samples.blocks[i - 1])]
     targets = samples.named_patch[rows]
@@ -775,13 +843,15 @@ def test_a_pointing_stage_comes_first_and_a_resume_after_it_does_not_repeat_it(
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_train_config_and_recipe_name_a_bad_pointing_stage(synthetic_dataset: Path, tiny_config: Path,
-                                                           tmp_path: Path) -> None:  # fmt: skip
+def test_train_config_and_recipe_name_a_bad_pointing_stage(
+    synthetic_dataset: Path, tiny_config: Path, tmp_path: Path
+) -> None:
     from oasis_server.train.recipe import load_recipe
 
     franka = str(REPO / "configs/robot/franka-fr3.yaml")
-    cfg = _config(synthetic_dataset, tiny_config, tmp_path / "m.safetensors", steps=2, pointing_robot=franka,
-                  pointing_steps=1)  # fmt: skip
+    cfg = _config(
+        synthetic_dataset, tiny_config, tmp_path / "m.safetensors", steps=2, pointing_robot=franka, pointing_steps=1
+    )
     with pytest.raises(ValueError, match="pointing_robot must be a mock robot config, got robot 'franka'"):
         train(cfg, progress=False, stages=stages(cfg))
 
@@ -791,8 +861,13 @@ def test_train_config_and_recipe_name_a_bad_pointing_stage(synthetic_dataset: Pa
         TrainConfig(dataset="d", model_config="c", out="o", pointing_robot="r", pointing_steps=2, variant="no_traj")
     with pytest.raises(ValueError, match="pointing_scenes >= 1"):
         TrainConfig(dataset="d", model_config="c", out="o", pointing_robot="r", pointing_steps=2, pointing_scenes=0)
-    recipe = {"dataset": "d", "model_config": "c", "out": "o", "steps": 10,
-              "pointing": {"robot": "configs/robot/mock.yaml", "steps": 4, "scenes": 30}}  # fmt: skip
+    recipe = {
+        "dataset": "d",
+        "model_config": "c",
+        "out": "o",
+        "steps": 10,
+        "pointing": {"robot": "configs/robot/mock.yaml", "steps": 4, "scenes": 30},
+    }
     path = tmp_path / "recipe.yaml"
     path.write_text(yaml.safe_dump(recipe))
     cfg = load_recipe(str(path), {})[0]
@@ -833,8 +908,10 @@ def test_pointing_until_ends_the_stage_once_held_out_scenes_are_pointed_at_that_
 def test_the_pointing_stage_is_the_mock_recipes_plugged_into_the_trainer_not_part_of_it(
     synthetic_dataset: Path, tiny_config: Path, tmp_path: Path
 ) -> None:
-    cfg = _config(synthetic_dataset, tiny_config, tmp_path / "m.safetensors", steps=2,
-                  pointing_robot=str(REPO / "configs/robot/mock.yaml"), pointing_steps=1)  # fmt: skip
+    mock = str(REPO / "configs/robot/mock.yaml")
+    cfg = _config(
+        synthetic_dataset, tiny_config, tmp_path / "m.safetensors", steps=2, pointing_robot=mock, pointing_steps=1
+    )
     with pytest.raises(ValueError, match="pointing_steps asks for the mock recipe's pointing stage: pass stages="):
         train(cfg, progress=False)  # a config that asks for the stage does not silently train without it
     assert stages(cfg.replace(pointing_steps=0, pointing_robot=None)) == []
@@ -876,8 +953,8 @@ def test_oasis_train_feeds_the_model_dataset_cameras_of_other_names_through_came
     (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(data))
     (tmp_path / "extrinsic.json").write_text(json.dumps({"extrinsic": _extrinsic().tolist()}))
     out = tmp_path / "m.safetensors"
-    base = ["--dataset", str(tmp_path / "ds"), "--config", str(tmp_path / "tiny.yaml"), "--out", str(out),
-            "--steps", "2", "--batch-size", "4", "--threads", "1", "--quiet"]  # fmt: skip
+    flags = ["--steps", "2", "--batch-size", "4", "--threads", "1", "--quiet"]
+    base = ["--dataset", str(tmp_path / "ds"), "--config", str(tmp_path / "tiny.yaml"), "--out", str(out), *flags]
 
     # Without the map the model's third_person is not in the dataset; the map written the wrong way round, and
     # no extrinsic for a dataset that has none: each one line, exit 2.
@@ -899,9 +976,14 @@ def test_oasis_train_feeds_the_model_dataset_cameras_of_other_names_through_came
         assert err.count("\n") == 1 and re.search(message, err), err
 
     exe = Path(sys.executable).with_name("oasis-train")
-    result = subprocess.run([str(exe), *base, "--camera-map", "third_person=front", "wrist=wrist", "--extrinsic",
-                             str(tmp_path / "extrinsic.json")], capture_output=True, text=True, timeout=180,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    mapped = ["--camera-map", "third_person=front", "wrist=wrist", "--extrinsic", str(tmp_path / "extrinsic.json")]
+    result = subprocess.run(
+        [str(exe), *base, *mapped],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     assert result.returncode == 0, result.stderr
     assert f"wrote {out} (2 steps" in result.stdout
     ckpt = load_checkpoint(out)
@@ -919,9 +1001,11 @@ def test_an_extrinsic_file_is_a_4x4_matrix_bare_or_under_extrinsic(tmp_path: Pat
     bare.write_text(json.dumps(_extrinsic().tolist()))
     keyed.write_text(json.dumps({"extrinsic": _extrinsic().tolist()}))
     assert np.allclose(load_extrinsic(bare), _extrinsic()) and np.allclose(load_extrinsic(keyed), _extrinsic())
-    for content, message in [({"pose": _extrinsic().tolist()}, "must be a 4x4 homogeneous matrix"),
-                             ([["a"] * 4] * 4, "must be a 4x4 homogeneous matrix"),
-                             (scaled.tolist(), "not a rotation matrix")]:  # fmt: skip
+    for content, message in [
+        ({"pose": _extrinsic().tolist()}, "must be a 4x4 homogeneous matrix"),
+        ([["a"] * 4] * 4, "must be a 4x4 homogeneous matrix"),
+        (scaled.tolist(), "not a rotation matrix"),
+    ]:
         bare.write_text(json.dumps(content))
         with pytest.raises(DatasetError, match=rf"bare.json: .*{message}"):
             load_extrinsic(bare)
@@ -947,8 +1031,13 @@ def test_oasis_train_names_a_wrong_typed_config_value_and_a_dataset_it_cannot_re
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
 
     def oasis_train(*args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([str(exe), "--out", str(tmp_path / "m.safetensors"), "--steps", "1", "--quiet", *args],
-                              capture_output=True, text=True, timeout=180, env=env)  # fmt: skip
+        return subprocess.run(
+            [str(exe), "--out", str(tmp_path / "m.safetensors"), "--steps", "1", "--quiet", *args],
+            capture_output=True,
+            text=True,
+            timeout=180,
+            env=env,
+        )
 
     result = oasis_train("--dataset", str(synthetic_dataset), "--config", str(tmp_path / "quoted.yaml"))
     _assert_one_line_error(result, "oasis-train", "quoted.yaml: featurizer.embed_dim: expected an integer, got '32'")
@@ -960,8 +1049,8 @@ def test_oasis_train_names_a_wrong_typed_config_value_and_a_dataset_it_cannot_re
     info["features"]["observation.state"]["names"] = [f"joint_{i}" for i in range(6)] + ["gripper"]
     (joints / "meta/info.json").write_text(json.dumps(info))
     # In-process from here on (the same entry point; one torch import per test is enough).
-    assert train_main(["--dataset", str(joints), "--config", str(REPO / "configs/model/oasis-tiny.yaml"),
-                       "--out", str(tmp_path / "m.safetensors"), "--quiet"]) == 2  # fmt: skip
+    config_and_out = ["--config", str(REPO / "configs/model/oasis-tiny.yaml"), "--out", str(tmp_path / "m.safetensors")]
+    assert train_main(["--dataset", str(joints), *config_and_out, "--quiet"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("oasis-train: error: "), err
     assert "joints/meta/info.json: observation.state names ['joint_0'" in err
@@ -969,13 +1058,16 @@ def test_oasis_train_names_a_wrong_typed_config_value_and_a_dataset_it_cannot_re
 
     # A recipe's values are checked the same way.
     recipe = tmp_path / "recipe.yaml"
-    for content, needle in [({"batch_size": "32"}, "recipe.yaml: batch_size: expected an integer, got '32'"),
-                            ({"record": {"robot": "mock.yaml", "episodes": "ten"}},
-                             "recipe.yaml: record.episodes: expected an integer, got 'ten'"),
-                            ({"camera_map": ["front"]}, "recipe.yaml: camera_map: expected a mapping, got ['front']"),
-                            ("lr: 3e-4\n", "recipe.yaml: lr: expected a number, got '3e-4' (YAML reads 3e-4 as "
-                                            "text: write 3.0e-4)"),
-                            ("steps: [1\n", "recipe.yaml: not valid YAML: ")]:  # fmt: skip
+    for content, needle in [
+        ({"batch_size": "32"}, "recipe.yaml: batch_size: expected an integer, got '32'"),
+        (
+            {"record": {"robot": "mock.yaml", "episodes": "ten"}},
+            "recipe.yaml: record.episodes: expected an integer, got 'ten'",
+        ),
+        ({"camera_map": ["front"]}, "recipe.yaml: camera_map: expected a mapping, got ['front']"),
+        ("lr: 3e-4\n", "recipe.yaml: lr: expected a number, got '3e-4' (YAML reads 3e-4 as text: write 3.0e-4)"),
+        ("steps: [1\n", "recipe.yaml: not valid YAML: "),
+    ]:
         recipe.write_text(content if isinstance(content, str) else yaml.safe_dump(content))
         argv = ["--recipe", str(recipe), "--dataset", "d", "--config", "c.yaml", "--out", "m.safetensors"]
         assert train_main(argv) == 2
@@ -983,7 +1075,6 @@ def test_oasis_train_names_a_wrong_typed_config_value_and_a_dataset_it_cannot_re
         assert err.count("\n") == 1 and err.startswith("oasis-train: error: ") and needle in err, err
     notes = tmp_path / "notes.safetensors"  # --init of a file that is not a checkpoint
     notes.write_text("not weights")
-    assert train_main(["--dataset", str(synthetic_dataset), "--config", str(REPO / "configs/model/oasis-tiny.yaml"),
-                       "--out", str(tmp_path / "m.safetensors"), "--init", str(notes), "--quiet"]) == 2  # fmt: skip
+    assert train_main(["--dataset", str(synthetic_dataset), *config_and_out, "--init", str(notes), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"oasis-train: error: {notes} is not a safetensors file: "), err
