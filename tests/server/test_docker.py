@@ -19,7 +19,7 @@ from pathlib import Path
 
 import yaml
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SERVER = REPO / "docker" / "server.Dockerfile"
 TORCH_PINS = REPO / "requirements-torch.txt"
 STARTUP_TIMEOUT_S = 120.0  # importing torch on a busy 2-core machine is slow

@@ -24,7 +24,7 @@ from oasis_server.tokenizer import (
     tokenizer_from_json,
 )
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "model"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "model"
 CAMERAS = ("third_person", "wrist")
 
 

@@ -26,7 +26,7 @@ from oasis_client.robots.kinova import (
 from oasis_client.safety import Safety
 from oasis_client.se3 import pose_to_matrix, rotation_angle
 
-CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "kinova-gen3.yaml"
+CONFIG_PATH = Path(__file__).resolve().parents[2] / "configs" / "robot" / "kinova-gen3.yaml"
 DT = 0.05  # the config's 20 Hz
 
 

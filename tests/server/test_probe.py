@@ -13,7 +13,7 @@ from oasis_server.checkpoint.random_init import init_checkpoint
 from oasis_server.policy import Policy
 from oasis_server.train.mock_recipe.probe import EXPERT, expert_end_point, format_probe, main, policy_end_point, probe
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _robot() -> MockRobot:

@@ -18,7 +18,7 @@ from oasis_client.sim.lerobot_writer import DatasetWriter
 from oasis_client.sim.robot import MockRobot
 from oasis_server.train.dataset import DatasetError, DemonstrationDataset
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 K = [[40.0, 0.0, 16.0], [0.0, 40.0, 12.0], [0.0, 0.0, 1.0]]
 
 

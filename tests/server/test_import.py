@@ -31,7 +31,7 @@ from oasis_server.checkpoint.upstream import (
 from oasis_server.model.config import IMAGENET_MEAN, IMAGENET_STD, OasisConfig
 from oasis_server.tokenizer import build_byte_tokenizer
 
-TINY_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "model" / "oasis-tiny.yaml"
+TINY_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "model" / "oasis-tiny.yaml"
 DINO_BF16 = {"mean": [0.484375, 0.455078125, 0.40625], "std": [0.228515625, 0.2236328125, 0.224609375]}
 
 

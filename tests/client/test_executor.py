@@ -513,7 +513,7 @@ def test_invalid_settings_are_refused_naming_the_setting():
 
 
 def test_stream_executor_drives_the_mock_robot_along_the_planned_path():
-    config = RobotConfig.from_yaml(Path(__file__).resolve().parents[1] / "configs" / "robot" / "mock.yaml")
+    config = RobotConfig.from_yaml(Path(__file__).resolve().parents[2] / "configs" / "robot" / "mock.yaml")
     clock = [0.0]
     robot = MockRobot(config, seed=0, clock=lambda: clock[0])
     ex = ChunkExecutor(config.control_hz, mode="stream", safety=Safety(config.safety))

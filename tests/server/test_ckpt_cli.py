@@ -14,7 +14,7 @@ import pytest
 
 from oasis_server.cli import ckpt_main
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TINY_CONFIG = REPO / "configs" / "model" / "oasis-tiny.yaml"
 
 

@@ -32,7 +32,7 @@ from oasis_client.sim.robot import MockRobot
 from oasis_client.streaming import StreamClient
 from oasis_client.viz import ExecutionViz, RerunSink
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MOCK_CONFIG = REPO / "configs" / "robot" / "mock.yaml"
 SERVER_CAMERAS = {"third_person": "cam_high", "wrist": "cam_wrist"}  # the tiny checkpoint's names <- the mock's
 DEADLINE_S = 30.0

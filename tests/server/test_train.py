@@ -36,7 +36,7 @@ from oasis_server.train.mock_recipe.stage import stages
 from oasis_server.train.state import train_state_paths
 from oasis_server.train.trainer import OasisWithoutTrajectory, build_model, lr_at, train
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CAMERAS = ["cam_high", "cam_wrist"]
 
 

@@ -37,7 +37,7 @@ from oasis_client.safety import Safety
 from oasis_client.se3 import pose_to_matrix, rotation_angle
 from oasis_client.streaming import StreamClient
 
-CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "franka-fr3.yaml"
+CONFIG_PATH = Path(__file__).resolve().parents[2] / "configs" / "robot" / "franka-fr3.yaml"
 SIM_PORTS = (1337, 1338)  # robot, gripper
 CONTROL_DT = 0.05
 OPEN_WIDTH = 0.08

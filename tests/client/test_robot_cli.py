@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from conftest import StreamLines
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 ROBOT_CLI = Path(sys.executable).with_name("oasis-robot")
 MOCK_CONFIG = REPO / "configs" / "robot" / "mock.yaml"
 FRANKA_CONFIG = REPO / "configs" / "robot" / "franka-fr3.yaml"

@@ -27,7 +27,7 @@ from oasis_server.model import oasis as oasis_module
 from oasis_server.model.config import OasisConfig
 from oasis_server.tokenizer import build_byte_tokenizer, prompt_ids
 
-TINY_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "model" / "oasis-tiny.yaml"
+TINY_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "model" / "oasis-tiny.yaml"
 
 
 @pytest.fixture(scope="module")

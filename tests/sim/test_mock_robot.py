@@ -27,7 +27,7 @@ from oasis_client.sim.scene import (
     sample_task,
 )
 
-CONFIG_PATH = Path(__file__).resolve().parents[1] / "configs" / "robot" / "mock.yaml"
+CONFIG_PATH = Path(__file__).resolve().parents[2] / "configs" / "robot" / "mock.yaml"
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from oasis_server.model.oasis import OASIS, OasisOutput
 from oasis_server.model.params import format_breakdown, param_breakdown
 from oasis_server.model.vlm import tower_tokens
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "model"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "model"
 B, V, T = 2, 2, 40  # batch, views, prompt length
 
 

@@ -20,7 +20,7 @@ import pytest
 from oasis_server import BUNDLED_CHECKPOINT, checkpoint_to_load
 from oasis_server.checkpoint.format import load_checkpoint
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 ROBOT_CLI = Path(sys.executable).with_name("oasis-robot")
 EPISODES = 12  # four of each task family
 UNSEEN_SEED = 7_000

@@ -17,7 +17,7 @@ from oasis_client.safety import Safety
 from oasis_client.sim.episodes import InProcessStream, run_expert, run_simulated, zero_action
 from oasis_client.sim.robot import MockRobot
 
-CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot" / "mock.yaml"
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "robot" / "mock.yaml"
 
 
 @pytest.fixture
