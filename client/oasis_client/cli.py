@@ -441,7 +441,11 @@ def record_command(args: argparse.Namespace) -> int:
             workers=args.workers,
             video=args.video,
         )
-    except (FileExistsError, ValueError, ImportError, RuntimeError) as e:  # RuntimeError: no MP4 writer here
+    except FileExistsError:
+        raise CliError(
+            f"--out {args.out} is not empty: choose a new directory (record never writes into one)"
+        ) from None
+    except (ValueError, ImportError, RuntimeError) as e:  # RuntimeError: no MP4 writer here
         raise CliError(str(e)) from None
     families = ", ".join(f"{name} {n}" for name, n in summary.per_family.items())
     print(

@@ -406,7 +406,8 @@ def test_record_writes_a_dataset_and_refuses_to_overwrite_it(tmp_path: Path) -> 
     info = json.loads((out / "meta" / "info.json").read_text())
     assert info["total_episodes"] == 1 and info["robot_type"] == "mock"
     again = run_cli("record", "--expert", "--out", str(out), "--episodes", "1", "--quiet")
-    assert_clean_error(again, r"is not empty")
+    assert_clean_error(again, r"--out .*demos is not empty: choose a new directory")
+    assert "overwrite=True" not in again.stderr  # the library's advice: the command has no such option
     assert_clean_error(run_cli("record", "--out", str(tmp_path / "other"), "--quiet"), r"record needs --expert")
     negative = run_cli("record", "--expert", "--out", str(tmp_path / "noisy"), "--noise", "-0.01", "--quiet")
     assert_clean_error(negative, r"--noise must be zero or positive")
