@@ -63,6 +63,29 @@ def test_the_client_never_imports_the_server_or_torch() -> None:
     assert not wrong, sorted(wrong)
 
 
+@pytest.mark.parametrize(
+    ("part", "never"),
+    [
+        ("oasis_server.server", ("oasis_server.train",)),
+        ("oasis_server.train", ("oasis_server.server",)),
+        ("oasis_server.checkpoint", ("oasis_server.policy", "oasis_server.server", "oasis_server.train")),
+        (
+            "oasis_server.model",
+            ("oasis_server.policy", "oasis_server.server", "oasis_server.train", "oasis_server.checkpoint"),
+        ),
+    ],
+)
+def test_inside_the_server_each_part_imports_only_what_is_below_it(part: str, never: tuple[str, ...]) -> None:
+    wrong = {
+        f"{name}: {used}"
+        for name, path in modules("oasis_server").items()
+        if name == part or name.startswith(part + ".")
+        for used in imports(path, top_level_only=False)
+        if used.startswith(never)
+    }
+    assert not wrong, sorted(wrong)
+
+
 def test_no_two_modules_import_each_other_at_load_time() -> None:
     graph = {
         name: {used for used in imports(path, top_level_only=True) if used in ALL and used != name}
