@@ -50,12 +50,16 @@ class Server:
     log: list[str]  # the server's log lines, drained by a thread so its pipe never fills
 
 
-def start_server(ckpt: str, args: argparse.Namespace, max_sessions: int) -> Server:
-    """``oasis-serve`` on a free loopback port; returns once its ready line is logged."""
+def launch_server(ckpt: str, args: argparse.Namespace, max_sessions: int) -> subprocess.Popen[str]:
+    """``oasis-serve`` on a free loopback port (several start at once: loading is the slow part)."""
     command = [sys.executable, "-c", SERVE, "--ckpt", ckpt, "--port", "0", "--device", args.device]
     command += ["--dtype", args.dtype, "--rate-hz", str(args.rate_hz), "--max-sessions", str(max(max_sessions, 8))]
     command += ["--threads", str(args.threads)]
-    proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+
+
+def wait_ready(proc: subprocess.Popen[str]) -> Server:
+    """Read the server's log until its ready line; a thread drains the rest so the pipe never fills."""
     assert proc.stderr is not None
     log: list[str] = []
     port = 0
@@ -69,9 +73,17 @@ def start_server(ckpt: str, args: argparse.Namespace, max_sessions: int) -> Serv
     raise RuntimeError(f"oasis-serve exited with {proc.wait()} before it was ready:\n{''.join(log[-20:])}")
 
 
-def stop_server(server: Server) -> None:
-    server.proc.terminate()
-    server.proc.wait(30)
+def measure(ckpt: str, args: argparse.Namespace, servers: int, robots_per_server: int) -> Run:
+    """Start ``servers`` oasis-serve processes, stream ``robots_per_server`` robots at each, stop them."""
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        procs = [launch_server(ckpt, args, robots_per_server) for _ in range(servers)]
+        return stream_fleet([wait_ready(proc) for proc in procs], robots_per_server, args)
+    finally:
+        for proc in procs:
+            proc.terminate()
+        for proc in procs:
+            proc.wait(30)
 
 
 def metrics(port: int) -> tuple[int, int]:
@@ -279,29 +291,12 @@ def main() -> int:
         print_header(args)
         runs: dict[int, Run] = {}
         for n in args.robots:
-            server = start_server(ckpt, args, n)
-            try:
-                runs[n] = stream_fleet([server], n, args)
-            finally:
-                stop_server(server)
+            runs[n] = measure(ckpt, args, servers=1, robots_per_server=n)
             print_row(runs[n], runs[1])
 
         for n in args.separate:
-            servers: list[Server] = []
-            try:
-                for _ in range(n):
-                    servers.append(start_server(ckpt, args, 1))
-                apart = stream_fleet(servers, 1, args)
-            finally:
-                for server in servers:
-                    stop_server(server)
-            if n not in runs:
-                server = start_server(ckpt, args, n)
-                try:
-                    runs[n] = stream_fleet([server], n, args)
-                finally:
-                    stop_server(server)
-            together = runs[n]
+            apart = measure(ckpt, args, servers=n, robots_per_server=1)
+            together = runs[n] if n in runs else measure(ckpt, args, servers=1, robots_per_server=n)
             print(
                 f"{n} robots: one server {together.total_hz:.1f} Hz total (batch "
                 f"{together.inferred / max(together.batches, 1):.2f}, server CPU {together.server_cpu:.2f}), "
