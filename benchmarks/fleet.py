@@ -214,6 +214,11 @@ def stream_fleet(servers: list[Server], robots_per_server: int, args: argparse.N
     )
 
 
+def cpu_ms(run: Run) -> float:
+    """The servers' CPU time per inference: what batching saves even where both keep up with the cameras."""
+    return run.server_cpu * run.seconds / max(run.inferred, 1) * 1e3
+
+
 def pct(values: np.ndarray, q: float) -> float:
     return float(np.percentile(values, q)) if values.size else float("nan")
 
@@ -299,10 +304,10 @@ def main() -> int:
             together = runs[n] if n in runs else measure(ckpt, args, servers=1, robots_per_server=n)
             print(
                 f"{n} robots: one server {together.total_hz:.1f} Hz total (batch "
-                f"{together.inferred / max(together.batches, 1):.2f}, server CPU {together.server_cpu:.2f}), "
-                f"{n} servers of one {apart.total_hz:.1f} Hz (server CPU {apart.server_cpu:.2f}, p99 latency "
-                f"{pct(apart.latency_ms, 99):.1f} against {pct(together.latency_ms, 99):.1f} ms): "
-                f"batched / separate = {together.total_hz / apart.total_hz:.2f}",
+                f"{together.inferred / max(together.batches, 1):.2f}, {cpu_ms(together):.1f} server CPU ms an "
+                f"inference, p99 latency {pct(together.latency_ms, 99):.1f} ms), {n} servers of one "
+                f"{apart.total_hz:.1f} Hz ({cpu_ms(apart):.1f} CPU ms an inference, p99 latency "
+                f"{pct(apart.latency_ms, 99):.1f} ms): batched / separate = {together.total_hz / apart.total_hz:.2f}",
                 flush=True,
             )
     return 0
