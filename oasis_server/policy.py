@@ -7,9 +7,11 @@ base-frame targets composed from the state.
 
 from __future__ import annotations
 
+import logging
+import sys
 import time
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from os import PathLike
 from typing import Any, Protocol
@@ -20,11 +22,14 @@ import torch.nn.functional as F
 from tokenizers import Tokenizer
 
 from oasis_client import se3
+from oasis_server.buckets import COMPILE_MODES, PROMPT_BUCKETS, batch_buckets, bucket
 from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.images import check_image
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
 from oasis_server.tokenizer import END_OF_TEXT, pad_prompts, prompt_ids, tokenizer_from_json
+
+log = logging.getLogger("oasis_server.policy")
 
 
 @dataclass
@@ -142,6 +147,25 @@ def _cast_parameters(model: torch.nn.Module, device: torch.device, dtype: torch.
         p.data = p.data.to(dtype)
 
 
+def resolve_compile(mode: str, device: torch.device) -> str | None:
+    """ "auto" = off on the CPU (compiling takes minutes there), "default" on CUDA (unmeasured: no cudagraphs,
+    which would be recorded per thread, and no autotuning, which multiplies the warm-up); "off" = None."""
+    if mode == "auto":
+        mode = "off" if device.type == "cpu" else "default"
+    if mode not in COMPILE_MODES:
+        raise ValueError(f"unknown compile mode {mode!r}; use one of auto, {', '.join(COMPILE_MODES)}")
+    return None if mode == "off" else mode
+
+
+def compiled_frames() -> int:
+    """Frames torch.compile (dynamo) has compiled in this process so far: a forward of a new shape adds one."""
+    if "torch._dynamo" not in sys.modules:  # never compiled; importing dynamo would stall /metrics a second
+        return 0
+    from torch._dynamo.utils import counters
+
+    return int(counters["frames"]["ok"])
+
+
 def _check_image(name: str, image: Any, index: int) -> np.ndarray:
     """The shared image check (oasis_server.images), its error naming the observation and the image."""
     try:
@@ -175,21 +199,42 @@ class Policy:
         dtype: str | torch.dtype = "auto",
         compile_mode: str | None = None,
         prompt_cache_size: int = 64,
+        max_batch: int = 8,
+        prompt_buckets: Sequence[int] = PROMPT_BUCKETS,
+        bucketed: bool | None = None,
     ) -> None:
         """Takes `model` over: it is moved to `device` and its parameters cast to `dtype`.
 
         `cameras` is the checkpoint's camera record ({names, trajectory_frame, extrinsics, intrinsics});
-        `compile_mode` (e.g. "max-autotune", "reduce-overhead") wraps the forward in torch.compile.
+        `compile_mode` (one of COMPILE_MODES; None = "off") wraps the forward in torch.compile. When `bucketed`
+        (default: when compiling) every forward has one of the shapes `warmup` compiles: prompts padded to the
+        template's length + one of `prompt_buckets` instruction tokens, batches to `batch_buckets(max_batch)`.
+        Eager skips the padding by default: there it only costs compute, for the same answers.
         """
         if model.config.to_dict() != config.to_dict():
             raise ValueError("Policy: the model was built from a different config than the one given")
+        if max_batch < 1 or not prompt_buckets or list(prompt_buckets) != sorted(set(prompt_buckets)):
+            raise ValueError(f"Policy: max_batch {max_batch} must be >= 1, prompt_buckets {prompt_buckets} ascending")
         self.config = config
         self.device = resolve_device(device)
         self.dtype = resolve_dtype(dtype, self.device)
         self.model = model.eval()
         _cast_parameters(self.model, self.device, self.dtype)
-        self._forward = torch.compile(self.model, mode=compile_mode) if compile_mode else self.model
         self.tokenizer = tokenizer
+        self.compile_mode = None if compile_mode == "off" else compile_mode
+        self.bucketed = self.compile_mode is not None if bucketed is None else bucketed
+        self._template = len(prompt_ids(tokenizer, "", config.prompt))  # the prompt's tokens around the instruction
+        self._instruction_buckets = tuple(prompt_buckets)
+        self.prompt_buckets = tuple(self._template + n for n in prompt_buckets)  # prompt lengths in tokens
+        self.batch_buckets = batch_buckets(max_batch)
+        self._beyond: set[tuple[int, int]] = set()  # shapes past the buckets seen so far
+        self._forward = self.model
+        if self.compile_mode is not None:
+            # Static shapes, a graph per bucket (dynamo's automatic dynamic shapes would recompile at the second
+            # shape seen); its recompile limit must hold them all, or past it dynamo runs the forward eagerly.
+            limit = len(self.prompt_buckets) * len(self.batch_buckets) + 8
+            torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, limit)
+            self._forward = torch.compile(self.model, mode=self.compile_mode, dynamic=False)
         self.normalization = normalization
         self.action_space = dict(
             action_space or {"frame": "ee", "rotation": "axis_angle", "gripper": {"open": 0.0, "close": 1.0}}
@@ -225,8 +270,11 @@ class Policy:
         device: str | torch.device = "auto",
         dtype: str | torch.dtype = "auto",
         compile_mode: str | None = None,
+        max_batch: int = 8,
+        prompt_buckets: Sequence[int] = PROMPT_BUCKETS,
     ) -> Policy:
-        """Load and validate a checkpoint (oasis_server.checkpoint.format), then serve it on `device` in `dtype`."""
+        """Load and validate a checkpoint (oasis_server.checkpoint.format), then serve it on `device` in `dtype`
+        (the other arguments as for `Policy`)."""
         resolved = resolve_device(device)
         ckpt = load_checkpoint(path, device=resolved)
         return cls(
@@ -241,6 +289,8 @@ class Policy:
             device=resolved,
             dtype=dtype,
             compile_mode=compile_mode,
+            max_batch=max_batch,
+            prompt_buckets=prompt_buckets,
         )
 
     @property
@@ -260,29 +310,41 @@ class Policy:
         return ids
 
     def warmup(self, iterations: int = 2) -> None:
-        """Run dummy frames so allocation, autotuning and compilation happen before serving."""
+        """Run dummy frames so allocation, autotuning and compilation happen before serving: when bucketed, each
+        (prompt bucket x batch bucket) shape `iterations` times, so nothing compiles once serving."""
         size = self.config.image_size
         dummy = Observation(
             images={c: np.zeros((size, size, 3), np.uint8) for c in self.config.cameras},
             state=np.zeros(self.config.heads.state_dim, np.float32),
             instruction="warm up",
         )
-        for _ in range(iterations):
-            self.infer([dummy])
+        ids = self.prompt(dummy.instruction)
+        shapes = [(b, n) for n in self.prompt_buckets for b in self.batch_buckets] if self.bucketed else [(1, len(ids))]
+        for batch, length in shapes:
+            prompt = (ids + [self._pad_id] * length)[:length]  # a prompt of the bucket's length: only shapes matter
+            started = time.perf_counter()
+            for _ in range(iterations):
+                self._infer([dummy] * batch, [prompt] * batch)
+            log.info("warm-up: batch %d, prompt %d tokens: %.1f s", batch, length, time.perf_counter() - started)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
 
     def infer(self, batch: list[Observation]) -> list[PolicyOutput]:
         """One forward pass for all of `batch`; timings are the batch's (shared by its items)."""
+        return self._infer(batch)
+
+    def _infer(self, batch: list[Observation], prompts: list[list[int]] | None = None) -> list[PolicyOutput]:
+        """`infer`, with `prompts` (token ids) in place of the instructions' where given (the warm-up's)."""
         if not batch:
             return []
         start = time.perf_counter()
         with torch.inference_mode():
-            inputs, states = self.preprocess(batch)
+            inputs, states = self.preprocess(batch, prompts)
             ready = time.perf_counter()
             out = self._forward(*inputs)
-            trajectory = out.trajectory.float().cpu().numpy()  # the copy waits for the device
-            actions = out.actions.float().cpu().numpy()
+            n = len(batch)  # the rows past it pad the batch to a bucket
+            trajectory = out.trajectory[:n].float().cpu().numpy()  # the copy waits for the device
+            actions = out.actions[:n].float().cpu().numpy()
         done = time.perf_counter()
         raw_actions, targets = self._postprocess(states, actions)
         end = time.perf_counter()
@@ -313,10 +375,14 @@ class Policy:
             states.append(state)
         return np.stack(states)
 
-    def preprocess(self, batch: list[Observation]) -> tuple[tuple[torch.Tensor | None, ...], np.ndarray]:
+    def preprocess(
+        self, batch: list[Observation], prompts: list[list[int]] | None = None
+    ) -> tuple[tuple[torch.Tensor | None, ...], np.ndarray]:
         """Validate and convert -> (OASIS.forward arguments on the device, raw states (B, 7)).
 
-        Raises ValueError naming the observation and the problem (missing camera, bad image or state).
+        When bucketed, the forward's batch is padded with copies of the last frame (their outputs are never read)
+        and the prompts to a bucket's length, always with a mask (None would be another graph). Raises ValueError
+        naming the observation and the problem (missing camera, bad image or state).
         """
         states = self._check_states(batch)
         size = self.config.image_size
@@ -331,13 +397,27 @@ class Policy:
             frames.append(
                 torch.stack([resize_image(_check_image(c, obs.images[c], i), size) for c in self.config.cameras])
             )
+        prompts = prompts or [self.prompt(obs.instruction) for obs in batch]
+        normed = np.stack([self.normalization.normalize_state(s) for s in states]).astype(np.float32)
+        length = None
+        if self.bucketed:
+            longest = max(map(len, prompts))
+            length = self._template + bucket(longest - self._template, self._instruction_buckets)
+            rows = bucket(len(batch), self.batch_buckets)
+            beyond = length > self.prompt_buckets[-1] or rows > self.batch_buckets[-1]
+            if self.compile_mode is not None and beyond and (rows, length) not in self._beyond:
+                self._beyond.add((rows, length))  # compiled once, so said once
+                log.warning("batch %d, prompt %d tokens: beyond the warmed-up buckets, compiling", rows, length)
+            extra = rows - len(batch)
+            frames, prompts = frames + frames[-1:] * extra, prompts + prompts[-1:] * extra
+            normed = np.concatenate([normed, np.repeat(normed[-1:], extra, axis=0)])
+
         pixels = torch.stack(frames).to(self.device, non_blocking=True).float().div_(255.0)  # (B, V, 3, S, S)
         vlm_pixels, depth_pixels = (x.to(self.dtype) for x in self._tower_inputs(pixels))
 
-        ids, mask = pad_prompts([self.prompt(obs.instruction) for obs in batch], self._pad_id)
+        ids, mask = pad_prompts(prompts, self._pad_id, length)
         attention_mask = None if mask is None else mask.to(self.device)
 
-        normed = np.stack([self.normalization.normalize_state(s) for s in states]).astype(np.float32)
         state = torch.from_numpy(normed).to(self.device, dtype=self.dtype)
         return (vlm_pixels, depth_pixels, ids.to(self.device), attention_mask, state), states
 

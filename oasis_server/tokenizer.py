@@ -102,13 +102,19 @@ def prompt_ids(tok: Tokenizer, instruction: str, style: str = "prismatic") -> li
     return ids
 
 
-def pad_prompts(prompts: list[list[int]], pad_id: int) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Right-pad token id lists -> ids (B, T) and the attention mask (B, T), or None when all have one length
-    (None keeps SDPA on its unmasked causal path)."""
+def pad_prompts(
+    prompts: list[list[int]], pad_id: int, length: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Right-pad token id lists to the longest (or to ``length``) -> ids (B, T) and the attention mask (B, T).
+    Without ``length`` the mask is None when all have one length (None keeps SDPA on its unmasked causal path);
+    with it there is always a mask, so a compiled forward sees one signature whatever the prompts."""
     longest = max(len(p) for p in prompts)
-    ids = torch.full((len(prompts), longest), pad_id, dtype=torch.long)
-    mask = torch.zeros((len(prompts), longest), dtype=torch.long)
+    if length is not None and length < longest:
+        raise ValueError(f"pad_prompts: a prompt of {longest} tokens does not fit length {length}")
+    width = longest if length is None else length
+    ids = torch.full((len(prompts), width), pad_id, dtype=torch.long)
+    mask = torch.zeros((len(prompts), width), dtype=torch.long)
     for row, p in enumerate(prompts):
         ids[row, : len(p)] = torch.tensor(p)
         mask[row, : len(p)] = 1
-    return ids, (mask if any(len(p) != longest for p in prompts) else None)
+    return ids, (mask if length is not None or any(len(p) != longest for p in prompts) else None)

@@ -10,16 +10,18 @@ import torch
 from PIL import Image
 
 from oasis_client import se3
+from oasis_server.buckets import batch_buckets, bucket
 from oasis_server.checkpoint.header import file_sha256
 from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.checkpoint.random_init import init_checkpoint
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
-from oasis_server.policy import Observation, Policy, PolicyLike, resize_image
+from oasis_server.policy import Observation, Policy, PolicyLike, resize_image, resolve_compile
 from oasis_server.tokenizer import (
     IM_START,
     PROMPT_TEMPLATE,
     build_byte_tokenizer,
+    pad_prompts,
     prompt_ids,
     tokenizer_from_json,
 )
@@ -270,3 +272,81 @@ def test_policy_refuses_a_model_built_from_another_config(cfg: OasisConfig) -> N
     other = OasisConfig.from_dict({**cfg.to_dict(), "name": "renamed"})
     with pytest.raises(ValueError, match="different config"):
         Policy(tiny_model(cfg), other, build_byte_tokenizer(), Normalization.identity(), device="cpu")
+
+
+# --- shape buckets (what a compiled forward needs; checked eagerly here, compiled in test_compile) -----------
+
+
+def test_bucket_sizes() -> None:
+    assert [batch_buckets(n) for n in (1, 2, 4, 6, 8)] == [(1,), (1, 2), (1, 2, 4), (1, 2, 4, 6), (1, 2, 4, 8)]
+    assert [bucket(n, (4, 8)) for n in (1, 4, 5, 8, 9, 17)] == [4, 4, 8, 8, 16, 24]
+    ids, mask = pad_prompts([[1, 2], [3, 4]], pad_id=0, length=4)  # equal lengths: a mask all the same
+    assert ids.tolist() == [[1, 2, 0, 0], [3, 4, 0, 0]] and mask.tolist() == [[1, 1, 0, 0], [1, 1, 0, 0]]
+    assert pad_prompts([[1, 2], [3, 4]], pad_id=0)[1] is None
+    with pytest.raises(ValueError, match="does not fit"):
+        pad_prompts([[1, 2, 3]], pad_id=0, length=2)
+
+
+def forward_shapes(pol: Policy) -> list[tuple[int, int, bool]]:
+    """Wrap the policy's forward to record each call's (batch, prompt length, has a mask)."""
+    seen: list[tuple[int, int, bool]] = []
+    forward = pol._forward
+
+    def spy(*inputs: torch.Tensor | None) -> object:
+        _, _, input_ids, attention_mask, _ = inputs
+        assert input_ids is not None
+        seen.append((*input_ids.shape, attention_mask is not None))
+        return forward(*inputs)
+
+    pol._forward = spy
+    return seen
+
+
+def test_buckets_pad_prompts_and_batches_and_the_answers_stay_the_same(cfg: OasisConfig) -> None:
+    plain = make_policy(cfg)
+    bucketed = make_policy(cfg, bucketed=True, max_batch=4, prompt_buckets=(16, 32))
+    template = len(plain.prompt(""))
+    assert bucketed.prompt_buckets == (template + 16, template + 32) and bucketed.batch_buckets == (1, 2, 4)
+    seen = forward_shapes(bucketed)
+    batch = [observation(20, instruction="stack"), observation(21, instruction="put the bowl on the plate ok")]
+    for frames in (batch[:1], batch, [*batch, observation(22)]):  # forwards of 1, 2 and 4 rows
+        for got, want in zip(bucketed.infer(frames), plain.infer(frames), strict=True):
+            np.testing.assert_allclose(got.actions, want.actions, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(got.trajectory, want.trajectory, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(got.targets, want.targets, rtol=1e-5, atol=1e-5)
+    # "stack" fits the first prompt bucket; the 28-byte instruction needs the second.
+    assert seen == [(1, template + 16, True), (2, template + 32, True), (4, template + 32, True)]
+    assert len(bucketed.infer(batch[:1] * 3)) == 3  # the padding rows' outputs are dropped
+
+
+def test_bucketed_warmup_runs_every_prompt_and_batch_bucket(cfg: OasisConfig) -> None:
+    pol = make_policy(cfg, bucketed=True, max_batch=2, prompt_buckets=(16, 32))
+    seen = forward_shapes(pol)
+    pol.warmup(iterations=1)
+    assert sorted(seen) == sorted((b, n, True) for n in pol.prompt_buckets for b in (1, 2))
+    eager = make_policy(cfg)
+    assert not eager.bucketed and eager.compile_mode is None
+    seen = forward_shapes(eager)
+    eager.warmup(iterations=1)
+    assert seen == [(1, len(eager.prompt("warm up")), False)]
+
+
+def test_compile_modes(cfg: OasisConfig) -> None:
+    assert resolve_compile("auto", torch.device("cpu")) is None
+    assert resolve_compile("auto", torch.device("cuda")) == "default"
+    assert resolve_compile("off", torch.device("cuda")) is None
+    assert resolve_compile("max-autotune", torch.device("cpu")) == "max-autotune"
+    with pytest.raises(ValueError, match="unknown compile mode"):
+        resolve_compile("fast", torch.device("cpu"))
+    compiled = make_policy(cfg, compile_mode="default")  # compiles lazily: nothing runs here
+    assert compiled.bucketed and compiled.batch_buckets == (1, 2, 4, 8) and compiled._forward is not compiled.model
+
+
+def test_a_prompt_past_the_largest_bucket_pads_to_a_multiple_of_it(cfg: OasisConfig) -> None:
+    plain = make_policy(cfg)
+    bucketed = make_policy(cfg, bucketed=True, max_batch=2, prompt_buckets=(8,))
+    seen = forward_shapes(bucketed)
+    obs = observation(23, instruction="twenty bytes long ok")
+    (got,), (want,) = bucketed.infer([obs]), plain.infer([obs])
+    assert seen == [(1, len(plain.prompt("")) + 24, True)]  # 20 instruction tokens -> 3 x 8
+    np.testing.assert_allclose(got.actions, want.actions, rtol=1e-5, atol=1e-5)
