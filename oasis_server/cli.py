@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 from oasis_client.viz import RerunSink, add_rerun_argument, rerun_sink
 from oasis_server import checkpoint_to_load
+from oasis_server.buckets import COMPILE_MODES, PROMPT_BUCKETS
 
 if TYPE_CHECKING:
     from oasis_server.viz import InferenceViz
@@ -145,6 +146,24 @@ def _serve_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     parser.add_argument("--dtype", choices=["auto", "fp32", "bf16"], default="auto")
     parser.add_argument("--max-sessions", type=int, default=8, help="concurrent sessions (more get 'busy')")
+    parser.add_argument(
+        "--max-batch", type=int, default=8, help="most frames (of ready sessions) per forward pass (default 8)"
+    )
+    parser.add_argument(
+        "--compile",
+        choices=["auto", *COMPILE_MODES],
+        default="auto",
+        help="torch.compile mode of the forward (default auto: off on the CPU, default on CUDA, unmeasured); "
+        "compiling warms up every shape bucket (see --prompt-buckets) before /readyz, which takes minutes",
+    )
+    parser.add_argument(
+        "--prompt-buckets",
+        type=_bucket_list,
+        default=PROMPT_BUCKETS,
+        metavar="N,N,...",
+        help="when compiling, prompts are padded to the template's length + one of these instruction token "
+        f"counts, batches to 1, 2, 4, .. --max-batch (default {','.join(map(str, PROMPT_BUCKETS))})",
+    )
     parser.add_argument("--max-frame-mb", type=float, default=8.0, help="largest frame accepted, MiB (default 8)")
     parser.add_argument(
         "--request-timeout-s",
@@ -178,6 +197,17 @@ def _serve_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _bucket_list(text: str) -> tuple[int, ...]:
+    """ "16,32" -> (16, 32): ascending positive integers."""
+    try:
+        sizes = tuple(int(n) for n in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected ascending integers like 16,32,64, got {text!r}") from None
+    if not sizes or sizes[0] < 1 or list(sizes) != sorted(set(sizes)):
+        raise argparse.ArgumentTypeError(f"expected ascending positive integers like 16,32,64, got {text!r}")
+    return sizes
+
+
 def _open_viz(sink: RerunSink) -> InferenceViz:
     """One visualiser for the whole process, in a fresh recording whose id every hello announces."""
     from oasis_client.viz import new_recording_id
@@ -204,6 +234,7 @@ def serve_main(argv: list[str] | None = None) -> int:
     import gc
     import logging
     import os
+    import time
 
     parser = _serve_parser()
     args = parser.parse_args(argv)
@@ -233,6 +264,7 @@ def serve_main(argv: list[str] | None = None) -> int:
             insecure=args.insecure,
             rate_hz=args.rate_hz,
             max_sessions=args.max_sessions,
+            max_batch=args.max_batch,
             max_frame_bytes=int(args.max_frame_mb * (1 << 20)),
             openpi=openpi_keys,
             request_timeout_s=args.request_timeout_s,
@@ -253,12 +285,24 @@ def serve_main(argv: list[str] | None = None) -> int:
     def load_policy() -> Any:
         import torch
 
-        from oasis_server.policy import Policy
+        from oasis_server.policy import Policy, resolve_compile, resolve_device
 
         if args.threads > 0:
             torch.set_num_threads(args.threads)
-        policy = Policy.from_checkpoint(args.ckpt, device=args.device, dtype=args.dtype)
+        device = resolve_device(args.device)
+        policy = Policy.from_checkpoint(
+            args.ckpt,
+            device=device,
+            dtype=args.dtype,
+            compile_mode=resolve_compile(args.compile, device),
+            max_batch=args.max_batch,
+            prompt_buckets=args.prompt_buckets,
+        )
+        started = time.perf_counter()
         policy.warmup()
+        log.info(
+            "oasis-serve: warmed up (compile %s) in %.1f s", policy.compile_mode or "off", time.perf_counter() - started
+        )
         return policy
 
     def on_ready(policy: Any) -> None:

@@ -19,7 +19,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from oasis_client import wire
 from oasis_server import __version__
-from oasis_server.policy import PolicyLike, PolicyMetadata
+from oasis_server.policy import PolicyLike, PolicyMetadata, compiled_frames
 from oasis_server.server.config import ServerSettings
 from oasis_server.server.context import ServingContext
 from oasis_server.server.limits import guarded_protocols
@@ -97,6 +97,14 @@ def render_metrics(ctx: ServingContext) -> str:
     ):
         lines += [f"# HELP oasis_{name}_total {help_text}", f"# TYPE oasis_{name}_total counter"]
         lines.append(f"oasis_{name}_total {getattr(c, name)}")
+    compiled = compiled_frames()
+    after_ready = compiled - ctx.compiled_at_ready if ctx.ready.is_set() else 0
+    for name, help_text, value in (
+        ("compiled_frames", "Frames torch.compile compiled (one per forward shape; 0 when not compiling).", compiled),
+        ("compiles_after_ready", "Of those, compiled once ready: a shape no warm-up bucket covers.", after_ready),
+    ):
+        lines += [f"# HELP oasis_{name}_total {help_text}", f"# TYPE oasis_{name}_total counter"]
+        lines.append(f"oasis_{name}_total {value}")
     lines += ["# HELP oasis_errors_total Error frames sent, by code.", "# TYPE oasis_errors_total counter"]
     lines += [f'oasis_errors_total{{code="{code}"}} {n}' for code, n in sorted(c.errors.items())]
     lines += ["# HELP oasis_sessions Open sessions.", "# TYPE oasis_sessions gauge", f"oasis_sessions {len(ctx.table)}"]
@@ -150,6 +158,7 @@ def create_app(
                 policy, rate_hz=settings.rate_hz, max_batch=settings.max_batch, counters=ctx.counters
             )
             ctx.worker.start()
+            ctx.compiled_at_ready = compiled_frames()
             ctx.ready.set()
             on_ready(policy)
 

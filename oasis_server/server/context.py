@@ -31,6 +31,7 @@ class ServingContext:
     worker: InferenceWorker | None = None
     viz: InferenceViz | None = None  # Rerun visualiser; None when --rerun is off
     viz_step: int = 0  # the next inference's number on the recording's "step" timeline (event loop only)
+    compiled_at_ready: int = 0  # torch.compile's frame count once warm (what compiles later is a missed bucket)
 
     async def wait_ready(self) -> bool:
         """Wait until the model is warm (True) or the server is stopping (False)."""

@@ -315,6 +315,9 @@ def test_busy_when_no_slot_is_free_and_a_vanished_client_frees_its_slot(secured,
         (["--ckpt", __file__, "--host", "0.0.0.0"], "refusing to bind 0.0.0.0 without a token"),
         (["--ckpt", __file__, "--rerun", "save", "x.txt"], "--rerun save: 'x.txt' must end in .rrd"),
         (["--ckpt", __file__, "--rerun", "sideways"], "--rerun: unknown mode 'sideways'"),
+        (["--ckpt", __file__, "--prompt-buckets", "32,16"], "expected ascending positive integers like 16,32,64"),
+        (["--ckpt", __file__, "--compile", "fast"], "argument --compile: invalid choice: 'fast'"),
+        (["--ckpt", __file__, "--max-batch", "0"], "max_batch must be at least 1, got 0"),
     ],
 )
 def test_cli_refuses_with_a_clear_message(launch_serve, args: list[str], needle: str) -> None:
