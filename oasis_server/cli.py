@@ -151,10 +151,10 @@ def _serve_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--compile",
-        choices=["auto", *COMPILE_MODES],
-        default="auto",
-        help="torch.compile mode of the forward (default auto: off on the CPU, default on CUDA, unmeasured); "
-        "compiling warms up every shape bucket (see --prompt-buckets) before /readyz, which takes minutes",
+        choices=COMPILE_MODES,
+        default="off",
+        help="torch.compile mode of the forward (default off: no mode is measured on CUDA yet); compiling warms up "
+        "every shape bucket (see --prompt-buckets) before /readyz, which takes minutes",
     )
     parser.add_argument(
         "--prompt-buckets",
@@ -294,7 +294,7 @@ def serve_main(argv: list[str] | None = None) -> int:
             args.ckpt,
             device=device,
             dtype=args.dtype,
-            compile_mode=resolve_compile(args.compile, device),
+            compile_mode=resolve_compile(args.compile),
             max_batch=args.max_batch,
             prompt_buckets=args.prompt_buckets,
         )

@@ -147,13 +147,11 @@ def _cast_parameters(model: torch.nn.Module, device: torch.device, dtype: torch.
         p.data = p.data.to(dtype)
 
 
-def resolve_compile(mode: str, device: torch.device) -> str | None:
-    """ "auto" = off on the CPU (compiling takes minutes there), "default" on CUDA (unmeasured: no cudagraphs,
-    which would be recorded per thread, and no autotuning, which multiplies the warm-up); "off" = None."""
-    if mode == "auto":
-        mode = "off" if device.type == "cpu" else "default"
+def resolve_compile(mode: str) -> str | None:
+    """torch.compile's ``mode`` for ``--compile`` (None: eager). Off is the default on every device until a GPU
+    measurement (benchmarks/model_gpu.py) names the best mode; on a CPU compiling takes minutes."""
     if mode not in COMPILE_MODES:
-        raise ValueError(f"unknown compile mode {mode!r}; use one of auto, {', '.join(COMPILE_MODES)}")
+        raise ValueError(f"unknown compile mode {mode!r}; use one of {', '.join(COMPILE_MODES)}")
     return None if mode == "off" else mode
 
 

@@ -332,12 +332,11 @@ def test_bucketed_warmup_runs_every_prompt_and_batch_bucket(cfg: OasisConfig) ->
 
 
 def test_compile_modes(cfg: OasisConfig) -> None:
-    assert resolve_compile("auto", torch.device("cpu")) is None
-    assert resolve_compile("auto", torch.device("cuda")) == "default"
-    assert resolve_compile("off", torch.device("cuda")) is None
-    assert resolve_compile("max-autotune", torch.device("cpu")) == "max-autotune"
+    assert resolve_compile("off") is None
+    assert resolve_compile("default") == "default"
+    assert resolve_compile("max-autotune") == "max-autotune"
     with pytest.raises(ValueError, match="unknown compile mode"):
-        resolve_compile("fast", torch.device("cpu"))
+        resolve_compile("fast")
     compiled = make_policy(cfg, compile_mode="default")  # compiles lazily: nothing runs here
     assert compiled.bucketed and compiled.batch_buckets == (1, 2, 4, 8) and compiled._forward is not compiled.model
 
