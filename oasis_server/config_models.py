@@ -8,13 +8,16 @@ the key's path, what its annotation wants and what the file has. Callers prefix 
 
 from __future__ import annotations
 
-import re
 import types
 import typing
 from collections.abc import Mapping
 from typing import Any, ClassVar, TypeVar
 
 from pydantic import BaseModel, ConfigDict, ValidationError
+
+from oasis_client.config_types import describe, yaml_error_line, yaml_hint
+
+__all__ = ["StrictModel", "error_line", "yaml_error_line"]  # yaml_error_line: the client's, the one wording
 
 _Model = TypeVar("_Model", bound="StrictModel")
 
@@ -66,7 +69,7 @@ def error_line(exc: ValidationError, cls: type[StrictModel], data: Any, where: s
         return str(first["ctx"]["error"])
     hint, loc, value = _follow(cls, first["loc"], data)
     expected = describe(hint)
-    return f"{_path(loc, where) or cls.config_name}: expected {expected}, got {value!r}{_yaml_hint(expected, value)}"
+    return f"{_path(loc, where) or cls.config_name}: expected {expected}, got {value!r}{yaml_hint(expected, value)}"
 
 
 def _follow(cls: type[StrictModel], loc: tuple[Any, ...], data: Any) -> tuple[Any, tuple[Any, ...], Any]:
@@ -104,41 +107,3 @@ def _path(loc: tuple[Any, ...], where: str = "") -> str:
     for step in loc:
         path = f"{path}[{step}]" if isinstance(step, int) else f"{path}.{step}" if path else str(step)
     return path
-
-
-def describe(hint: Any) -> str:
-    """An annotation in words: ``int | None`` -> ``an integer or null``."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin is typing.Union or origin is types.UnionType:
-        return " or ".join(describe(arg) for arg in args)
-    if origin is typing.Literal:
-        return f"one of {list(args)}"
-    if origin is list:
-        return f"a list of {_plural(args[0])}" if args else "a list"
-    if origin is dict or (isinstance(hint, type) and issubclass(hint, BaseModel)):
-        return "a mapping"
-    names = {int: "an integer", float: "a number", bool: "true or false", str: "a string", type(None): "null"}
-    return names.get(hint, getattr(hint, "__name__", str(hint)))
-
-
-def _plural(hint: Any) -> str:
-    words = {int: "integers", float: "numbers", bool: "booleans (true or false)", str: "strings"}
-    return words[hint] if hint in words else f"({describe(hint)})"
-
-
-def _yaml_hint(expected: str, got: Any) -> str:
-    """YAML 1.1 (PyYAML) reads ``3e-4`` as a string, which looks like a number to whoever wrote it."""
-    match = re.fullmatch(r"([-+]?\d+)(\.\d*)?e([-+]?)(\d+)", got, re.I) if isinstance(got, str) else None
-    if "a number" not in expected or match is None:
-        return ""
-    whole, fraction, sign, exponent = match.groups()
-    return f" (YAML reads {got} as text: write {whole}{fraction or '.0'}e{sign or '+'}{exponent})"
-
-
-def yaml_error_line(error: Exception) -> str:
-    """A YAML parse error in one line: ``FILE: not valid YAML: <problem> (line L, column C)``."""
-    mark = getattr(error, "problem_mark", None)
-    problem = getattr(error, "problem", None) or " ".join(str(error).split())
-    if mark is None:
-        return f"not valid YAML: {problem}"
-    return f"{mark.name}: not valid YAML: {problem} (line {mark.line + 1}, column {mark.column + 1})"

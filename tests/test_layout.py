@@ -10,9 +10,16 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = {"oasis_server": REPO / "oasis_server", "oasis_client": REPO / "client" / "oasis_client"}
-# What the server may import from the client: its wire protocol, SE(3), the Rerun conventions both halves log with,
-# and (for training and evaluation) the simulator.
-SERVER_MAY_USE = ("oasis_client.wire", "oasis_client.codec", "oasis_client.se3", "oasis_client.viz", "oasis_client.sim")
+# What the server may import from the client: its wire protocol, SE(3), the Rerun conventions and the wording of a
+# config mistake both halves share, and (for training and evaluation) the simulator.
+SERVER_MAY_USE = (
+    "oasis_client.wire",
+    "oasis_client.codec",
+    "oasis_client.se3",
+    "oasis_client.viz",
+    "oasis_client.config_types",
+    "oasis_client.sim",
+)
 
 
 def modules(package: str) -> dict[str, Path]:

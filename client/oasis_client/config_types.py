@@ -63,10 +63,10 @@ def _join(where: str, name: str) -> str:
 def _raise(problem: tuple[str, str, Any] | None) -> None:
     if problem is not None:
         key, expected, got = problem
-        raise ValueError(f"{key}: expected {expected}, got {got!r}{_yaml_hint(expected, got)}")
+        raise ValueError(f"{key}: expected {expected}, got {got!r}{yaml_hint(expected, got)}")
 
 
-def _yaml_hint(expected: str, got: Any) -> str:
+def yaml_hint(expected: str, got: Any) -> str:
     """YAML 1.1 (PyYAML) reads ``3e-4`` as a string, which looks like a number to whoever wrote it."""
     match = re.fullmatch(r"([-+]?\d+)(\.\d*)?e([-+]?)(\d+)", got, re.I) if isinstance(got, str) else None
     if "a number" not in expected or match is None:
@@ -141,8 +141,8 @@ def describe(hint: Any) -> str:
         return f"one of {list(args)}"
     if origin is list:
         return f"a list of {_plural(args[0])}" if args else "a list"
-    if origin is dict or dataclasses.is_dataclass(hint):
-        return "a mapping"
+    if origin is dict or dataclasses.is_dataclass(hint) or hasattr(hint, "model_fields"):  # the last: the server's
+        return "a mapping"  # pydantic configs, named without importing pydantic here
     names = {int: "an integer", float: "a number", bool: "true or false", str: "a string", type(None): "null"}
     return names.get(hint, getattr(hint, "__name__", str(hint)))
 
