@@ -14,6 +14,7 @@ The checkpoint: ``--ckpt``, or by default a random one written on the fly by ``o
 serves oasis-base (random weights) on a GPU without a multi-GB file in the repository.
 
     python benchmarks/fleet.py [--robots 1,2,4,8,16] [--seconds 10] [--hz 30] [--device auto] [--separate 4]
+                               [--compile off] [--max-batch 8] [--prompt-buckets 32]
 
 Not a test: it prints figures and never gates on them.
 """
@@ -37,6 +38,7 @@ import numpy as np
 
 from oasis_client.executor import ChunkArrival
 from oasis_client.streaming import StreamClient
+from oasis_server.buckets import COMPILE_MODES
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "model"
 SERVE = "import sys; from oasis_server.cli import serve_main; sys.exit(serve_main())"
@@ -54,7 +56,8 @@ def launch_server(ckpt: str, args: argparse.Namespace, max_sessions: int) -> sub
     """``oasis-serve`` on a free loopback port (several start at once: loading is the slow part)."""
     command = [sys.executable, "-c", SERVE, "--ckpt", ckpt, "--port", "0", "--device", args.device]
     command += ["--dtype", args.dtype, "--rate-hz", str(args.rate_hz), "--max-sessions", str(max(max_sessions, 8))]
-    command += ["--threads", str(args.threads)]
+    command += ["--threads", str(args.threads), "--compile", args.compile, "--max-batch", str(args.max_batch)]
+    command += ["--prompt-buckets", args.prompt_buckets]
     return subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
 
 
@@ -283,6 +286,11 @@ def main() -> int:
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="oasis-serve --device")
     parser.add_argument("--dtype", choices=["auto", "fp32", "bf16"], default="auto", help="oasis-serve --dtype")
     parser.add_argument("--threads", type=int, default=0, help="oasis-serve --threads of every server (default 0)")
+    parser.add_argument("--compile", choices=COMPILE_MODES, default="off", help="oasis-serve --compile (default off)")
+    parser.add_argument("--max-batch", type=int, default=8, help="oasis-serve --max-batch (default 8)")
+    parser.add_argument(
+        "--prompt-buckets", default="32", help="oasis-serve --prompt-buckets (default 32: the one instruction's)"
+    )
     args = parser.parse_args()
     args.robots = sorted({1, *args.robots})  # N = 1 first: the baseline every ratio is against
 
@@ -290,7 +298,8 @@ def main() -> int:
         ckpt = make_checkpoint(args, directory)
         print(
             f"{ckpt if args.ckpt else Path(args.config).name + ' (random weights)'} | device {args.device} "
-            f"dtype {args.dtype} threads {args.threads} | {args.hz:g} Hz cameras, 2 x {args.image_size} px, "
+            f"dtype {args.dtype} threads {args.threads} compile {args.compile} max-batch {args.max_batch} "
+            f"| {args.hz:g} Hz cameras, 2 x {args.image_size} px, "
             f"rate_hz {args.rate_hz:g}, {args.seconds:g} s a run"
         )
         print_header(args)

@@ -57,9 +57,9 @@ def check_image(image: object, max_side: int | None = None) -> np.ndarray:
     """``image`` if it is an HxWx3 uint8 array with each side 1..``max_side`` (None: any size from 1).
 
     Raises ValueError saying what is wrong ("must be uint8, got dtype <f4"); the caller names the image.
-    Returns writable, C-contiguous memory, copied only when ``image`` is not: decoded wire arrays are read-only
-    views of their frame and flipped frames (LIBERO's img[::-1, ::-1]) have negative strides, and torch, which
-    the policy hands them to, wants to own positively strided memory.
+    Returns ``image`` itself, never a copy: decoded wire arrays are read-only views of their frame and flipped
+    frames (LIBERO's img[::-1, ::-1]) have negative strides, and both are fine as they are, because the policy
+    copies every frame once, into its staging buffer for the device.
     """
     if not isinstance(image, np.ndarray):
         raise ValueError(f"is a {type(image).__name__}, not a numpy array")
@@ -71,6 +71,4 @@ def check_image(image: object, max_side: int | None = None) -> np.ndarray:
     if min(height, width) < 1 or (max_side is not None and max(height, width) > max_side):
         sides = f"1..{max_side}" if max_side is not None else "at least 1"
         raise ValueError(f"is {height}x{width}; each side must be {sides}")
-    if not (image.flags.writeable and image.flags.c_contiguous):
-        image = np.array(image, order="C")
     return image

@@ -1,8 +1,8 @@
 """Policy: numpy in, numpy out. The only door from the server to the model.
 
 The interface (Observation, PolicyOutput, PolicyMetadata, PolicyLike) comes first; `Policy` implements it
-for OASIS: resize + per-tower normalisation, one forward pass per batch, un-normalised actions and absolute
-base-frame targets composed from the state.
+for OASIS: the frames resized and normalised per tower on the device (oasis_server.pixels), one forward pass
+per batch, un-normalised actions and absolute base-frame targets composed from the state.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tokenizers import Tokenizer
 
 from oasis_client import se3
@@ -27,6 +26,8 @@ from oasis_server.checkpoint.format import load_checkpoint
 from oasis_server.images import check_image
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
+from oasis_server.model.unused import drop_unused as drop_unused_modules
+from oasis_server.pixels import FrameUploader, TowerInputs
 from oasis_server.tokenizer import END_OF_TEXT, pad_prompts, prompt_ids, tokenizer_from_json
 
 log = logging.getLogger("oasis_server.policy")
@@ -39,27 +40,6 @@ class Observation:
     images: dict[str, np.ndarray]  # camera name -> HxWx3 uint8 (any size; resized in preprocess)
     state: np.ndarray  # float32 (state_dim,): position (3), axis-angle (3), gripper (1); base frame
     instruction: str
-
-
-class TowerInputs:
-    """[0, 1] pixels (B, V, 3, S, S) -> the model's pixel inputs, normalised per tower as each was trained: the VLM's
-    (B, V, 6, S, S) (DINO's then SigLIP's statistics) and the depth model's views (B, V_d, 3, S, S). Serving and
-    training both call this one."""
-
-    def __init__(self, config: OasisConfig, device: torch.device | str = "cpu") -> None:
-        def stats(values: list[float]) -> torch.Tensor:
-            return torch.tensor(values, dtype=torch.float32, device=device).view(1, 1, 3, 1, 1)
-
-        self.dino = (stats(config.featurizer.mean), stats(config.featurizer.std))
-        self.siglip = (stats(config.fused_featurizer.mean), stats(config.fused_featurizer.std))
-        self.da3 = (stats(config.depth.mean), stats(config.depth.std))
-        self.depth_views = [config.cameras.index(v) for v in config.depth_views]
-
-    def __call__(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        dino = (pixels - self.dino[0]) / self.dino[1]
-        siglip = (pixels - self.siglip[0]) / self.siglip[1]
-        depth = (pixels[:, self.depth_views] - self.da3[0]) / self.da3[1]
-        return torch.cat([dino, siglip], dim=2), depth
 
 
 @dataclass
@@ -141,10 +121,11 @@ def resolve_dtype(dtype: str | torch.dtype, device: torch.device) -> torch.dtype
 
 def _cast_parameters(model: torch.nn.Module, device: torch.device, dtype: torch.dtype) -> None:
     """Move everything to `device` but cast only parameters: buffers such as Qwen2's RoPE `inv_freq` stay
-    fp32, as they are upstream (`model.to(bf16)` would round the frequencies and skew long-range positions)."""
-    model.to(device)
+    fp32, as they are upstream (`model.to(bf16)` would round the frequencies and skew long-range positions).
+    A parameter at a time, cast on the way: the device never holds more than the cast weights and one tensor."""
     for p in model.parameters():
-        p.data = p.data.to(dtype)
+        p.data = p.data.to(device=device, dtype=dtype)
+    model.to(device)
 
 
 def resolve_compile(mode: str) -> str | None:
@@ -172,14 +153,6 @@ def _check_image(name: str, image: Any, index: int) -> np.ndarray:
         raise ValueError(f"observation {index}: image {name!r} must be an HxWx3 uint8 array ({e})") from None
 
 
-def resize_image(image: np.ndarray, size: int) -> torch.Tensor:
-    """HxWx3 uint8 -> (3, size, size) uint8: bicubic with antialias, no crop (matches PIL to 1 LSB)."""
-    chw = torch.from_numpy(image).permute(2, 0, 1)
-    if chw.shape[1:] == (size, size):
-        return chw
-    return F.interpolate(chw[None], size=(size, size), mode="bicubic", antialias=True)[0]
-
-
 class Policy:
     """OASIS behind numpy: preprocess -> one forward pass per batch -> un-normalised actions and targets."""
 
@@ -200,6 +173,7 @@ class Policy:
         max_batch: int = 8,
         prompt_buckets: Sequence[int] = PROMPT_BUCKETS,
         bucketed: bool | None = None,
+        drop_unused: bool = False,
     ) -> None:
         """Takes `model` over: it is moved to `device` and its parameters cast to `dtype`.
 
@@ -207,7 +181,9 @@ class Policy:
         `compile_mode` (one of COMPILE_MODES; None = "off") wraps the forward in torch.compile. When `bucketed`
         (default: when compiling) every forward has one of the shapes `warmup` compiles: prompts padded to the
         template's length + one of `prompt_buckets` instruction tokens, batches to `batch_buckets(max_batch)`.
-        Eager skips the padding by default: there it only costs compute, for the same answers.
+        Eager skips the padding by default: there it only costs compute, for the same answers. With `drop_unused`
+        the modules the forward never runs are removed before the model goes to the device (oasis_server.model.
+        unused; the model serves the same answers but is no longer whole: for a model the Policy loaded itself).
         """
         if model.config.to_dict() != config.to_dict():
             raise ValueError("Policy: the model was built from a different config than the one given")
@@ -217,6 +193,14 @@ class Policy:
         self.device = resolve_device(device)
         self.dtype = resolve_dtype(dtype, self.device)
         self.model = model.eval()
+        params = sum(p.numel() for p in model.parameters())
+        self.dropped = drop_unused_modules(model) if drop_unused else {}
+        if self.dropped:
+            log.info(
+                "not loaded to %s (never run by the forward): %s",
+                self.device,
+                ", ".join(f"{name} {n / 1e6:.1f}M" for name, n in self.dropped.items()),
+            )
         _cast_parameters(self.model, self.device, self.dtype)
         self.tokenizer = tokenizer
         self.compile_mode = None if compile_mode == "off" else compile_mode
@@ -243,13 +227,14 @@ class Policy:
         self._pad_id = 0 if pad is None else pad
         self._prompts: OrderedDict[str, list[int]] = OrderedDict()
         self._prompt_cache_size = prompt_cache_size
+        self._upload = FrameUploader(config.image_size, self.device)
         self._tower_inputs = TowerInputs(config, self.device)
         cams = dict(cameras or {})
         size = config.image_size
         self._metadata = PolicyMetadata(
             name=name or config.name,
             sha256=sha256,
-            params=sum(p.numel() for p in self.model.parameters()),
+            params=params,
             cameras=list(config.cameras),
             image_size=(size, size),
             chunk_size=config.heads.chunk_size,
@@ -272,9 +257,10 @@ class Policy:
         prompt_buckets: Sequence[int] = PROMPT_BUCKETS,
     ) -> Policy:
         """Load and validate a checkpoint (oasis_server.checkpoint.format), then serve it on `device` in `dtype`
-        (the other arguments as for `Policy`)."""
+        (the other arguments as for `Policy`). The weights are read to the host; only those the forward runs go
+        to the device."""
         resolved = resolve_device(device)
-        ckpt = load_checkpoint(path, device=resolved)
+        ckpt = load_checkpoint(path, device="cpu")
         return cls(
             ckpt.model,
             ckpt.config,
@@ -289,6 +275,7 @@ class Policy:
             compile_mode=compile_mode,
             max_batch=max_batch,
             prompt_buckets=prompt_buckets,
+            drop_unused=True,
         )
 
     @property
@@ -341,8 +328,9 @@ class Policy:
             ready = time.perf_counter()
             out = self._forward(*inputs)
             n = len(batch)  # the rows past it pad the batch to a bucket
-            trajectory = out.trajectory[:n].float().cpu().numpy()  # the copy waits for the device
-            actions = out.actions[:n].float().cpu().numpy()
+            # one copy to the host for both heads' outputs; it waits for the device
+            both = torch.cat([out.trajectory[:n], out.actions[:n]], dim=-1).float().cpu().numpy()
+            trajectory, actions = both[..., : out.trajectory.shape[-1]], both[..., out.trajectory.shape[-1] :]
         done = time.perf_counter()
         raw_actions, targets = self._postprocess(states, actions)
         end = time.perf_counter()
@@ -350,7 +338,7 @@ class Policy:
         return [
             PolicyOutput(
                 actions=raw_actions[i],
-                trajectory=trajectory[i].astype(np.float32),
+                trajectory=trajectory[i].copy(),
                 targets=targets[i],
                 preprocess_ms=pre_ms,
                 model_ms=model_ms,
@@ -378,12 +366,12 @@ class Policy:
     ) -> tuple[tuple[torch.Tensor | None, ...], np.ndarray]:
         """Validate and convert -> (OASIS.forward arguments on the device, raw states (B, 7)).
 
-        When bucketed, the forward's batch is padded with copies of the last frame (their outputs are never read)
-        and the prompts to a bucket's length, always with a mask (None would be another graph). Raises ValueError
-        naming the observation and the problem (missing camera, bad image or state).
+        The frames go to the device as they came (uint8, one copy) and are resized and normalised there. When
+        bucketed, the forward's batch is padded with copies of the last row (their outputs are never read) and the
+        prompts to a bucket's length, always with a mask (None would be another graph). Raises ValueError naming
+        the observation and the problem (missing camera, bad image or state).
         """
         states = self._check_states(batch)
-        size = self.config.image_size
         frames = []
         for i, obs in enumerate(batch):
             missing = [c for c in self.config.cameras if c not in obs.images]
@@ -392,9 +380,8 @@ class Policy:
                     f"observation {i}: missing camera {missing[0]!r} (has {sorted(obs.images)}; "
                     f"the model needs {self.config.cameras})"
                 )
-            frames.append(
-                torch.stack([resize_image(_check_image(c, obs.images[c], i), size) for c in self.config.cameras])
-            )
+            frames.append([_check_image(c, obs.images[c], i) for c in self.config.cameras])
+        pixels = self._upload(frames)  # (B, V, 3, S, S) in [0, 1]; on CUDA the copy runs while the host tokenises
         prompts = prompts or [self.prompt(obs.instruction) for obs in batch]
         normed = np.stack([self.normalization.normalize_state(s) for s in states]).astype(np.float32)
         length = None
@@ -407,10 +394,10 @@ class Policy:
                 self._beyond.add((rows, length))  # compiled once, so said once
                 log.warning("batch %d, prompt %d tokens: beyond the warmed-up buckets, compiling", rows, length)
             extra = rows - len(batch)
-            frames, prompts = frames + frames[-1:] * extra, prompts + prompts[-1:] * extra
+            pixels = torch.cat([pixels, pixels[-1:].expand(extra, *pixels.shape[1:])])
+            prompts = prompts + prompts[-1:] * extra
             normed = np.concatenate([normed, np.repeat(normed[-1:], extra, axis=0)])
 
-        pixels = torch.stack(frames).to(self.device, non_blocking=True).float().div_(255.0)  # (B, V, 3, S, S)
         vlm_pixels, depth_pixels = (x.to(self.dtype) for x in self._tower_inputs(pixels))
 
         ids, mask = pad_prompts(prompts, self._pad_id, length)

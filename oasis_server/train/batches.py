@@ -9,7 +9,7 @@ import torch
 
 from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.model.config import OasisConfig
-from oasis_server.policy import TowerInputs, resize_image
+from oasis_server.pixels import TowerInputs, resize_image
 from oasis_server.tokenizer import (
     END_OF_TEXT,
     pad_prompts,

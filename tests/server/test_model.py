@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import functools
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from oasis_server.model.depth import DepthAnything3, interpolate_pos_embed
 from oasis_server.model.losses import oasis_loss
 from oasis_server.model.oasis import OASIS, OasisOutput
 from oasis_server.model.params import format_breakdown, param_breakdown
+from oasis_server.model.unused import drop_unused
 from oasis_server.model.vlm import tower_tokens
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "model"
@@ -341,6 +343,35 @@ def test_da3_feature_taps(tiny_cfg: OasisConfig, taps: str, shapes: list[tuple[i
         feats = da3.features(torch.randn(1, 2, 3, 56, 56))
     assert [tuple(f.shape) for f in feats] == shapes
     assert da3.tap_dims == [s[-1] for s in shapes]
+
+
+@pytest.mark.parametrize("taps", ["T1", "T2", "T3"])
+def test_dropping_the_modules_the_forward_never_runs_keeps_its_answers(tiny_cfg: OasisConfig, taps: str) -> None:
+    data = tiny_cfg.to_dict()
+    cfg = OasisConfig.from_dict({**data, "depth": {**data["depth"], "taps": taps}})
+    torch.manual_seed(0)
+    whole = OASIS(cfg).eval()
+    served = copy.deepcopy(whole)
+    dropped = drop_unused(served)
+    x = inputs(cfg)
+    with torch.no_grad():
+        want, got = whole(**x), served(**x)
+    torch.testing.assert_close(got.trajectory, want.trajectory, rtol=0, atol=0)
+    torch.testing.assert_close(got.actions, want.actions, rtol=0, atol=0)
+    assert sum(p.numel() for p in served.parameters()) == sum(p.numel() for p in whole.parameters()) - sum(
+        dropped.values()
+    )
+    # the towers' blocks past their taps and SigLIP's pooling head, and of DA3 what the tap choice leaves unread
+    assert {"vlm.featurizer.blocks[2:]", "vlm.fused_featurizer.blocks[2:]", "vlm.fused_featurizer.attn_pool"} <= set(
+        dropped
+    )
+    head = sum(p.numel() for p in whole.depth.head.parameters())
+    assert dropped.get("depth.head", 0) == (head if taps == "T1" else 0)
+    if taps == "T2":
+        assert dropped["depth.head.scratch"] == sum(p.numel() for p in whole.depth.head.scratch.parameters())
+    if taps == "T3":
+        assert "depth.head.scratch.output_conv1" in dropped and served.depth.head.scratch.refinenet1 is not None
+    assert drop_unused(served) == {}  # nothing more to find the second time
 
 
 # --- heads -------------------------------------------------------------------------------------------------

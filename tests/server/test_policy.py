@@ -16,7 +16,8 @@ from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.checkpoint.random_init import init_checkpoint
 from oasis_server.model.config import OasisConfig
 from oasis_server.model.oasis import OASIS
-from oasis_server.policy import Observation, Policy, PolicyLike, resize_image, resolve_compile
+from oasis_server.pixels import FrameUploader, resize_image, resize_pixels
+from oasis_server.policy import Observation, Policy, PolicyLike, resolve_compile
 from oasis_server.tokenizer import (
     IM_START,
     PROMPT_TEMPLATE,
@@ -149,6 +150,31 @@ def test_resize_matches_pil_bicubic() -> None:
     np.testing.assert_array_equal(same.permute(1, 2, 0).numpy(), image[:56, :56])
 
 
+def test_the_devices_float_resize_rounds_to_what_the_uint8_kernel_gives() -> None:
+    frames = torch.from_numpy(np.random.default_rng(6).integers(0, 256, (3, 3, 240, 320), dtype=np.uint8))
+    exact = resize_pixels(frames, 56, exact_uint8=True)
+    rounded = resize_pixels(frames, 56, exact_uint8=False)  # CUDA's path, run here on the CPU
+    assert torch.equal(rounded, rounded.round()) and 0 <= rounded.min() and rounded.max() <= 255
+    assert (rounded - exact).abs().max() <= 1
+    assert abs((rounded - exact).mean()) < 0.01  # no bias: the uint8 kernel's fixed point rounds either way
+
+
+def test_frames_of_mixed_sizes_are_uploaded_and_resized_each_as_alone() -> None:
+    rng = np.random.default_rng(8)
+    frames = [
+        [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), rng.integers(0, 256, (56, 56, 3), dtype=np.uint8)],
+        [rng.integers(0, 256, (120, 90, 3), dtype=np.uint8)[::-1], rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)],
+    ]
+    upload = FrameUploader(56, torch.device("cpu"))
+    pixels = upload(frames)
+    assert pixels.shape == (2, 2, 3, 56, 56) and pixels.dtype == torch.float32
+    for b, views in enumerate(frames):
+        for v, image in enumerate(views):
+            torch.testing.assert_close(pixels[b, v], resize_image(image, 56).float() / 255, rtol=0, atol=0)
+    again = upload(frames[:1])  # staging buffers are reused per shape; a smaller batch gets its own
+    torch.testing.assert_close(again[0], pixels[0], rtol=0, atol=0)
+
+
 def normalization() -> Normalization:
     return Normalization(
         action_q01=np.array([-0.01, -0.02, -0.03, -0.1, -0.2, -0.3, 0.0]),
@@ -266,6 +292,10 @@ def test_from_checkpoint_serves_the_saved_weights(cfg: OasisConfig, tmp_path: Pa
     direct = Policy(build_random_model(cfg, 3), cfg, build_byte_tokenizer(), Normalization.identity(), device="cpu")
     obs = observation(11)
     np.testing.assert_array_equal(loaded.infer([obs])[0].actions, direct.infer([obs])[0].actions)
+    # what the forward never runs stayed off the device; the hello still counts the checkpoint's parameters
+    assert "depth.head" in loaded.dropped and not direct.dropped
+    assert loaded.metadata.params == direct.metadata.params
+    assert sum(p.numel() for p in loaded.model.parameters()) == loaded.metadata.params - sum(loaded.dropped.values())
 
 
 def test_policy_refuses_a_model_built_from_another_config(cfg: OasisConfig) -> None:

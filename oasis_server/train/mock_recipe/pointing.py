@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from oasis_server.model.config import OasisConfig
-from oasis_server.policy import TowerInputs, resize_image
+from oasis_server.pixels import TowerInputs, resize_image
 from oasis_server.tokenizer import pad_prompts, prompt_ids
 
 SEED, HELD_OUT_SEED, HELD_OUT = 5_000_000, 6_000_000, 200  # scene seeds no recipe records (1,000,000 and 2,000,000 on)
