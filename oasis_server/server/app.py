@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
+import math
 import signal
 import socket
 import threading
@@ -23,7 +24,7 @@ from oasis_server.policy import PolicyLike, PolicyMetadata, compiled_frames
 from oasis_server.server.config import ServerSettings
 from oasis_server.server.context import ServingContext
 from oasis_server.server.limits import guarded_protocols
-from oasis_server.server.mailbox import ServingCounters, SessionTable
+from oasis_server.server.mailbox import LatencyWindow, ServingCounters, Session, SessionTable
 from oasis_server.server.native import serve_native
 from oasis_server.server.openpi import serve_openpi
 from oasis_server.server.worker import InferenceWorker
@@ -108,6 +109,7 @@ def render_metrics(ctx: ServingContext) -> str:
     lines += ["# HELP oasis_errors_total Error frames sent, by code.", "# TYPE oasis_errors_total counter"]
     lines += [f'oasis_errors_total{{code="{code}"}} {n}' for code, n in sorted(c.errors.items())]
     lines += ["# HELP oasis_sessions Open sessions.", "# TYPE oasis_sessions gauge", f"oasis_sessions {len(ctx.table)}"]
+    lines += session_summary_lines(ctx.table.sessions())
     if ctx.viz is not None:
         for name, help_text, value in (
             ("viz_inferences", "Inferences handed to the Rerun logger (the dropped ones included).", ctx.viz_step),
@@ -117,6 +119,32 @@ def render_metrics(ctx: ServingContext) -> str:
             lines += [f"# HELP oasis_{name}_total {help_text}", f"# TYPE oasis_{name}_total counter"]
             lines.append(f"oasis_{name}_total {value}")
     return "\n".join(lines) + "\n"
+
+
+SESSION_SUMMARIES = {
+    "latency": "from its arrival to the end of its inference (the reply is encoded and sent next)",
+    "queue": "from its arrival to the start of its inference (waiting for the worker and the rate limit)",
+}
+
+
+def session_summary_lines(sessions: list[Session]) -> list[str]:
+    """Each open session's ``LatencyWindow`` as Prometheus summaries, labelled by session id."""
+    lines: list[str] = []
+    summaries = {s.id: s.latency.summaries() for s in sorted(sessions, key=lambda s: s.id)}
+    for name, what in SESSION_SUMMARIES.items():
+        metric = f"oasis_session_{name}_seconds"
+        lines += [
+            f"# HELP {metric} An open session's frames, {what}; quantiles over its last {LatencyWindow.SIZE} "
+            "served frames (NaN before the first), count and sum over all since it opened.",
+            f"# TYPE {metric} summary",
+        ]
+        for sid, by_name in summaries.items():
+            values, total, count = by_name[name]
+            for q, value in zip(LatencyWindow.QUANTILES, values, strict=True):
+                shown = "NaN" if math.isnan(value) else f"{value:.6f}"
+                lines.append(f'{metric}{{session="{sid}",quantile="{q}"}} {shown}')
+            lines += [f'{metric}_sum{{session="{sid}"}} {total:.6f}', f'{metric}_count{{session="{sid}"}} {count}']
+    return lines
 
 
 async def drain(ctx: ServingContext) -> None:

@@ -1,8 +1,10 @@
 """A client's session and its mailbox (latest frame wins), what passes through it (Frame in, Result out), the
-session slots and the serving counters: what the inference worker and the connection handlers share.
+session slots, the serving counters and each session's latency window: what the inference worker and the
+connection handlers share.
 
 Threading: the mailbox fields of ``Session`` are shared with the inference worker and are only touched with
-the worker's lock held (the worker's methods take it). Everything else runs on the event loop.
+the worker's lock held (the worker's methods take it); the counters and the latency windows have locks of their
+own. Everything else runs on the event loop.
 """
 
 from __future__ import annotations
@@ -81,6 +83,50 @@ class ServingCounters:
             self.errors[code.value] += 1
 
 
+class LatencyWindow:
+    """A session's served frames: latency (arrival to result) and queue wait (arrival to its batch's start).
+
+    Quantiles are over the last ``SIZE`` frames (bounded memory and a sort per scrape of at most that many),
+    count and sum over every frame since the session opened. The worker thread records, the event loop reads:
+    a lock of its own, so a scrape never waits for a batch.
+    """
+
+    SIZE = 1000
+    QUANTILES = (0.5, 0.9, 0.99)
+
+    def __init__(self) -> None:
+        self._latency: deque[float] = deque(maxlen=self.SIZE)
+        self._queue: deque[float] = deque(maxlen=self.SIZE)
+        self._count = 0
+        self._sums = [0.0, 0.0]
+        self._lock = threading.Lock()
+
+    def record(self, latency_s: float, queue_s: float) -> None:
+        with self._lock:
+            self._latency.append(latency_s)
+            self._queue.append(queue_s)
+            self._count += 1
+            self._sums[0] += latency_s
+            self._sums[1] += queue_s
+
+    def summaries(self) -> dict[str, tuple[list[float], float, int]]:
+        """``{"latency": ..., "queue": ...}``, each (value per ``QUANTILES``, NaN before any frame; sum; count)."""
+        with self._lock:
+            windows = {"latency": sorted(self._latency), "queue": sorted(self._queue)}
+            sums, count = list(self._sums), self._count
+        return {
+            name: ([nearest_rank(values, q) for q in self.QUANTILES], total, count)
+            for (name, values), total in zip(windows.items(), sums, strict=True)
+        }
+
+
+def nearest_rank(ordered: list[float], q: float) -> float:
+    """The ``q`` quantile of ascending ``ordered`` (the smallest value with at least q of them at or below it)."""
+    if not ordered:
+        return math.nan
+    return ordered[max(0, math.ceil(q * len(ordered)) - 1)]
+
+
 def next_grid_point(due: float | None, now: float, period_s: float) -> float:
     """A streaming session's next due time after an inference that started at ``now`` (``due`` <= ``now``).
 
@@ -115,7 +161,10 @@ class Session:
         self.dropped_unreported = 0
         # monotonic time the next streaming inference may start, a point on the session's grid (None: any time)
         self.next_due: float | None = None
+        # the worker's count of frames taken, at this session's last take (-1: never served): its place in line
+        self.turn = -1
         self.closed = False
+        self.latency = LatencyWindow()  # recorded by the worker thread, read by /metrics
 
     # --- mailbox (worker lock held) ------------------------------------------------------------------------
 
@@ -142,14 +191,25 @@ class Session:
         """When this session becomes ready without new input, if it is waiting on its rate limit."""
         return self.next_due if self.pending is not None and not self.sync_queue else None
 
+    def line_position(self) -> tuple[int, float]:
+        """Where a ready session stands in the worker's line (the smallest goes first).
+
+        Served least recently first, so the sessions that stay ready take turns, one frame each, and share the
+        model equally; never served ones first of all, oldest frame first. (Ordering by the oldest frame alone
+        let a session whose streaming frames came just before each batch, each superseding the last, look
+        youngest and be cut every time, and a client pipelining sync frames hold the front for good.)
+        """
+        return self.turn, self.oldest_arrival()
+
     def oldest_arrival(self) -> float:
         arrivals = [
             frame.received_at for frame in (self.sync_queue[0] if self.sync_queue else None, self.pending) if frame
         ]
         return min(arrivals)
 
-    def take(self, now: float, period_s: float) -> Frame:
-        """The next frame to infer: sync frames in order first, else the newest streaming frame."""
+    def take(self, now: float, period_s: float, turn: int) -> Frame:
+        """The next frame to infer: sync frames in order first, else the newest streaming frame; ``turn``: the
+        worker's count of frames taken so far."""
         if self.sync_queue:
             frame = self.sync_queue.popleft()
         else:
@@ -157,6 +217,7 @@ class Session:
             frame, self.pending = self.pending, None
             self.next_due = next_grid_point(self.next_due, now, period_s)
         frame.dropped, self.dropped_unreported = self.dropped_unreported, 0
+        self.turn = turn
         return frame
 
     def return_dropped(self, frame: Frame) -> None:

@@ -8,6 +8,7 @@ has passed), runs ``policy.infer`` on the batch off the event loop, and hands ea
 from __future__ import annotations
 
 import bisect
+import itertools
 import logging
 import threading
 import time
@@ -67,6 +68,7 @@ class InferenceWorker:
         self._cond = threading.Condition()
         self._sessions: list[Session] = []
         self._in_flight = 0
+        self._turns = itertools.count()  # frames taken so far: each take's turn, the sessions' line order
         self._paused = False
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name="oasis-inference", daemon=True)
@@ -125,15 +127,20 @@ class InferenceWorker:
     # --- worker thread -------------------------------------------------------------------------------------
 
     def _next_batch(self) -> list[tuple[Session, Frame]] | None:
-        """Wait (lock held) until some sessions are ready; take one frame from each, oldest first."""
+        """Wait (lock held) until some sessions are ready; take one frame from each, in line order.
+
+        The line (``Session.line_position``) puts a served session behind every one that was not, so of N
+        sessions, one that is ready is in one of the next ceil(N / max_batch) batches (the next one when
+        N <= max_batch), and sessions that stay ready take turns.
+        """
         while not self._stopping:
             timeout = None
             if not self._paused:
                 now = self._clock()
                 ready = [s for s in self._sessions if s.ready(now)]
                 if ready:
-                    ready.sort(key=Session.oldest_arrival)
-                    batch = [(s, s.take(now, self.period_s)) for s in ready[: self.max_batch]]
+                    ready.sort(key=Session.line_position)
+                    batch = [(s, s.take(now, self.period_s, next(self._turns))) for s in ready[: self.max_batch]]
                     self._in_flight = len(batch)
                     return batch
                 due = [t for t in (s.due_at() for s in self._sessions) if t is not None]
@@ -170,6 +177,8 @@ class InferenceWorker:
                         session.return_dropped(frame)
                 if session.closed:
                     continue
+                if output is not None:
+                    session.latency.record(finished - frame.received_at, started - frame.received_at)
                 try:
                     session.on_result(Result(frame, output, error, started, finished))
                 except Exception:
