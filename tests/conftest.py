@@ -216,7 +216,8 @@ class StandInPolicy:
     """A ``PolicyLike`` without a model. Its output encodes the frame (``actions[:, 0] = state[0]``).
 
     ``gate`` (set by default) holds inference while cleared; ``calls`` records each batch's start time and
-    states; ``fail_next`` makes the next call raise.
+    states, ``threads`` the threads it ran on (``loaded_on``: the one that loaded it, where a server did);
+    ``fail_next`` makes the next call raise.
     """
 
     def __init__(self, cameras: tuple[str, ...] = ("front", "wrist"), delay_s: float = 0.0) -> None:
@@ -239,6 +240,8 @@ class StandInPolicy:
         self.gate.set()
         self.fail_next: Exception | None = None
         self.calls: list[tuple[float, list[np.ndarray]]] = []
+        self.threads: set[int] = set()
+        self.loaded_on: int | None = None
         self.cond = threading.Condition()
 
     def wait_calls(self, n: int, timeout_s: float = 10.0) -> list[tuple[float, list[np.ndarray]]]:
@@ -251,6 +254,7 @@ class StandInPolicy:
 
         with self.cond:
             self.calls.append((time.monotonic(), [o.state.copy() for o in batch]))
+            self.threads.add(threading.get_ident())
             self.cond.notify_all()
         assert self.gate.wait(30.0), "stand-in gate never opened"
         if self.delay_s:
@@ -306,6 +310,7 @@ def _standin_server(
 
     def load() -> StandInPolicy:
         assert load_gate is None or load_gate.wait(30), "load gate never opened"
+        policy.loaded_on = threading.get_ident()
         return policy
 
     config = ServerSettings(port=0, **settings)

@@ -179,13 +179,10 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         loop = asyncio.get_running_loop()
 
-        def became_ready(policy: PolicyLike) -> None:
+        def became_ready(policy: PolicyLike, worker: InferenceWorker) -> None:
             ctx.metadata = policy.metadata
             ctx.hello = build_hello(policy.metadata, settings, viz.recording_id if viz is not None else None)
-            ctx.worker = InferenceWorker(
-                policy, rate_hz=settings.rate_hz, max_batch=settings.max_batch, counters=ctx.counters
-            )
-            ctx.worker.start()
+            ctx.worker = worker
             ctx.compiled_at_ready = compiled_frames()
             ctx.ready.set()
             on_ready(policy)
@@ -195,11 +192,15 @@ def create_app(
                 policy = load_policy()
             except BaseException as e:  # reported, then the server exits
                 loop.call_soon_threadsafe(on_load_failure, e)
-            else:
-                loop.call_soon_threadsafe(became_ready, policy)
+                return
+            worker = InferenceWorker(
+                policy, rate_hz=settings.rate_hz, max_batch=settings.max_batch, counters=ctx.counters
+            )
+            loop.call_soon_threadsafe(became_ready, policy, worker)
+            worker.run()  # the thread that loaded and warmed the model up runs it (see InferenceWorker.run)
 
         # a daemon thread: a SIGTERM during a long load must not wait for it
-        threading.Thread(target=load, name="oasis-load", daemon=True).start()
+        threading.Thread(target=load, name="oasis-inference", daemon=True).start()
         yield
         ctx.stopping.set()
         if ctx.worker is not None:

@@ -71,12 +71,13 @@ class InferenceWorker:
         self._turns = itertools.count()  # frames taken so far: each take's turn, the sessions' line order
         self._paused = False
         self._stopping = False
-        self._thread = threading.Thread(target=self._run, name="oasis-inference", daemon=True)
+        self._thread: threading.Thread | None = None  # the thread in run()
 
     # --- event-loop side -----------------------------------------------------------------------------------
 
     def start(self) -> None:
-        self._thread.start()
+        """Serve on a thread of its own (the app serves on the thread that loaded the policy: see ``run``)."""
+        threading.Thread(target=self.run, name="oasis-inference", daemon=True).start()
 
     def attach(self, session: Session) -> None:
         with self._cond:
@@ -121,8 +122,9 @@ class InferenceWorker:
         with self._cond:
             self._stopping = True
             self._cond.notify_all()
-        if self._thread.is_alive():
-            self._thread.join(timeout_s)
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread() and thread.is_alive():
+            thread.join(timeout_s)
 
     # --- worker thread -------------------------------------------------------------------------------------
 
@@ -149,7 +151,12 @@ class InferenceWorker:
             self._cond.wait(timeout)
         return None
 
-    def _run(self) -> None:
+    def run(self) -> None:
+        """Serve on the calling thread until ``stop``. The app calls it on the thread that loaded the policy and
+        warmed it up: torch.compile's CUDA graphs (``--compile reduce-overhead``) belong to the thread that recorded
+        them, and another thread would record them all again on its first frames."""
+        with self._cond:
+            self._thread = threading.current_thread()
         while True:
             with self._cond:
                 batch = self._next_batch()

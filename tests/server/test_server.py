@@ -387,6 +387,18 @@ def test_readyz_is_503_until_the_model_is_warm_and_the_hello_waits(standin_serve
         assert srv.get("/readyz")[0] == 200
 
 
+def test_the_thread_that_loaded_the_policy_runs_every_inference(standin_server, peer) -> None:
+    # torch.compile's CUDA graphs (reduce-overhead) belong to the thread that recorded them in the warm-up
+    with standin_server() as srv, peer(srv.stream_url) as p, peer(srv.stream_url) as q:
+        for session in (p, q):
+            session.request(wire.Reset("pick"))
+        for seq in range(3):
+            for session in (p, q):
+                assert isinstance(session.request(small_obs(seq, sync=True)), wire.Chunk)
+    assert srv.policy.loaded_on is not None and srv.policy.threads == {srv.policy.loaded_on}
+    assert srv.policy.loaded_on != threading.get_ident()
+
+
 def test_latest_frame_wins_while_the_model_is_busy(standin_server, peer) -> None:
     with standin_server() as srv, peer(srv.stream_url) as p:
         p.request(wire.Reset("pick"))
