@@ -343,9 +343,12 @@ class StreamClient:
             self._link, self._outgoing = None, None
             for task in [*tasks, closing]:
                 task.cancel()
-            for task in tasks:
-                if task.done() and not task.cancelled() and task.exception() is not None:
-                    log.info("link ended: %s: %s", type(task.exception()).__name__, task.exception())
+            # Awaited, so every task's end is read: one that failed as it was cancelled (a receive that saw the
+            # close frame first) would otherwise be reported as "Task exception was never retrieved".
+            ended = await asyncio.gather(*tasks, closing, return_exceptions=True)
+            for error in ended:
+                if isinstance(error, Exception):
+                    log.info("link ended: %s: %s", type(error).__name__, error)
         return True
 
     async def _receive(self, link: _Link) -> None:
