@@ -172,6 +172,23 @@ class Timing(Message):
 
 
 @dataclass(frozen=True)
+class Consistency(Message):
+    """How far a chunk's two heads disagree: per step, the trajectory head's pose (through the trajectory camera's
+    extrinsic) against the target composed from the actions, in metres and radians, with their means and maxima;
+    and the mean distance of its targets from the session's previous chunk's over the ``shared_steps`` both
+    cover (nil when there is no previous chunk this episode or it has no step left)."""
+
+    position_m: np.ndarray = wire_field(FloatArray(("H",)))  # float32 (H,)
+    rotation_rad: np.ndarray = wire_field(FloatArray(("H",)))  # float32 (H,)
+    position_mean_m: float
+    position_max_m: float
+    rotation_mean_rad: float
+    rotation_max_rad: float
+    previous_m: float | None = None
+    shared_steps: int = 0
+
+
+@dataclass(frozen=True)
 class Chunk(Message):
     """Server: the action chunk inferred from frame ``seq`` (``dropped``: frames superseded since the last chunk)."""
 
@@ -185,6 +202,9 @@ class Chunk(Message):
     targets: np.ndarray = wire_field(FloatArray(("H", 7)))  # float32 (H, 7): absolute base-frame poses + gripper
     timing: Timing
     dropped: int
+    # Absent when the server cannot compare the heads (no extrinsic for the trajectory camera); clients that
+    # predate it ignore the key.
+    consistency: Consistency | None = wire_field(default=None, omit_default=True)
 
 
 @dataclass(frozen=True)
