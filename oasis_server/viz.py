@@ -9,11 +9,14 @@ Entity layout (``world`` is the robot base frame, Z up)::
     world/camera                  Transform3D base_from_camera (static, re-logged when it changes)
     world/camera/image            Pinhole (static) + EncodedImage of the trajectory camera
     world/camera/pred/{path,waypoints,axes}   the predicted trajectory, camera frame (a sibling of the image:
-                                  anything below a Pinhole would be treated as 2D)
+                                  anything below a Pinhole would be treated as 2D); with consistency figures the
+                                  waypoints are coloured by the heads' gap at each step (green 1 cm, red 5 cm)
     world/targets/{path,waypoints,axes}       absolute targets, base frame (waypoint colour = gripper command)
     world/ee                      the frame's end-effector state
     cameras/<name>                the other cameras' images
     timing                        one series per timing key (ms)
+    consistency                   the heads' gap: mean and max position (cm), mean rotation (deg), the distance
+                                  from the previous chunk (cm)
     state/gripper, viz/dropped    scalars
 
 Timelines: ``step`` (the server's inference counter) and ``capture_time`` (the client's monotonic capture time).
@@ -26,6 +29,7 @@ from typing import TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 
+from oasis_client import wire
 from oasis_client.se3 import so3_exp
 from oasis_client.viz import AXIS_COLORS, BackgroundLogger, RerunSink, packed_rgba, rotation_arrows
 
@@ -37,6 +41,8 @@ TARGET_COLOR = packed_rgba((70, 140, 255))
 GRIPPER_COLORS = packed_rgba((60, 200, 90), (220, 50, 50))  # open, closed
 JPEG_QUALITY = 90  # cv2 q90: ~170 us per 224x224 frame, ~8x smaller than raw (REFERENCE §11)
 TRAJECTORY_AXIS_M = 0.03
+GAP_GREEN_M, GAP_RED_M = 0.01, 0.05  # a waypoint's colour runs from green to red between these gaps
+CONSISTENCY_SERIES = ["position mean cm", "position max cm", "rotation mean deg", "previous chunk cm"]
 EE_AXIS_M = 0.06
 
 
@@ -110,6 +116,13 @@ def default_blueprint(image_names: list[str], trajectory_camera: str | None) -> 
     )
 
 
+def gap_colors(position_m: np.ndarray) -> np.ndarray:
+    """Packed colours per step: green at a gap of ``GAP_GREEN_M`` or less, red at ``GAP_RED_M`` or more."""
+    share = np.clip((np.asarray(position_m, np.float64) - GAP_GREEN_M) / (GAP_RED_M - GAP_GREEN_M), 0.0, 1.0)
+    green, red = np.array([60, 200, 90]), np.array([220, 50, 50])
+    return packed_rgba(*(tuple(int(c) for c in green + s * (red - green)) for s in share))
+
+
 class InferenceViz(BackgroundLogger):
     """Logs one entry per inference into a private recording; ``log`` never blocks (``dropped`` counts refusals)."""
 
@@ -118,6 +131,7 @@ class InferenceViz(BackgroundLogger):
         self._camera_transform: bytes | None = None
         self._pinhole: tuple[bytes, int, int] | None = None
         self._timing_keys: list[str] = []
+        self._consistency_named = False
         super().__init__(sink, recording_id, app_id, queue_size=queue_size, thread_name="oasis-inference-viz")
 
     def log(
@@ -130,12 +144,14 @@ class InferenceViz(BackgroundLogger):
         targets: np.ndarray,
         state: np.ndarray,
         timing: Mapping[str, float],
+        consistency: wire.Consistency | None = None,
     ) -> bool:
         """Enqueues one inference; False when the queue was full (counted in ``dropped``).
 
         ``images``: name -> HxWx3 uint8 RGB or JPEG bytes (passed by reference: don't modify them afterwards).
         ``camera``: the trajectory camera's calibration, or None when the server has none (no pinhole then).
         ``trajectory`` (8,6) camera frame [position, axis-angle]; ``targets`` (8,7) base frame; ``state`` (7,).
+        ``consistency``: the chunk's figures, when the server compared its heads.
         """
         return self.submit(
             "step",
@@ -148,6 +164,7 @@ class InferenceViz(BackgroundLogger):
                 np.array(targets, dtype=np.float32),
                 np.array(state, dtype=np.float32),
                 dict(timing),
+                consistency,
             ),
         )
 
@@ -162,6 +179,7 @@ class InferenceViz(BackgroundLogger):
         targets: np.ndarray,
         state: np.ndarray,
         timing: dict[str, float],
+        consistency: wire.Consistency | None,
     ) -> None:
         rr = self.rr
         rec.set_time("step", sequence=int(step))
@@ -182,7 +200,8 @@ class InferenceViz(BackgroundLogger):
                 entity = f"cameras/{name}"
             rec.log(entity, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
         # Only the targets carry waypoint numbers: the prediction is also drawn over the image, where labels clutter.
-        self._log_poses(rec, "world/camera/pred", trajectory, PRED_COLOR, PRED_COLOR, labeled=False)
+        pred_points = PRED_COLOR if consistency is None else gap_colors(consistency.position_m)
+        self._log_poses(rec, "world/camera/pred", trajectory, PRED_COLOR, pred_points, labeled=False)
         gripper_colors = GRIPPER_COLORS[(targets[:, 6] > 0.5).astype(np.intp)]
         self._log_poses(rec, "world/targets", targets[:, :6], TARGET_COLOR, gripper_colors, labeled=True)
         rec.log(
@@ -198,6 +217,18 @@ class InferenceViz(BackgroundLogger):
             self._timing_keys = keys
         rec.log("timing", rr.Scalars(np.array([timing[k] for k in keys], dtype=np.float64)))
         rec.log("viz/dropped", rr.Scalars(float(self.dropped)))
+        if consistency is not None:
+            if not self._consistency_named:
+                rec.log("consistency", rr.SeriesLines(names=CONSISTENCY_SERIES), static=True)
+                self._consistency_named = True
+            previous = consistency.previous_m
+            values = [
+                consistency.position_mean_m * 100,
+                consistency.position_max_m * 100,
+                np.degrees(consistency.rotation_mean_rad),
+                np.nan if previous is None else previous * 100,
+            ]
+            rec.log("consistency", rr.Scalars(np.array(values, dtype=np.float64)))
 
     def _log_poses(
         self,

@@ -27,7 +27,7 @@ from oasis_server.server.limits import guarded_protocols
 from oasis_server.server.mailbox import LatencyWindow, ServingCounters, Session, SessionTable
 from oasis_server.server.native import serve_native
 from oasis_server.server.openpi import serve_openpi
-from oasis_server.server.worker import InferenceWorker
+from oasis_server.server.worker import InferenceWorker, LatencyHistogram
 
 if TYPE_CHECKING:
     from oasis_server.viz import InferenceViz
@@ -77,14 +77,9 @@ def render_metrics(ctx: ServingContext) -> str:
         f"oasis_ready {int(ctx.ready.is_set() and not ctx.stopping.is_set())}",
     ]
     if ctx.worker is not None:
-        buckets, total, count = ctx.worker.latency.snapshot()
-        lines += [
-            "# HELP oasis_inference_seconds Wall time of one policy.infer call (one batch).",
-            "# TYPE oasis_inference_seconds histogram",
-        ]
-        for le, n in zip([*map(str, ctx.worker.latency.buckets), "+Inf"], buckets, strict=True):
-            lines.append(f'oasis_inference_seconds_bucket{{le="{le}"}} {n}')
-        lines += [f"oasis_inference_seconds_sum {total:.6f}", f"oasis_inference_seconds_count {count}"]
+        lines += histogram_lines(
+            "oasis_inference_seconds", "Wall time of one policy.infer call (one batch).", ctx.worker.latency
+        )
         lines += [
             "# HELP oasis_inference_in_flight Frames being inferred now.",
             "# TYPE oasis_inference_in_flight gauge",
@@ -110,6 +105,21 @@ def render_metrics(ctx: ServingContext) -> str:
     lines += [f'oasis_errors_total{{code="{code}"}} {n}' for code, n in sorted(c.errors.items())]
     lines += ["# HELP oasis_sessions Open sessions.", "# TYPE oasis_sessions gauge", f"oasis_sessions {len(ctx.table)}"]
     lines += session_summary_lines(ctx.table.sessions())
+    monitor = ctx.consistency
+    for name, help_text, histogram in (
+        (
+            "position_meters",
+            "Per chunk, the heads' mean position gap (trajectory head against targets).",
+            monitor.position,
+        ),
+        ("rotation_radians", "Per chunk, the heads' mean rotation gap.", monitor.rotation),
+        (
+            "previous_meters",
+            "Per chunk, its targets' mean distance from the session's previous chunk's.",
+            monitor.previous,
+        ),
+    ):
+        lines += histogram_lines(f"oasis_consistency_{name}", help_text, histogram)
     if ctx.viz is not None:
         for name, help_text, value in (
             ("viz_inferences", "Inferences handed to the Rerun logger (the dropped ones included).", ctx.viz_step),
@@ -119,6 +129,15 @@ def render_metrics(ctx: ServingContext) -> str:
             lines += [f"# HELP oasis_{name}_total {help_text}", f"# TYPE oasis_{name}_total counter"]
             lines.append(f"oasis_{name}_total {value}")
     return "\n".join(lines) + "\n"
+
+
+def histogram_lines(metric: str, help_text: str, histogram: LatencyHistogram) -> list[str]:
+    """A histogram in the exposition format: HELP, TYPE, cumulative buckets, sum and count."""
+    buckets, total, count = histogram.snapshot()
+    lines = [f"# HELP {metric} {help_text}", f"# TYPE {metric} histogram"]
+    for le, n in zip([*map(str, histogram.buckets), "+Inf"], buckets, strict=True):
+        lines.append(f'{metric}_bucket{{le="{le}"}} {n}')
+    return [*lines, f"{metric}_sum {total:.6f}", f"{metric}_count {count}"]
 
 
 SESSION_SUMMARIES = {

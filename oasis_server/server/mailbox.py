@@ -164,6 +164,8 @@ class Session:
         # the worker's count of frames taken, at this session's last take (-1: never served): its place in line
         self.turn = -1
         self.closed = False
+        # (epoch, frame time, targets) of the session's last chunk, which the next is compared with (worker thread)
+        self.previous_chunk: tuple[int, float, np.ndarray] | None = None
         self.latency = LatencyWindow()  # recorded by the worker thread, read by /metrics
 
     # --- mailbox (worker lock held) ------------------------------------------------------------------------

@@ -13,13 +13,14 @@ from oasis_client.wire import ErrorCode, ProtocolError
 from oasis_server.server.connection import Outbox, run_connection
 from oasis_server.server.context import ServingContext
 from oasis_server.server.mailbox import Frame, Result, Session, result_timing
+from oasis_server.server.monitoring import chunk_consistency
 from oasis_server.server.observation import images_as_received, observation_from_obs
 from oasis_server.server.visualise import visualise_after_send
 
 log = logging.getLogger("oasis_server.session")  # the server's log lines keep the name they had
 
 
-def _chunk_frame(result: Result, timing: wire.Timing) -> bytes:
+def _chunk_frame(result: Result, timing: wire.Timing, figures: wire.Consistency | None) -> bytes:
     """Worker thread: a result as a chunk frame."""
     frame, out = result.frame, result.output
     assert out is not None
@@ -32,6 +33,7 @@ def _chunk_frame(result: Result, timing: wire.Timing) -> bytes:
         targets=out.targets,
         timing=timing,
         dropped=frame.dropped,
+        consistency=figures,
     )
     return wire.encode(chunk)
 
@@ -42,9 +44,11 @@ def _deliver_native(ctx: ServingContext, session: Session, outbox: Outbox, resul
         message = f"inference failed: {type(result.error).__name__}: {result.error}"
         outbox.put_threadsafe(wire.encode(wire.Error(ErrorCode.INTERNAL.value, message, seq=result.frame.seq)))
         return
+    assert ctx.metadata is not None
+    figures = chunk_consistency(ctx.metadata, session, result, ctx.consistency)
     timing = result_timing(result)
-    after_send = visualise_after_send(ctx, session, result, timing)
-    outbox.put_threadsafe(_chunk_frame(result, timing), after_send)
+    after_send = visualise_after_send(ctx, session, result, timing, figures)
+    outbox.put_threadsafe(_chunk_frame(result, timing, figures), after_send)
 
 
 async def serve_native(websocket: WebSocket, ctx: ServingContext) -> None:

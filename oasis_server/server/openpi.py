@@ -23,6 +23,7 @@ from oasis_server.server.config import DROID_REFUSAL, DROID_STATE_KEY, OpenpiKey
 from oasis_server.server.connection import Outbox, run_connection
 from oasis_server.server.context import ServingContext
 from oasis_server.server.mailbox import Frame, Result, Session
+from oasis_server.server.monitoring import chunk_consistency
 from oasis_server.server.observation import images_as_received, observation_from_obs
 from oasis_server.server.visualise import visualise_after_send
 
@@ -103,7 +104,7 @@ def obs_from_openpi(obj: Any, keys: OpenpiKeys, cameras: list[str], seq: int) ->
     return obs
 
 
-def _reply(state: _OpenpiState, result: Result) -> bytes | str:
+def _reply(state: _OpenpiState, result: Result, figures: wire.Consistency | None) -> bytes | str:
     """Worker thread: openpi's result map, or a text frame when inference failed."""
     if result.output is None:
         return f"{ErrorCode.INTERNAL.value}: inference failed: {type(result.error).__name__}: {result.error}"
@@ -112,15 +113,16 @@ def _reply(state: _OpenpiState, result: Result) -> bytes | str:
     if state.prev_total_ms is not None:
         server_timing["prev_total_ms"] = state.prev_total_ms
     actions = out.actions if state.libero_gripper is None else libero_actions(out.actions, state.libero_gripper)
-    data = wire.packb(
-        {
-            "actions": actions,
-            "trajectory": out.trajectory,
-            "targets": out.targets,
-            "server_timing": server_timing,
-            "policy_timing": {"infer_ms": out.model_ms},
-        }
-    )
+    reply: dict[str, object] = {
+        "actions": actions,
+        "trajectory": out.trajectory,
+        "targets": out.targets,
+        "server_timing": server_timing,
+        "policy_timing": {"infer_ms": out.model_ms},
+    }
+    if figures is not None:
+        reply["oasis_consistency"] = figures.to_dict()
+    data = wire.packb(reply)
     state.prev_total_ms = (time.monotonic() - result.frame.received_at) * 1e3
     return data
 
@@ -131,7 +133,9 @@ async def serve_openpi(websocket: WebSocket, ctx: ServingContext) -> None:
 
     def deliver(session: Session, outbox: Outbox, result: Result) -> None:
         """Worker thread: the reply to the client; the visualiser sees the inference once it is sent."""
-        outbox.put_threadsafe(_reply(state, result), visualise_after_send(ctx, session, result))
+        assert ctx.metadata is not None
+        figures = None if result.output is None else chunk_consistency(ctx.metadata, session, result, ctx.consistency)
+        outbox.put_threadsafe(_reply(state, result, figures), visualise_after_send(ctx, session, result, None, figures))
 
     def greet(session: Session, outbox: Outbox) -> None:
         assert ctx.hello is not None and ctx.metadata is not None

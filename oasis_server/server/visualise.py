@@ -31,7 +31,12 @@ def trajectory_camera(metadata: PolicyMetadata, client_hello: wire.ClientHello |
 
 
 def log_inference(
-    ctx: ServingContext, session: Session, frame: Frame, output: PolicyOutput, timing: wire.Timing
+    ctx: ServingContext,
+    session: Session,
+    frame: Frame,
+    output: PolicyOutput,
+    timing: wire.Timing,
+    consistency: wire.Consistency | None,
 ) -> None:
     """Event loop, once the reply has been written: hand the inference to the visualiser (it only enqueues)."""
     assert ctx.viz is not None and ctx.metadata is not None
@@ -39,17 +44,21 @@ def log_inference(
     images = frame.received_images if frame.received_images is not None else frame.observation.images
     camera = trajectory_camera(ctx.metadata, session.client_hello)
     state = frame.observation.state
-    ctx.viz.log(step, frame.t, images, camera, output.trajectory, output.targets, state, timing.to_dict())
+    ctx.viz.log(step, frame.t, images, camera, output.trajectory, output.targets, state, timing.to_dict(), consistency)
 
 
 def visualise_after_send(
-    ctx: ServingContext, session: Session, result: Result, timing: wire.Timing | None = None
+    ctx: ServingContext,
+    session: Session,
+    result: Result,
+    timing: wire.Timing | None = None,
+    consistency: wire.Consistency | None = None,
 ) -> Callable[[], None] | None:
     """Worker thread: the callback that logs ``result`` once its reply is sent, or None when not visualising.
 
-    ``timing`` is the reply's own, when it has one (default: measured now).
+    ``timing`` is the reply's own, when it has one (default: measured now); ``consistency`` its figures.
     """
     if ctx.viz is None or result.output is None:
         return None
     timing = timing if timing is not None else result_timing(result)
-    return partial(log_inference, ctx, session, result.frame, result.output, timing)
+    return partial(log_inference, ctx, session, result.frame, result.output, timing, consistency)

@@ -110,6 +110,8 @@ def test_every_message_is_exactly_its_documented_map() -> None:
     image, state = np.zeros((2, 2, 3), np.uint8), np.arange(7, dtype=np.float32)
     actions, trajectory = np.ones((8, 7), np.float32), np.ones((8, 6), np.float32)
     timing = {"queue_ms": 1.0, "preprocess_ms": 2.0, "model_ms": 3.0, "postprocess_ms": 4.0, "server_ms": 10.5}
+    gaps = np.full(8, 0.02, np.float32)
+    consistency = wire.Consistency(gaps, gaps, 0.02, 0.03, 0.1, 0.2)
     hello = dict(
         server="s",
         model={"name": "m"},
@@ -180,6 +182,30 @@ def test_every_message_is_exactly_its_documented_map() -> None:
                 "targets": actions,
                 "timing": timing,
                 "dropped": 4,
+            },
+        ),
+        (
+            wire.Chunk(3, 1.25, 2, actions, trajectory, actions, wire.Timing(**timing), 4, consistency),
+            {
+                "type": "chunk",
+                "seq": 3,
+                "t": 1.25,
+                "epoch": 2,
+                "actions": actions,
+                "trajectory": trajectory,
+                "targets": actions,
+                "timing": timing,
+                "dropped": 4,
+                "consistency": {
+                    "position_m": gaps,
+                    "rotation_rad": gaps,
+                    "position_mean_m": 0.02,
+                    "position_max_m": 0.03,
+                    "rotation_mean_rad": 0.1,
+                    "rotation_max_rad": 0.2,
+                    "previous_m": None,  # nil: no previous chunk this episode
+                    "shared_steps": 0,
+                },
             },
         ),
         (wire.Error("busy", "full"), {"code": "busy", "message": "full", "fatal": False, "type": "error"}),

@@ -53,6 +53,7 @@ for _ in range(3):
         "gripper": np.abs(actions[:, 6] - (2 * reply["targets"][:, 6] - 1)).max().item(),
         "trajectory": list(reply["trajectory"].shape),
         "server_timing": sorted(reply["server_timing"]), "policy_timing": sorted(reply["policy_timing"]),
+        "consistency": [sorted(reply["oasis_consistency"]), list(reply["oasis_consistency"]["position_m"].shape)],
     })
 for name, obs in (("droid", droid()), ("seven values", libero(np.zeros(7)))):
     try:
@@ -113,6 +114,8 @@ def test_stock_openpi_client_works_unchanged(server, tmp_path) -> None:
         assert reply["actions"] == [[8, 7], "float32", True] and reply["trajectory"] == [8, 6]
         assert reply["replan"] == [7] * 5 and reply["policy_timing"] == ["infer_ms"]
         assert reply["gripper"] < 1e-6
+        # the heads' agreement under a key of its own, which openpi's clients pass through untouched
+        assert reply["consistency"] == [sorted(wire.Consistency.__dataclass_fields__), [8]]
     assert first["server_timing"] == ["infer_ms"]  # openpi: no previous loop yet
     assert all(r["server_timing"] == ["infer_ms", "prev_total_ms"] for r in rest)
     assert out["refused"]["droid"] == f"Error in inference server:\nbad_observation: {DROID_REFUSAL}"

@@ -12,6 +12,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import cv2
@@ -23,6 +24,7 @@ from conftest import metric, poll_until
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from oasis_client import wire
+from oasis_server.consistency import heads_gap
 
 TOKEN = "s3cret-token"
 
@@ -121,6 +123,31 @@ def test_reset_then_sync_obs_gets_its_chunk_with_timing(server, peer) -> None:
     assert min(timing.queue_ms, timing.preprocess_ms, timing.model_ms, timing.postprocess_ms) >= 0
     assert timing.model_ms > 0
     assert timing.server_ms >= timing.queue_ms + timing.preprocess_ms + timing.model_ms + timing.postprocess_ms
+
+
+def test_every_chunk_says_how_far_its_heads_and_the_previous_chunk_disagree(server, peer) -> None:
+    before = metric(server.get("/metrics")[1], "oasis_consistency_position_meters_count")
+    with peer(server.stream_url) as p:
+        cameras, hello = p.hello.cameras, p.hello
+        p.send(wire.ClientHello("test", "mock", 10.0))  # 10 Hz control: frames 0.2 s apart share 6 of 8 steps
+        p.request(wire.Reset("pick up the red block"))
+        first = p.request(replace(obs(1, cameras, sync=True), t=200.0))
+        second = p.request(replace(obs(2, cameras, sync=True), t=200.2))
+        p.request(wire.Reset("push the block left"))
+        third = p.request(replace(obs(3, cameras, sync=True), t=200.4))
+    extrinsic = np.asarray(hello.extrinsics[hello.trajectory_frame])
+    for chunk in (first, second, third):
+        assert isinstance(chunk, wire.Chunk) and chunk.consistency is not None
+        position, rotation = heads_gap(chunk.trajectory, chunk.targets, extrinsic)
+        np.testing.assert_allclose(chunk.consistency.position_m, position, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(chunk.consistency.rotation_rad, rotation, rtol=1e-5, atol=1e-6)
+        assert chunk.consistency.position_mean_m == pytest.approx(float(position.mean()), rel=1e-5)
+    assert first.consistency.previous_m is None and third.consistency.previous_m is None  # new episode: none
+    assert second.consistency.shared_steps == 6
+    want = np.linalg.norm(first.targets[2:, :3] - second.targets[:6, :3], axis=-1).mean()
+    assert second.consistency.previous_m == pytest.approx(float(want), rel=1e-5)
+    after = metric(server.get("/metrics")[1], "oasis_consistency_position_meters_count")
+    assert after - before == 3
 
 
 def test_streaming_drops_add_up_exactly(server, peer) -> None:

@@ -15,6 +15,7 @@ from rerun.chunk import RrdReader
 
 from oasis_client import se3, wire
 from oasis_client.connection import PolicyClient
+from oasis_server.viz import gap_colors
 
 INSTRUCTION = "put the cup on the plate"
 
@@ -110,6 +111,7 @@ def test_saved_recording_holds_every_inference_as_sent(served, tiny_checkpoint, 
         "/cameras/wrist",
         "/timing",
         "/state/gripper",
+        "/consistency",
     }
     assert expected <= entities, f"missing {sorted(expected - entities)}"
 
@@ -132,6 +134,19 @@ def test_saved_recording_holds_every_inference_as_sent(served, tiny_checkpoint, 
     timing = by_step(path, "/timing", "Scalars:scalars")
     for step, chunk in enumerate(chunks):
         assert timing[step] == pytest.approx(list(chunk.timing.to_dict().values()), rel=1e-6)
+
+    # The heads' gap: a series per chunk, and the predicted waypoints coloured by it, step by step.
+    figures = [c.consistency for c in chunks] + [wire.Consistency.from_dict(openpi_reply["oasis_consistency"])]
+    series = by_step(path, "/consistency", "Scalars:scalars")
+    colors = by_step(path, "/world/camera/pred/waypoints", "Points3D:colors")
+    for step, f in enumerate(figures):
+        assert f is not None
+        previous = np.nan if f.previous_m is None else f.previous_m * 100
+        want = [f.position_mean_m * 100, f.position_max_m * 100, np.degrees(f.rotation_mean_rad), previous]
+        np.testing.assert_allclose(series[step], want, rtol=1e-6)
+        np.testing.assert_array_equal(np.asarray(colors[step]), gap_colors(f.position_m))
+    # frames 1 s apart at 20 Hz share no control step, and an openpi client names no control rate
+    assert all(f.previous_m is None and f.shared_steps == 0 for f in figures)
 
     # A JPEG is logged as the client sent it, byte for byte; raw frames are encoded off the reply path.
     blobs = {step: cell[0] for step, cell in by_step(path, "/world/camera/image", "EncodedImage:blob").items()}
