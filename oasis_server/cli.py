@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 def _ckpt_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="oasis-ckpt",
-        description="Create, inspect and import OASIS checkpoints (one self-describing model.safetensors).",
+        description="Create, inspect, import and calibrate OASIS checkpoints (one self-describing model.safetensors).",
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -33,6 +33,46 @@ def _ckpt_parser() -> argparse.ArgumentParser:
     inspect = commands.add_parser("inspect", help="describe a checkpoint from its header (fast on big files)")
     inspect.add_argument("file", help="checkpoint file")
     inspect.add_argument("--json", action="store_true", help="print the description as JSON")
+
+    calibrate = commands.add_parser(
+        "calibrate-monitor",
+        help="set the consistency monitor's thresholds from held-out demonstrations (stored in the checkpoint)",
+        description="Run the policy on every frame of held-out episodes of a LeRobot v3 dataset; on the frames "
+        "it was right on (its targets' mean position error against the demonstration's within --right-within-m) "
+        "take the split-conformal quantiles (the ceil((n+1)q)-th smallest of n) of each chunk's position_mean_m, "
+        "the gap between the trajectory head and the actions, as slow_above and hold_above. They are stored as "
+        "the checkpoint's oasis.monitor metadata: only the header is rewritten (atomically), every tensor stays "
+        "byte-identical, but the file's sha256 changes.",
+    )
+    calibrate.add_argument("file", help="checkpoint file")
+    calibrate.add_argument(
+        "--dataset", required=True, help="LeRobot v3 dataset directory (e.g. from oasis-robot record)"
+    )
+    calibrate.add_argument(
+        "--episodes",
+        metavar="0-9,15,..",
+        help="episode indices to calibrate on (default: those whose scene seed is outside the seeds the "
+        "checkpoint's oasis.train says it trained on)",
+    )
+    calibrate.add_argument("--out", help="checkpoint to write (default: the file itself, replaced atomically)")
+    calibrate.add_argument(
+        "--right-within-m",
+        type=float,
+        default=0.02,
+        help="a frame counts as right when its targets are this close to the demonstration's, mean over the "
+        "chunk's steps (metres, default 0.02)",
+    )
+    calibrate.add_argument("--slow-quantile", type=float, default=0.95, help="quantile for slow_above (0.95)")
+    calibrate.add_argument("--hold-quantile", type=float, default=0.995, help="quantile for hold_above (0.995)")
+    calibrate.add_argument(
+        "--camera-map",
+        nargs="+",
+        metavar="MODEL=DATASET",
+        help="the dataset camera that feeds a model camera of another name (default: the same names)",
+    )
+    calibrate.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    calibrate.add_argument("--dtype", choices=["auto", "fp32", "bf16"], default="auto")
+    calibrate.add_argument("--batch-size", type=int, default=32, help="frames per forward pass (default 32)")
 
     params = commands.add_parser("params", help="parameter breakdown of a model config beside the paper's")
     params.add_argument("--config", required=True, help="model config YAML")
@@ -66,8 +106,9 @@ def _ckpt_parser() -> argparse.ArgumentParser:
 
 
 def ckpt_main(argv: list[str] | None = None) -> int:
-    """oasis-ckpt: init | inspect | params | import. Problems print one line and exit with status 2."""
-    args = _ckpt_parser().parse_args(argv)
+    """oasis-ckpt: init | inspect | calibrate-monitor | params | import. Problems print one line, exit status 2."""
+    parser = _ckpt_parser()
+    args = parser.parse_args(argv)
     # Imported here so the other entry points do not pay for (or depend on) the model stack.
     import yaml
 
@@ -83,6 +124,27 @@ def ckpt_main(argv: list[str] | None = None) -> int:
         elif args.command == "inspect":
             info = inspect_checkpoint(args.file)
             print(json.dumps(info, indent=2) if args.json else format_inspection(info))
+        elif args.command == "calibrate-monitor":
+            from oasis_server.train.calibrate import calibrate_monitor, parse_episodes
+
+            pairs = [item.split("=", 1) for item in args.camera_map or []]
+            if any(len(pair) != 2 for pair in pairs):
+                parser.error("--camera-map takes MODEL=DATASET pairs")
+            out, calibration = calibrate_monitor(
+                args.file,
+                args.dataset,
+                args.out,
+                episodes=None if args.episodes is None else parse_episodes(args.episodes),
+                right_within_m=args.right_within_m,
+                slow_quantile=args.slow_quantile,
+                hold_quantile=args.hold_quantile,
+                camera_map=dict(pairs),
+                device=args.device,
+                dtype=args.dtype,
+                batch_size=args.batch_size,
+            )
+            print(calibration.summary())
+            print(f"wrote {out} (oasis.monitor; tensors unchanged, sha256 changed)")
         elif args.command == "params":
             from oasis_server.model.config import OasisConfig
             from oasis_server.model.params import format_breakdown, param_breakdown

@@ -70,6 +70,8 @@ class PolicyMetadata:
     trajectory_frame: str
     extrinsics: dict[str, list[list[float]]] = field(default_factory=dict)  # camera -> 4x4 world_from_camera
     intrinsics: dict[str, list[list[float]]] = field(default_factory=dict)  # camera -> 3x3 K at image_size
+    # The checkpoint's oasis.monitor ({signal, slow_above, hold_above, ...}); empty when not calibrated
+    monitor: dict[str, Any] = field(default_factory=dict)
 
 
 class PolicyLike(Protocol):
@@ -174,6 +176,7 @@ class Policy:
         prompt_buckets: Sequence[int] = PROMPT_BUCKETS,
         bucketed: bool | None = None,
         drop_unused: bool = False,
+        monitor: Mapping[str, Any] | None = None,
     ) -> None:
         """Takes `model` over: it is moved to `device` and its parameters cast to `dtype`.
 
@@ -184,6 +187,7 @@ class Policy:
         Eager skips the padding by default: there it only costs compute, for the same answers. With `drop_unused`
         the modules the forward never runs are removed before the model goes to the device (oasis_server.model.
         unused; the model serves the same answers but is no longer whole: for a model the Policy loaded itself).
+        `monitor` is the checkpoint's consistency-monitor calibration (``oasis.monitor``), passed on in `metadata`.
         """
         if model.config.to_dict() != config.to_dict():
             raise ValueError("Policy: the model was built from a different config than the one given")
@@ -244,6 +248,7 @@ class Policy:
             trajectory_frame=config.trajectory_frame,
             extrinsics={k: np.asarray(v, dtype=float).tolist() for k, v in cams.get("extrinsics", {}).items()},
             intrinsics={k: np.asarray(v, dtype=float).tolist() for k, v in cams.get("intrinsics", {}).items()},
+            monitor=dict(monitor or {}),
         )
 
     @classmethod
@@ -276,6 +281,7 @@ class Policy:
             max_batch=max_batch,
             prompt_buckets=prompt_buckets,
             drop_unused=True,
+            monitor=ckpt.monitor,
         )
 
     @property

@@ -9,9 +9,12 @@ read anywhere except the native Prismatic ``.pt`` during import, and that only w
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import struct
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,7 +25,13 @@ from tqdm import tqdm
 
 from oasis_server.checkpoint.errors import CheckpointError
 from oasis_server.checkpoint.header import _PROGRESS_MIN_BYTES, TensorInfo, file_sha256, read_header
-from oasis_server.checkpoint.metadata import META_CONFIG, CheckpointMeta, _encode_metadata, _parse_metadata
+from oasis_server.checkpoint.metadata import (
+    META_CONFIG,
+    META_MONITOR,
+    CheckpointMeta,
+    _encode_metadata,
+    _parse_metadata,
+)
 from oasis_server.checkpoint.normalization import Normalization
 from oasis_server.checkpoint.tensors import (
     assign_weights,
@@ -76,6 +85,39 @@ def _write_checkpoint(path: str | os.PathLike[str], tensors: dict[str, torch.Ten
     return path
 
 
+def write_monitor(
+    path: str | os.PathLike[str], monitor: Mapping[str, Any], out: str | os.PathLike[str] | None = None
+) -> Path:
+    """``path`` with its ``oasis.monitor`` set to ``monitor``, written to ``out`` (default: over ``path``).
+
+    Only the header is rewritten; the tensor bytes are copied as they are, so every tensor stays byte-identical
+    (the file's SHA-256 changes with its header). The new metadata is validated first and the file written
+    atomically, so a failure leaves ``path`` as it was.
+    """
+    path = Path(path)
+    out = path if out is None else Path(out)
+    header = read_header(path)
+    metadata = {**header.metadata, META_MONITOR: json.dumps(dict(monitor), sort_keys=True)}
+    _parse_metadata(metadata, str(out))
+    with path.open("rb") as f:
+        (length,) = struct.unpack("<Q", f.read(8))
+        entries = json.loads(f.read(length))
+    entries["__metadata__"] = metadata
+    raw = json.dumps(entries, separators=(",", ":")).encode()
+    raw += b" " * (-len(raw) % 8)  # the data stays 8-byte aligned, as safetensors writes it
+
+    def write(partial: Path) -> None:
+        with path.open("rb") as source, partial.open("wb") as target:
+            source.seek(8 + length)
+            target.write(struct.pack("<Q", len(raw)) + raw)
+            shutil.copyfileobj(source, target, 4 << 20)
+        read_header(partial)  # the sizes and offsets check out before it replaces anything
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_atomically(write, out)
+    return out
+
+
 def write_atomically(write: Callable[[Path], object], path: Path) -> None:
     """``write`` a file beside ``path``, then rename it there: a reader never sees half a file.
 
@@ -121,6 +163,7 @@ class LoadedCheckpoint:
     sha256: str
     path: Path
     num_params: int
+    monitor: dict[str, Any] = field(default_factory=dict)  # oasis.monitor's thresholds; empty when not calibrated
 
     @property
     def name(self) -> str:
@@ -163,6 +206,7 @@ def load_checkpoint(path: str | os.PathLike[str], device: str | torch.device = "
         sha256=sha256,
         path=path,
         num_params=count_parameters(model),
+        monitor=meta.monitor,
     )
 
 

@@ -70,6 +70,7 @@ def inspect_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
         },
         "tokenizer_vocab": meta.tokenizer_vocab,
         "train": meta.train,
+        "monitor": meta.monitor,
     }
 
 
@@ -109,8 +110,32 @@ def format_inspection(info: Mapping[str, Any]) -> str:
         f"  state q99   {vector(norm['state']['q99'])}",
         f"tokenizer    {info['tokenizer_vocab']} token ids",
         f"provenance   {json.dumps(info['train'], sort_keys=True)}",
+        _monitor_line(info["monitor"]),
     ]
     return "\n".join(lines)
+
+
+def _monitor_line(monitor: Mapping[str, Any]) -> str:
+    """The consistency monitor's thresholds and where they came from, or that there are none."""
+    if not monitor:
+        return "monitor      not calibrated (oasis-ckpt calibrate-monitor)"
+    return (
+        f"monitor      {monitor['signal']}: slow above {monitor['slow_above']:.4g}, hold above "
+        f"{monitor['hold_above']:.4g}  (quantiles {monitor['slow_quantile']:g} / {monitor['hold_quantile']:g} of "
+        f"{monitor['frames_right']} of {monitor['frames']} frames right within {monitor['right_within_m']:g} m; "
+        f"dataset {monitor['dataset']}, episodes {_ranges(monitor['episodes'])})"
+    )
+
+
+def _ranges(indices: list[int]) -> str:
+    """[0, 1, 2, 5, 7, 8] -> "0-2,5,7-8"."""
+    runs: list[list[int]] = []
+    for i in sorted(set(indices)):
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ",".join(str(a) if a == b else f"{a}-{b}" for a, b in runs) or "none"
 
 
 def _human_bytes(size: int) -> str:

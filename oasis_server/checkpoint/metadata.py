@@ -1,14 +1,16 @@
 """A checkpoint's string metadata: the ``oasis.*`` fields, their encoding, and the validation of each.
 
 Everything a server needs besides the tensors: ``oasis.format``, ``oasis.config``, ``oasis.normalization``,
-``oasis.action_space``, ``oasis.cameras``, ``oasis.tokenizer`` and ``oasis.train`` (provenance).
+``oasis.action_space``, ``oasis.cameras``, ``oasis.tokenizer`` and ``oasis.train`` (provenance); optionally
+``oasis.monitor``, the consistency monitor's thresholds (``oasis-ckpt calibrate-monitor``).
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -27,6 +29,8 @@ META_ACTION_SPACE = "oasis.action_space"
 META_CAMERAS = "oasis.cameras"
 META_TOKENIZER = "oasis.tokenizer"
 META_TRAIN = "oasis.train"
+META_MONITOR = "oasis.monitor"  # optional: absent in checkpoints nobody calibrated
+MONITOR_SIGNALS = ("position_mean_m",)  # the wire.Consistency figures a threshold may be set on
 _JSON_FIELDS = (META_CONFIG, META_NORMALIZATION, META_ACTION_SPACE, META_CAMERAS, META_TRAIN)
 
 
@@ -81,6 +85,43 @@ def _check_rigid(pose: np.ndarray, what: str) -> None:
         raise CheckpointError(f"{what} is a reflection (det < 0), not a rotation")
 
 
+def _validate_monitor(monitor: Any) -> dict[str, Any]:
+    """The consistency monitor's calibration: a signal, its thresholds and how they were found."""
+    key_name = META_MONITOR
+    if not isinstance(monitor, dict):
+        raise CheckpointError(f"{key_name} must be a JSON object, found {type(monitor).__name__}")
+    if monitor.get("signal") not in MONITOR_SIGNALS:
+        raise CheckpointError(
+            f"{key_name}.signal must be one of {list(MONITOR_SIGNALS)}, found {monitor.get('signal')!r}"
+        )
+
+    def number(key: str, low: float, high: float = math.inf) -> float:
+        value = monitor.get(key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
+            raise CheckpointError(f"{key_name}.{key} must be a number in [{low}, {high}], found {value!r}")
+        return float(value)
+
+    slow, hold = number("slow_above", 0.0), number("hold_above", 0.0)
+    if slow > hold:
+        raise CheckpointError(f"{key_name}.slow_above {slow} must not exceed {key_name}.hold_above {hold}")
+    number("slow_quantile", 0.0, 1.0)
+    number("hold_quantile", 0.0, 1.0)
+    number("right_within_m", 0.0)
+    for key in ("frames", "frames_right"):
+        value = monitor.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise CheckpointError(f"{key_name}.{key} must be a count (an integer >= 0), found {value!r}")
+    if monitor["frames_right"] > monitor["frames"]:
+        raise CheckpointError(f"{key_name}.frames_right {monitor['frames_right']} exceeds {key_name}.frames")
+    episodes = monitor.get("episodes")
+    if not (isinstance(episodes, list) and all(isinstance(e, int) and not isinstance(e, bool) for e in episodes)):
+        raise CheckpointError(f"{key_name}.episodes must be a list of episode indices, found {episodes!r}")
+    dataset = monitor.get("dataset")
+    if not isinstance(dataset, str) or not dataset or "/" in dataset or "\\" in dataset:
+        raise CheckpointError(f"{key_name}.dataset must be a dataset directory's name (no path), found {dataset!r}")
+    return monitor
+
+
 @dataclass
 class CheckpointMeta:
     """The validated metadata of a checkpoint."""
@@ -92,6 +133,7 @@ class CheckpointMeta:
     tokenizer_json: str
     train: dict[str, Any]
     tokenizer_vocab: int  # highest token id + 1
+    monitor: dict[str, Any] = field(default_factory=dict)  # oasis.monitor; empty when not calibrated
 
 
 def _encode_metadata(
@@ -154,6 +196,14 @@ def _parse_metadata(metadata: Mapping[str, str], where: str) -> CheckpointMeta:
         raise CheckpointError(f"{where}: {META_TOKENIZER}: {exc}") from None
     if not isinstance(parsed[META_TRAIN], dict):
         raise CheckpointError(f"{where}: {META_TRAIN} must be a JSON object")
+    monitor: dict[str, Any] = {}
+    if META_MONITOR in metadata:
+        try:
+            monitor = _validate_monitor(json.loads(metadata[META_MONITOR]))
+        except json.JSONDecodeError as exc:
+            raise CheckpointError(f"{where}: metadata field {META_MONITOR!r} is not valid JSON ({exc})") from None
+        except CheckpointError as exc:
+            raise CheckpointError(f"{where}: {exc}") from None
     return CheckpointMeta(
         config=config,
         normalization=normalization,
@@ -162,4 +212,5 @@ def _parse_metadata(metadata: Mapping[str, str], where: str) -> CheckpointMeta:
         tokenizer_json=tokenizer_json,
         train=parsed[META_TRAIN],
         tokenizer_vocab=max(tokenizer.get_vocab(with_added_tokens=True).values()) + 1,
+        monitor=monitor,
     )
