@@ -95,6 +95,13 @@ class Calibration:
         )
 
 
+def demonstrated_positions(data: DemonstrationDataset, rows: np.ndarray, frame: se3.Frame) -> np.ndarray:
+    """(B, H, 3) target positions the trainer taught at ``rows``: their relative actions composed with their states
+    in ``frame``, as the Policy composes its own (step h: the pose h ticks on, per the dataset's pose_source)."""
+    start = se3.pose_to_matrix(data.states[rows, :6])
+    return se3.apply_actions(start, data.actions[rows, :, :6].astype(np.float64), frame=frame)[..., :3, 3]
+
+
 def held_out_episodes(
     episodes: Sequence[Mapping[str, Any]], train: Mapping[str, Any], selected: Sequence[int] | None, where: str
 ) -> tuple[list[int], str]:
@@ -214,10 +221,7 @@ def calibrate(
                 for i in rows
             ]
             outputs = policy.infer(batch)
-            index = np.asarray(rows)
-            demonstrated = se3.apply_actions(
-                se3.pose_to_matrix(data.states[index, :6]), data.actions[index, :, :6].astype(np.float64), frame=frame
-            )[..., :3, 3]  # (B, H, 3): the poses the trainer taught, composed as the Policy composes its own
+            demonstrated = demonstrated_positions(data, np.asarray(rows), frame)
             for j, (i, out) in enumerate(zip(rows, outputs)):
                 errors[i] = np.linalg.norm(out.targets[:, :3] - demonstrated[j], axis=-1).mean()
                 scores[i] = getattr(consistency(out.trajectory, out.targets, base_from_camera), SIGNAL)

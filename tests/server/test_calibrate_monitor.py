@@ -21,7 +21,13 @@ from oasis_server.checkpoint.format import load_checkpoint, write_monitor
 from oasis_server.checkpoint.header import read_header
 from oasis_server.cli import ckpt_main
 from oasis_server.policy import Policy
-from oasis_server.train.calibrate import conformal_quantile, held_out_episodes, minimum_frames, parse_episodes
+from oasis_server.train.calibrate import (
+    conformal_quantile,
+    demonstrated_positions,
+    held_out_episodes,
+    minimum_frames,
+    parse_episodes,
+)
 from oasis_server.train.dataset import DemonstrationDataset
 
 REPO = Path(__file__).resolve().parents[2]
@@ -165,6 +171,19 @@ def test_a_malformed_monitor_is_refused_naming_the_field(tiny_checkpoint: Path, 
     with pytest.raises(CheckpointError, match=r"oasis.monitor.episodes must be a list"):
         write_monitor(tiny_checkpoint, {**good, "episodes": "all"})
     assert _sha(tiny_checkpoint) == before
+
+
+@pytest.mark.parametrize(("frame", "source"), [("base", "action"), ("ee", "state")])
+def test_demonstrated_targets_are_the_poses_one_to_eight_ticks_on(demos: Path, frame: str, source: str) -> None:
+    data = DemonstrationDataset(demos, action_frame=frame, pose_source=source, load_images=False)
+    rows = np.flatnonzero(data.episode_index == 0)
+    got = demonstrated_positions(data, rows, frame)
+    poses = data.commanded if source == "action" else data.states
+    last = rows[-1]
+    for t in (rows[0], rows[0] + 3, last - 3, last):
+        # step h (1..8) is the state h ticks on, or the command of tick t + h - 1; clamped at the episode's end
+        ticks = [min(t + h - (source == "action"), last) for h in range(1, 9)]
+        assert np.allclose(got[t - rows[0]], poses[ticks, :3], atol=1e-5), (t, frame, source)
 
 
 def test_conformal_quantile_is_the_corrected_rank() -> None:
