@@ -304,6 +304,8 @@ class _Fields:
                 continue
             default = factory() if factory is not None else f.default
             encode = None if type(kind).encode is Kind.encode else kind.encode
+            if encode is not None and f.default is None:
+                encode = _or_nil(encode)  # X | None: the kind encodes an X; None goes out as nil
             self.on_wire.append((f.name, encode, default if options.omit_default else _ABSENT))
             required = options.required or (f.default is dataclasses.MISSING and factory is None)
             nil_is_default = f.default is None or factory is not None
@@ -318,6 +320,10 @@ class _Fields:
 
 _ABSENT = object()
 _COMPILED: dict[type, _Fields] = {}
+
+
+def _or_nil(encode: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    return lambda value: None if value is None else encode(value)
 
 
 def _kind_of(hint: Any, where: str) -> Kind:

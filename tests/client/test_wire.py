@@ -479,3 +479,20 @@ def test_fuzz_mutated_valid_frames_decode_or_raise_a_short_protocol_error() -> N
             outcomes["refused" if error else "decoded"] += 1
             assert error is None or len(error.message) < 300, error.message
     assert min(outcomes.values()) > 100, outcomes  # the mutations reach both outcomes
+
+
+def test_a_consistency_without_a_previous_chunk_goes_out_as_nil_and_comes_back_none() -> None:
+    """The first chunk of an episode has no previous chunk to compare with: ``previous_m`` is None (a number kind's
+    encode must not be handed it)."""
+    arrays = (np.zeros((8, 7), np.float32), np.zeros((8, 6), np.float32), np.zeros((8, 7), np.float32))
+    figures = wire.Consistency(np.full(8, 0.01, np.float32), np.zeros(8, np.float32), 0.01, 0.01, 0.0, 0.0, None, 0)
+    chunk = wire.Chunk(3, 1.25, 2, *arrays, wire.Timing(1.0, 2.0, 3.0, 4.0, 10.5), 0, figures)
+    data = wire.encode(chunk)
+    assert msgpack.unpackb(data, raw=False, strict_map_key=False)["consistency"]["previous_m"] is None
+    back = wire.decode_server_message(data)
+    assert isinstance(back, wire.Chunk) and back.consistency is not None
+    assert back.consistency.previous_m is None and back.consistency.position_mean_m == pytest.approx(0.01)
+    later = dataclasses.replace(figures, previous_m=0.002, shared_steps=7)
+    again = wire.decode_server_message(wire.encode(dataclasses.replace(chunk, consistency=later)))
+    assert isinstance(again, wire.Chunk) and again.consistency is not None
+    assert again.consistency.previous_m == pytest.approx(0.002) and again.consistency.shared_steps == 7
