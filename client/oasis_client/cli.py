@@ -23,6 +23,7 @@ import numpy as np
 from oasis_client import __version__, wire
 from oasis_client.connection import AuthenticationError, stream_url
 from oasis_client.executor import MODES, ChunkExecutor
+from oasis_client.monitor import resolve_monitor
 from oasis_client.preflight import (
     CliError,
     check_hello,
@@ -227,11 +228,18 @@ def run_command(args: argparse.Namespace) -> int:
         hello.chunk_size,
         hello.action_space.get("frame"),
     )
+    monitor, problem = resolve_monitor(config.monitor, hello.model)
+    if problem is not None:
+        log.warning("%s", problem)
+    elif monitor is not None:
+        log.info("monitor: on: %s", monitor.describe())
 
     with contextlib.ExitStack() as stack:
         robot = make_robot(config, args.seed, stack)
         safety = Safety(config.safety, chunk_size=hello.chunk_size, action_dim=hello.action_dim)
-        executor = ChunkExecutor(config.control_hz, args.mode, safety=safety, chunk_size=hello.chunk_size)
+        executor = ChunkExecutor(
+            config.control_hz, args.mode, safety=safety, chunk_size=hello.chunk_size, monitor=monitor
+        )
         # Fixed cameras' calibration, under the names the server knows them by (wrist cameras have none).
         robot_extrinsics = {cam.name: cam.extrinsic for cam in config.cameras if cam.extrinsic is not None}
         client_hello = wire.ClientHello(

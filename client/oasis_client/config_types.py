@@ -22,9 +22,10 @@ def load_strict(cls: type[_Config], data: Any, where: str = "") -> _Config:
     """Build dataclass ``cls`` from ``data``, raising a one-line ValueError at the first thing that does not fit.
 
     Keys that are not fields are refused by name, required fields that are absent too, and every value is checked
-    against its annotation. A field annotated with a dataclass, or a list of them, is built the same way, so a
-    mistake inside names its path (``cameras[0]: unknown keys ['widht']``); a union with a dataclass member is
-    only checked (the config's own code reads such a value). ``where`` is the key path of ``data`` in its file.
+    against its annotation. A field annotated with a dataclass, a list of them, or a dataclass or None (an optional
+    block), is built the same way, so a mistake inside names its path (``cameras[0]: unknown keys ['widht']``);
+    any other union with a dataclass member is only checked (the config's own code reads such a value). ``where``
+    is the key path of ``data`` in its file.
     """
     if not isinstance(data, Mapping):
         raise ValueError(f"{where or 'config'}: expected a mapping, got {data!r}")
@@ -44,10 +45,15 @@ def load_strict(cls: type[_Config], data: Any, where: str = "") -> _Config:
 
 
 def _load(value: Any, hint: Any, key: str) -> Any:
-    """``value`` checked against ``hint``; dataclasses (and lists of them) built by :func:`load_strict`."""
+    """``value`` checked against ``hint``; dataclasses (lists of them, optional ones) built by :func:`load_strict`."""
     if dataclasses.is_dataclass(hint) and isinstance(hint, type):
         return load_strict(hint, value, key)
     args = typing.get_args(hint)
+    optional = typing.get_origin(hint) in (typing.Union, types.UnionType) and len(args) == 2 and type(None) in args
+    if optional:
+        (member,) = (arg for arg in args if arg is not type(None))
+        if dataclasses.is_dataclass(member) and isinstance(member, type):
+            return None if value is None else load_strict(member, value, key)
     if typing.get_origin(hint) is list and args and dataclasses.is_dataclass(args[0]):
         if not isinstance(value, list):
             _raise((key, describe(hint), value))

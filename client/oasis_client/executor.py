@@ -10,7 +10,8 @@ Modes: ``stream`` (newest chunk wins, cross-faded in; the gripper is the vote of
 blending is on absolute SE(3) targets, each taken from its own chunk's anchor (lerp + slerp), never on relative
 actions. Every command passes :meth:`Safety.clamp`; anything doubtful becomes a :class:`Hold` that says why.
 Camera frames older than ``safety.max_frame_age_s`` hold the arm too (:meth:`ChunkExecutor.stale_frames`): such a
-frame is not sent, and no chunk answering a frame from before that hold is taken.
+frame is not sent, and no chunk answering a frame from before that hold is taken. With a consistency monitor
+(:mod:`oasis_client.monitor`), chunks whose two heads disagree slow the arm, then hold it (``monitor: ...``).
 
 Runner loop (one tick; ``runner.EpisodeRunner`` is the real one)::
 
@@ -33,6 +34,7 @@ from typing import Literal
 import numpy as np
 
 from oasis_client import se3, wire
+from oasis_client.monitor import Monitor, MonitorLimits
 from oasis_client.safety import Safety, SafetyConfig, SafetyEvent, Watchdog
 
 Mode = Literal["stream", "sync", "ensemble"]
@@ -88,6 +90,7 @@ class Command:
     contributions: tuple[Contribution, ...]  # oldest first
     events: tuple[SafetyEvent, ...] = ()  # clamps that changed this command
     note: str = ""  # "crossfade 1/2", "settling" ...
+    speed: float = 1.0  # the share of the clamp's step it took (below 1: slowed by the consistency monitor)
 
     @property
     def seq(self) -> int:
@@ -188,6 +191,7 @@ class ChunkExecutor:
         ensemble_m: float = 0.01,
         safety: Safety | None = None,
         chunk_size: int = 8,
+        monitor: MonitorLimits | None = None,
     ) -> None:
         if control_hz <= 0:
             raise ValueError(f"executor: control_hz must be positive, got {control_hz}")
@@ -205,6 +209,7 @@ class ChunkExecutor:
         self.max_frame_age_s = self.safety.config.max_frame_age_s
         if not self.max_frame_age_s > 0:
             raise ValueError(f"executor: safety.max_frame_age_s must be positive, got {self.max_frame_age_s}")
+        self.monitor = Monitor(monitor) if monitor is not None else None  # None: off
         self.epoch = 0
         # Enough tick times to count up to a whole chunk's worth of elapsed steps.
         self._tick_times: deque[float] = deque(maxlen=chunk_size + 1)
@@ -230,6 +235,8 @@ class ChunkExecutor:
         self._sync = _SyncState()
         self.safety.reset()
         self.watchdog.reset()
+        if self.monitor is not None:
+            self.monitor.reset()
 
     def link_lost(self, detail: str = "connection closed") -> None:
         self.watchdog.link_lost(detail)
@@ -260,6 +267,8 @@ class ChunkExecutor:
             self.epoch = chunk.episode
             self._clear_plans()
             self._newest_t = -math.inf
+            if self.monitor is not None:
+                self.monitor.reset()
         if chunk.t <= self._newest_t:
             return f"chunk seq {chunk.seq} is older than the newest chunk (capture t {chunk.t:.3f})"
         if self.mode == "sync":
@@ -299,6 +308,8 @@ class ChunkExecutor:
         self._rejected = None
         self._stopped = None
         self.watchdog.refresh(now, horizon_end)
+        if self.monitor is not None:
+            self.monitor.add(chunk.chunk.consistency)  # a chunk without one does not count
 
     def _live(self, chunk: ChunkArrival, next_step: int) -> _LiveChunk:
         targets = np.asarray(chunk.targets, dtype=np.float64)
@@ -374,7 +385,7 @@ class ChunkExecutor:
             return self._hold(self._rejected)
         if self.mode == "sync":
             return self._tick_sync(now, current_pose, current_gripper)
-        reason = self.watchdog.reason(now)
+        reason = self.watchdog.reason(now) or self._monitor_reason()
         if reason is not None:
             return self._hold(reason)
         if self.mode == "stream":
@@ -430,9 +441,9 @@ class ChunkExecutor:
 
     def _tick_sync(self, now: float, current_pose: np.ndarray, current_gripper: float | None) -> Command | Hold:
         sync = self._sync
-        link = self.watchdog.link_reason()
-        if link is not None:
-            return self._hold(link)
+        stop = self.watchdog.link_reason() or self._monitor_reason()
+        if stop is not None:
+            return self._hold(stop)
         running = sync.running
         if running is not None and running.next_step < self.chunk_size:
             pose, gripper, parts = running.target()
@@ -459,8 +470,13 @@ class ChunkExecutor:
         current_gripper: float | None,
         note: str,
     ) -> Command:
-        safe_pose, safe_gripper, events = self.safety.clamp(pose, gripper, current_pose, current_gripper)
-        return Command(safe_pose, safe_gripper, self.mode, parts, tuple(events), note)
+        speed = self.monitor.speed if self.monitor is not None else 1.0
+        safe_pose, safe_gripper, events = self.safety.clamp(pose, gripper, current_pose, current_gripper, speed)
+        return Command(safe_pose, safe_gripper, self.mode, parts, tuple(events), note, speed)
+
+    def _monitor_reason(self) -> str | None:
+        """Why the consistency monitor holds the arm, or None (off, or the heads agree well enough)."""
+        return self.monitor.hold_reason() if self.monitor is not None else None
 
     def _hold(self, reason: str) -> Hold:
         # Hold, never coast: once the arm stops, a plan made before the stop is not resumed, and the next command

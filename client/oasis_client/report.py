@@ -21,6 +21,7 @@ class EpisodeSummary:
     steps: int = 0  # control ticks
     commands: int = 0
     hold_ticks: int = 0
+    slow_ticks: int = 0  # commands the consistency monitor slowed
     holds: int = 0  # times the arm stopped after it had started moving
     hold_reasons: Counter[str] = field(default_factory=Counter)  # reason kind -> times
     chunks: int = 0  # accepted by the executor
@@ -60,7 +61,8 @@ class EpisodeSummary:
         track_mean, track_p95, track_max = self.tracking_stats_mm()
         return (
             f"episode {self.episode}{of}: success={success} stopped={self.stopped} steps={self.steps} "
-            f"commands={self.commands} holds={self.holds} hold_ticks={self.hold_ticks} chunks={self.chunks} "
+            f"commands={self.commands} holds={self.holds} hold_ticks={self.hold_ticks} slow_ticks={self.slow_ticks} "
+            f"chunks={self.chunks} "
             f"mean_latency_ms={self.mean_latency_ms:.1f} rate_hz={self.rate_hz:.2f} late_ticks={self.late_ticks} "
             f"first_command_s={first} wall_s={self.wall_s:.2f} tracking_mean_mm={track_mean:.1f} "
             f"tracking_p95_mm={track_p95:.1f} tracking_max_mm={track_max:.1f} hold_reasons=[{reasons}] "

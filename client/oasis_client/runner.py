@@ -11,8 +11,9 @@ time, so the tick's frame is sent and answered before its command, and every hel
 
 Holds are edge-triggered: the robot's ``hold`` is called when the arm stops (not on every held tick), and the
 reason is logged then. The executor holds on camera frames older than ``safety.max_frame_age_s`` as well, and such
-a frame is never sent. The loop is paced against absolute deadlines (sleep until about a millisecond before,
-then spin), so the average rate is exact however the per-tick work jitters.
+a frame is never sent. With the consistency monitor on, its signal and state (ok / slow / hold) go to Rerun when
+they change, and the commands it slowed are counted (``slow_ticks``). The loop is paced against absolute deadlines
+(sleep until about a millisecond before, then spin), so the average rate is exact however the per-tick work jitters.
 """
 
 from __future__ import annotations
@@ -160,6 +161,8 @@ class EpisodeRunner:
         self._connected = True
         self._started = 0.0  # clock at the reset's ack
         self._done_ticks = 0  # simulated: ticks after which the task was seen done
+        self._monitor_logged: tuple[float | None, str] | None = None  # the monitor's signal and state, last seen
+        self._no_consistency_seen = False  # a chunk without consistency was met (warned once) while monitoring
 
     def stop(self) -> None:
         """End the episode at the next tick (thread-safe)."""
@@ -250,6 +253,7 @@ class EpisodeRunner:
             self._command(outcome, now, tick, obs)
         else:
             self._hold(outcome, now, tick, obs)
+        self._log_monitor(tick, now)
         if not self.clock.simulated:
             sent = self._observe(obs, now)
         summary.steps += 1
@@ -291,6 +295,13 @@ class EpisodeRunner:
         self.summary.chunks += 1
         self.summary.latencies_ms.append((chunk.received_at - chunk.t) * 1e3)
         self._last_chunk = chunk
+        if self.executor.monitor is not None and chunk.chunk.consistency is None and not self._no_consistency_seen:
+            self._no_consistency_seen = True
+            log.warning(
+                "monitor: chunk seq %d carries no consistency (the server cannot compare the heads, e.g. without the "
+                "trajectory camera's extrinsic): such chunks do not count, and the monitor has no signal without them",
+                chunk.seq,
+            )
         return (chunk,)
 
     def _command(self, command: Command, now: float, tick: int, obs: RobotObservation) -> None:
@@ -306,6 +317,7 @@ class EpisodeRunner:
         self.robot.send_target(command.pose, command.gripper)
         self._sent_target = np.asarray(command.pose)
         summary.commands += 1
+        summary.slow_ticks += command.speed < 1
         summary.safety_events += len(command.events)
         for event in command.events:
             log.debug("safety %s: %s", event.rule, event.reason)
@@ -335,6 +347,25 @@ class EpisodeRunner:
         self._holding = hold.reason
         if self.viz is not None:
             self.viz.log_executed(tick, now, obs.pose, obs.gripper)
+
+    def _log_monitor(self, tick: int, now: float) -> None:
+        """The monitor's signal and state, when they changed (the signal moves only with a chunk): to Rerun, and a
+        log line when it starts or stops slowing the arm (its holds are logged as holds)."""
+        monitor = self.executor.monitor
+        if monitor is None:
+            return
+        current = (monitor.signal, monitor.state)
+        if current == self._monitor_logged:
+            return
+        before = self._monitor_logged[1] if self._monitor_logged is not None else "ok"
+        self._monitor_logged = current
+        if current[1] == "slow" and before != "slow":
+            log.warning("monitor: slowing the arm to %gx: %s", monitor.limits.slow_factor, monitor.describe())
+        elif current[1] == "ok" and before != "ok":
+            log.info("monitor: full speed again: %s", monitor.describe())
+        if self.viz is not None:
+            limits = monitor.limits
+            self.viz.log_monitor(tick, now, monitor.signal, monitor.state, limits.slow_above, limits.hold_above)
 
     def _track(self, obs: RobotObservation) -> None:
         """How far the arm is from the target it was sent a tick ago (the lag the policy's next state shows)."""
@@ -388,6 +419,9 @@ class EpisodeRunner:
         captured = self._frames_captured_at
         frame_age = f"{(now - min(captured.values())) * 1e3:.0f} ms" if captured else "-"
         state = "run" if self._holding is None else f"HOLD ({hold_kind(self._holding)})"
+        monitor = self.executor.monitor
+        if self._holding is None and monitor is not None and monitor.state == "slow":
+            state = "run (slow: monitor)"
         link = "" if self._connected else " | link DOWN"
         return (
             f"ep {self.episode}{of} step {summary.steps}{limit} | {state} | latency {latency} | chunk age {age} "

@@ -131,13 +131,18 @@ class Safety:
         gripper: float,
         current_pose: np.ndarray,
         current_gripper: float | None = None,
+        speed: float = 1.0,
     ) -> tuple[np.ndarray, float, list[SafetyEvent]]:
         """Apply the workspace box, the per-step limits and the gripper debounce to one command.
 
         ``target_pose`` and ``current_pose`` are 4x4 base-frame poses (current = measured). Returns the pose to
         send, the binarised gripper command (0 or 1) and the events for every rule that changed the command.
         ``current_gripper`` (measured) seeds the debounce on the first command so it cannot snap the gripper.
+        ``speed`` in (0, 1] shortens the clamped step to that share of itself (translation and rotation; the
+        consistency monitor's slow-down), so the arm moves at most ``speed`` of the per-tick limits.
         """
+        if not 0 < speed <= 1:
+            raise ValueError(f"clamp: speed must be in (0, 1], got {speed!r}")
         current_pose = _check_pose_matrix(current_pose, "clamp current_pose")
         if not np.all(np.isfinite(current_pose)):
             raise ValueError("clamp: the measured current_pose contains NaN/inf; the robot state is invalid")
@@ -151,6 +156,10 @@ class Safety:
             pose = reference.copy()
         else:
             pose = self._limit_pose(target, reference, events)
+            if speed < 1:
+                # On the way from the reference to the clamped pose: within the step limits, and inside the box
+                # whenever the reference is (the box is convex).
+                pose = se3.interpolate(reference, pose, speed)
 
         gripper_out = self._debounce(gripper, current_gripper, events)
         self._last_pose = pose

@@ -240,6 +240,8 @@ def packed_rgba(*rgb: tuple[int, int, int]) -> np.ndarray:
     return np.array([(r << 24) | (g << 16) | (b << 8) | 0xFF for r, g, b in rgb], dtype=np.uint32)
 
 
+MONITOR_LEVELS = {"ok": 0, "slow": 1, "hold": 2}  # the consistency monitor's states, plotted as a level
+
 AXIS_COLORS = packed_rgba((230, 40, 40), (40, 200, 40), (40, 90, 230))  # x, y, z
 EXECUTED_COLOR = packed_rgba((60, 200, 90))
 COMMANDED_COLOR = packed_rgba((240, 200, 40))
@@ -347,7 +349,8 @@ def _pose_parts(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class ExecutionViz(BackgroundLogger):
-    """Robot side: the executed end-effector path (``world/executed/...``) and hold / safety events (``events/...``).
+    """Robot side: the executed end-effector path (``world/executed/...``), hold / safety events (``events/...``)
+    and the consistency monitor (``monitor/...``).
 
     Timelines: ``tick`` (control tick) and ``capture_time`` (seconds on the robot's monotonic clock, the clock the
     server's ``capture_time`` also uses, so both sides line up in one recording).
@@ -363,6 +366,7 @@ class ExecutionViz(BackgroundLogger):
         queue_size: int = 64,
     ) -> None:
         self._path: deque[np.ndarray] = deque(maxlen=path_length)
+        self._monitor_state = "ok"  # the worker's: the last monitor state logged
         super().__init__(sink, recording_id, app_id, queue_size=queue_size, thread_name="oasis-execution-viz")
 
     def log_executed(
@@ -380,6 +384,16 @@ class ExecutionViz(BackgroundLogger):
         """A safety intervention (clamp, workspace limit, debounce) that did not stop the robot."""
         return self.submit("event", (int(tick), float(t), "events/safety", reason, "WARN"))
 
+    def log_monitor(
+        self, tick: int, t: float, signal_m: float | None, state: str, slow_above_m: float, hold_above_m: float
+    ) -> bool:
+        """The consistency monitor (``monitor/...``): its signal in metres (None before a chunk carried one) beside
+        its thresholds, its state as a level (0 ok, 1 slow, 2 hold) and, when it changes, ``events/monitor``."""
+        if state not in MONITOR_LEVELS:
+            raise ValueError(f"monitor state must be one of {list(MONITOR_LEVELS)}, got {state!r}")
+        signal = None if signal_m is None else float(signal_m)
+        return self.submit("monitor", (int(tick), float(t), signal, state, float(slow_above_m), float(hold_above_m)))
+
     def _write_executed(
         self, rec: rr.RecordingStream, tick: int, t: float, pose: np.ndarray, gripper: float, cmd: np.ndarray | None
     ) -> None:
@@ -394,6 +408,21 @@ class ExecutionViz(BackgroundLogger):
             cmd_translation, _ = _pose_parts(cmd)
             rec.log("world/executed/commanded", rr.Points3D([cmd_translation], colors=COMMANDED_COLOR, radii=0.006))
         rec.log("executed/gripper", rr.Scalars(gripper))
+
+    def _write_monitor(
+        self, rec: rr.RecordingStream, tick: int, t: float, signal: float | None, state: str, slow: float, hold: float
+    ) -> None:
+        rr = self.rr
+        rec.set_time("tick", sequence=tick)
+        rec.set_time("capture_time", duration=t)
+        if signal is not None:
+            rec.log("monitor/position_mean_m", rr.Scalars(signal))
+        rec.log("monitor/slow_above_m", rr.Scalars(slow))
+        rec.log("monitor/hold_above_m", rr.Scalars(hold))
+        rec.log("monitor/state", rr.Scalars(MONITOR_LEVELS[state]))
+        if state != self._monitor_state:
+            self._monitor_state = state
+            rec.log("events/monitor", rr.TextLog(f"monitor: {state}", level="INFO" if state == "ok" else "WARN"))
 
     def _write_event(self, rec: rr.RecordingStream, tick: int, t: float, entity: str, text: str, level: str) -> None:
         rec.set_time("tick", sequence=tick)

@@ -41,6 +41,15 @@ safety:
   watchdog_s: 0.5
   # A camera frame older than this holds the arm and is never sent: two periods of a 30 fps camera, plus jitter.
   max_frame_age_s: 0.1
+# The consistency monitor (docs/robot-client.md, "Consistency monitor"): when the policy's trajectory and action heads
+# disagree (the mean of the chunks' position_mean_m over the last `window` chunks), commands take slow_factor of
+# the clamp's step past slow_above and the arm holds past hold_above. `calibrated`: the checkpoint's thresholds, from
+# the server's hello; a checkpoint without them leaves the monitor off, with a warning. Delete the block to turn it off.
+monitor:
+  slow_above: calibrated  # metres, or calibrated
+  hold_above: calibrated
+  window: 5  # chunks
+  slow_factor: 0.5
 adapter:
   host: 172.16.0.2  # the robot's FCI address (Desk > Settings > Network)
   sim: false  # true for franky-sim (no real-time kernel needed); the real robot needs a PREEMPT_RT kernel

@@ -108,6 +108,13 @@ def test_mock_episode_against_the_real_server_ticks_at_control_hz(server: Any) -
     assert int(summary["chunks"]) >= 10 and int(summary["commands"]) >= steps // 2
     assert 0.0 < float(summary["mean_latency_ms"]) < 1000.0
     assert "cameras paired by order: model third_person <- robot cam_high" in result.stderr
+    # The default config's monitor takes the checkpoint's thresholds, and the tiny checkpoint has none: off, said once.
+    monitor = [line for line in result.stderr.splitlines() if "monitor:" in line]
+    assert len(monitor) == 1 and "WARNING" in monitor[0], result.stderr
+    assert monitor[0].endswith(
+        "monitor: off: the robot config takes its thresholds from the checkpoint ('calibrated') but the server's "
+        "checkpoint is not calibrated (its hello has no model.monitor)"
+    )
     # Not a terminal: the live status comes as plain periodic lines.
     status = [line for line in result.stderr.splitlines() if line.startswith("ep 1/1 step ")]
     assert status and all(re.search(rf"step \d+/{steps} \| (run|HOLD .*) \| latency ", line) for line in status)
@@ -329,6 +336,12 @@ def test_bad_configs_and_arguments_are_one_line_and_exit_2(tmp_path: Path) -> No
             "  advance_on_command: sure",
             "adapter.advance_on_command: expected true or false, got 'sure'",
         ),
+        (
+            "  window: 5",
+            "  windw: 5",
+            "monitor: unknown keys ['windw'] (known: ['hold_above', 'slow_above', 'slow_factor', 'window'])",
+        ),
+        ("  slow_factor: 0.5", "  slow_factor: 2", "monitor.slow_factor: expected a number in (0, 1], got 2"),
     ]:
         wrong = tmp_path / "wrong.yaml"
         wrong.write_text(MOCK_CONFIG.read_text().replace(key, value, 1))

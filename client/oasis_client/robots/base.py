@@ -11,6 +11,7 @@ import numpy as np
 
 from oasis_client.cameras import Frame
 from oasis_client.config_types import load_strict
+from oasis_client.monitor import MonitorConfig
 from oasis_client.safety import SafetyConfig
 
 
@@ -35,15 +36,18 @@ class RobotConfig:
     control_hz: float = 20.0
     cameras: list[CameraConfig] = field(default_factory=list)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    monitor: MonitorConfig | None = None  # the consistency monitor; absent: off
     # Checked by the adapter, against its settings dataclass (load_strict(..., "adapter")).
     adapter: dict[str, Any] = field(default_factory=dict)  # e.g. {host: ..., dynamics_factor: ...}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RobotConfig:
-        config = load_strict(cls, d)  # cameras and safety too, key by key
+        config = load_strict(cls, d)  # cameras, safety and monitor too, key by key
         age = config.safety.max_frame_age_s
         if not age > 0:
             raise ValueError(f"robot config: safety.max_frame_age_s must be a positive number of seconds, got {age!r}")
+        if config.monitor is not None:
+            config.monitor.check()
         return config
 
     @classmethod
