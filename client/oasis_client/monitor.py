@@ -70,6 +70,14 @@ class MonitorLimits:
     slow_factor: float
     source: str = "the robot config"
 
+    def __post_init__(self) -> None:
+        if not 0 < self.slow_above <= self.hold_above < math.inf:
+            raise ValueError(f"monitor: need 0 < slow_above <= hold_above, got {self.slow_above}, {self.hold_above}")
+        if self.window < 1 or not 0 < self.slow_factor <= 1:
+            raise ValueError(
+                f"monitor: need window >= 1 and slow_factor in (0, 1], got {self.window}, {self.slow_factor}"
+            )
+
     def describe(self) -> str:
         return (
             f"{SIGNAL} over {self.window} chunks: slow to {self.slow_factor:g}x above {_cm(self.slow_above)}, "

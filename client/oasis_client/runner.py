@@ -317,7 +317,8 @@ class EpisodeRunner:
         self.robot.send_target(command.pose, command.gripper)
         self._sent_target = np.asarray(command.pose)
         summary.commands += 1
-        summary.slow_ticks += command.speed < 1
+        if command.speed < 1:
+            summary.slow_ticks += 1
         summary.safety_events += len(command.events)
         for event in command.events:
             log.debug("safety %s: %s", event.rule, event.reason)

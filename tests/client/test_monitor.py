@@ -183,6 +183,17 @@ def test_a_bad_monitor_block_is_refused_naming_the_key(tmp_path: Path, block: st
         load_config("mock", str(path))
 
 
+def test_limits_that_cannot_work_are_refused_by_the_executors_monitor_too() -> None:
+    for slow, hold, window, factor in [
+        (0.05, 0.03, 5, 0.5),
+        (0.0, 0.03, 5, 0.5),
+        (0.01, 0.03, 0, 0.5),
+        (0.01, 0.03, 5, 0),
+    ]:
+        with pytest.raises(ValueError, match="^monitor: need "):
+            MonitorLimits(slow, hold, window, factor)
+
+
 def test_numbers_in_the_block_need_no_calibration(tmp_path: Path) -> None:
     config = RobotConfig.from_yaml(write_config(tmp_path, "monitor: {slow_above: 0.01, hold_above: 0.03, window: 2}"))
     assert config.monitor == MonitorConfig(slow_above=0.01, hold_above=0.03, window=2, slow_factor=0.5)
@@ -313,6 +324,11 @@ def test_chunks_without_consistency_do_not_count_and_each_episode_starts_afresh(
     fresh = chunk(10, 1.0, None, episode=1)
     assert ex.add_chunk(fresh, 1.0) is None
     assert isinstance(ex.tick(1.0 + 1e-4, HOME), Command)
+    # A server that reset without being asked (a chunk of a later epoch) starts a new episode too.
+    assert ex.add_chunk(chunk(11, 1.1, 0.05, episode=1), 1.1) is None
+    assert isinstance(ex.tick(1.1 + 1e-4, HOME), Hold)
+    assert ex.add_chunk(chunk(12, 1.2, None, episode=2), 1.2) is None
+    assert ex.monitor.signal is None and isinstance(ex.tick(1.2 + 1e-4, HOME), Command)
 
 
 @pytest.mark.parametrize("mode", ["stream", "ensemble", "sync"])
