@@ -359,7 +359,7 @@ def encode_fields(msg: Message) -> dict[str, Any]:
     for name, encode, omitted_at in _fields(type(msg)).on_wire:
         value = getattr(msg, name)
         if omitted_at is _ABSENT or value != omitted_at:
-            d[name] = value if encode is None or value is None else encode(value)  # None: nil, where allowed
+            d[name] = value if encode is None else encode(value)
     return d
 
 

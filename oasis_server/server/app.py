@@ -40,9 +40,12 @@ PolicyLoader = Callable[[], PolicyLike]  # loads and warms up the policy; runs o
 def build_hello(
     metadata: PolicyMetadata, settings: ServerSettings, rerun_recording_id: str | None = None
 ) -> wire.ServerHello:
+    model: dict[str, object] = {"name": metadata.name, "sha256": metadata.sha256, "params": metadata.params}
+    if metadata.monitor:  # the checkpoint's calibration, for robot configs that say `calibrated`
+        model["monitor"] = {key: metadata.monitor[key] for key in ("signal", "slow_above", "hold_above")}
     return wire.ServerHello(
         server=f"oasis-serve {__version__}",
-        model={"name": metadata.name, "sha256": metadata.sha256, "params": metadata.params},
+        model=model,
         chunk_size=metadata.chunk_size,
         state_dim=metadata.state_dim,
         action_dim=metadata.action_dim,

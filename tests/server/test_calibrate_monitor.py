@@ -6,12 +6,17 @@ import hashlib
 import json
 import shutil
 import struct
+import subprocess
+import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import safetensors.torch
+import websockets.sync.client
 
+from oasis_client import wire
 from oasis_client.robots.base import RobotConfig
 from oasis_client.sim.demonstrations import record_episodes
 from oasis_client.sim.robot import MockRobot
@@ -212,3 +217,31 @@ def test_held_out_episodes_by_seed_and_its_refusals() -> None:
     assert parse_episodes("0-2,5, 7") == [0, 1, 2, 5, 7]
     with pytest.raises(ValueError, match="indices and ranges"):
         parse_episodes("first")
+
+
+def test_a_calibrated_checkpoint_turns_the_default_robot_configs_monitor_on(
+    demos: Path, bundled: Path, served: Any
+) -> None:
+    """Calibrate, serve, run the mock with its default config: the hello carries the thresholds and the robot
+    takes them (the default configs say `calibrated`)."""
+    assert ckpt_main(["calibrate-monitor", str(bundled), "--dataset", str(demos), "--device", "cpu", *LOOSE]) == 0
+    stored = load_checkpoint(bundled).monitor
+    with served(bundled) as running:
+        with websockets.sync.client.connect(running.stream_url, open_timeout=30) as ws:
+            hello = wire.decode_server_message(ws.recv(timeout=30))
+        assert isinstance(hello, wire.ServerHello)
+        assert hello.model["monitor"] == {k: stored[k] for k in ("signal", "slow_above", "hold_above")}
+        run = subprocess.run(
+            [str(Path(sys.executable).with_name("oasis-robot")), "run", "--server", f"ws://127.0.0.1:{running.port}"]
+            + ["--robot", "mock", "--max-steps", "10"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=REPO,
+            stdin=subprocess.DEVNULL,
+        )
+    assert run.returncode == 0, run.stderr
+    on = [line for line in run.stderr.splitlines() if "monitor: on:" in line]
+    slow, hold = stored["slow_above"] * 100, stored["hold_above"] * 100
+    assert len(on) == 1 and f"{slow:.1f} cm" in on[0] and f"{hold:.1f} cm" in on[0], run.stderr
+    assert "checkpoint's calibration" in on[0]
