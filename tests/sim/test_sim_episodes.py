@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from oasis_client import se3, wire
 from oasis_client.clock import SimulatedClock
 from oasis_client.executor import ChunkExecutor
+from oasis_client.monitor import MonitorLimits
 from oasis_client.robots.base import RobotConfig
 from oasis_client.runner import EpisodeRunner
 from oasis_client.safety import Safety
@@ -103,3 +105,32 @@ def test_a_simulated_clock_needs_a_robot_whose_world_advances_on_each_command(ro
             clock=SimulatedClock(10.0),
             success_ticks=0,
         )
+
+
+@dataclasses.dataclass
+class _ComparedPlan:
+    actions: np.ndarray
+    trajectory: np.ndarray
+    targets: np.ndarray
+    consistency: wire.Consistency
+
+
+def test_an_in_process_plans_consistency_reaches_the_monitor(robot: MockRobot) -> None:
+    """Plans that carry the server's figures drive the consistency monitor as served chunks do: far-apart heads
+    from tick 5 on hold the arm, named, and counted in the summary."""
+    instruction = robot.reset(task="push", seed=3)
+    start = robot.get_observation(render=False).pose
+    robot.settings.episode_steps = 20
+
+    def policy(images: object, state: np.ndarray, said: str) -> _ComparedPlan:
+        targets = np.tile(np.concatenate([se3.matrix_to_pose(start), [0.0]]), (8, 1)).astype(np.float32)
+        targets[:, 0] += 0.01 * np.arange(1, 9)  # onwards, a centimetre a step
+        gap = 0.01 if robot.steps < 5 else 0.08
+        figures = wire.Consistency(np.full(8, gap, np.float32), np.zeros(8, np.float32), gap, gap, 0.0, 0.0)
+        return _ComparedPlan(np.zeros((8, 7), np.float32), np.zeros((8, 6), np.float32), targets, figures)
+
+    limits = MonitorLimits(slow_above=0.03, hold_above=0.05, window=2, slow_factor=0.5)
+    summary = run_simulated(robot, policy, instruction, monitor=limits)
+    assert summary.hold_reasons["monitor"] == 1 and summary.commands >= 5
+    off = run_simulated(robot, policy, robot.reset(task="push", seed=3))  # without limits: never held for it
+    assert "monitor" not in off.hold_reasons

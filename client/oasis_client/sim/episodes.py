@@ -20,6 +20,7 @@ import numpy as np
 from oasis_client import se3, wire
 from oasis_client.clock import SimulatedClock
 from oasis_client.executor import MODES, ChunkArrival, ChunkExecutor, Mode
+from oasis_client.monitor import MonitorLimits
 from oasis_client.report import EpisodeSummary
 from oasis_client.runner import EpisodeRunner
 from oasis_client.safety import Safety
@@ -81,6 +82,8 @@ class InProcessStream:
                 targets=plan.targets,
                 timing=NO_TIME,
                 dropped=0,
+                # a plan may carry the server's figures, as a served chunk does (the evaluation's do)
+                consistency=getattr(plan, "consistency", None),
             )
             self._answer = ChunkArrival(chunk, received_at=captured, episode=self._episode)
         return seq
@@ -174,16 +177,19 @@ def run_simulated(
     cameras: Sequence[str] = (),
     crossfade_steps: int = 2,
     success_ticks: int = 1,
+    monitor: MonitorLimits | None = None,
 ) -> EpisodeSummary:
     """One episode of ``policy`` on ``robot`` (already reset to ``instruction``'s task) in simulated time.
 
     ``cameras``: the robot cameras the policy is sent (none: the frame carries the state only and nothing is
     rendered). The episode ends once the task has been seen done on ``success_ticks`` ticks, or at the mock's
-    ``episode_steps``.
+    ``episode_steps``. ``monitor``: the consistency monitor's limits (None: off), read from the plans' figures.
     """
     clock = SimulatedClock(robot.config.control_hz)
     safety = Safety(robot.config.safety, chunk_size=chunk_size)
-    executor = ChunkExecutor(clock.hz, mode=mode, safety=safety, chunk_size=chunk_size, crossfade_steps=crossfade_steps)
+    executor = ChunkExecutor(
+        clock.hz, mode=mode, safety=safety, chunk_size=chunk_size, crossfade_steps=crossfade_steps, monitor=monitor
+    )
     observation_clock, robot.clock = robot.clock, clock.now
     try:
         runner = EpisodeRunner(

@@ -128,6 +128,7 @@ class MockRobot:
         self._home = se3.pose_to_matrix(np.asarray(self.settings.home, dtype=np.float64))
         self.connected = False
         self.last_hold_reason: str | None = None
+        self._knocked: dict[str, np.ndarray] = {}  # camera -> camera_from_knocked, this episode (knock_camera)
         self.reset()
 
     def _mount(self, cam: CameraConfig) -> _MountedCamera:
@@ -199,7 +200,16 @@ class MockRobot:
         self.scene = scene.copy()
         self._begin(self.task)
 
+    def knock_camera(self, camera: str, camera_from_knocked: np.ndarray) -> None:
+        """Move a fixed camera by ``camera_from_knocked`` (4x4, in its own frame) for the rest of the episode, as a
+        bump after calibration would: it renders from the new pose while the config's extrinsic, which the robot
+        reports and the policy was trained with, stays as it was."""
+        if self._cameras[camera].base_from_camera is None:
+            raise ValueError(f"mock robot: {camera!r} moves with the hand; only a fixed camera can be knocked")
+        self._knocked[camera] = np.asarray(camera_from_knocked, dtype=np.float64)
+
     def _begin(self, chosen: MockTask) -> str:
+        self._knocked.clear()
         self.task = chosen
         self._pose = self._start.copy()
         self._gripper = 0.0
@@ -337,7 +347,8 @@ class MockRobot:
         """base_from_camera now (wrist cameras move with the end-effector)."""
         mounted = self._cameras[camera]
         if mounted.base_from_camera is not None:
-            return mounted.base_from_camera.copy()
+            knocked = self._knocked.get(camera)
+            return mounted.base_from_camera.copy() if knocked is None else mounted.base_from_camera @ knocked
         return self._pose @ mounted.ee_from_camera
 
     @property

@@ -1,0 +1,194 @@
+"""The consistency monitor on the mock: does its signal predict failure, catch faults, and cost successes?
+
+The policy (``--ckpt``, default the bundled checkpoint) runs in-process in simulated time, stream mode, as the
+closed-loop evaluation does, each chunk carrying the server's consistency figures (oasis_server.consistency). The
+signal is the client monitor's: the mean ``position_mean_m`` over the last ``--window`` chunks. Thresholds:
+``--slow-above`` / ``--hold-above``, else the checkpoint's calibration (``oasis-ckpt calibrate-monitor``).
+
+1. The unchanged suite (``--episodes``, from ``--seed``), monitor off: success; how well each episode's highest
+   signal predicts its failure (AUROC, with the counts: the baseline is chance, 0.5); the share of ticks whose
+   signal is above the hold threshold (what the monitor would hold on).
+2. Faults (oasis_client.sim.faults), ``--fault-episodes`` each, struck at tick ``--fault-tick``: how many raise
+   the signal above the hold threshold within 1 s, and how soon.
+3. The first ``--compare`` episodes of the suite again with the monitor on: success against off.
+
+    python benchmarks/monitor.py [--ckpt CKPT] [--episodes 150] [--fault-episodes 12] [--compare 50]
+
+Not a test: it prints figures and never gates on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from oasis_client import wire
+from oasis_client.monitor import MonitorLimits
+from oasis_client.sim.episodes import run_simulated
+from oasis_client.sim.faults import FAULTS, with_fault
+from oasis_client.sim.robot import MockRobot, RobotConfig
+from oasis_client.sim.scoring import episode_plan
+from oasis_server import checkpoint_to_load
+from oasis_server.consistency import consistency
+from oasis_server.policy import Observation, Policy
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class ComparedPlan:
+    """A policy output with its consistency figures, as a served chunk carries them."""
+
+    actions: np.ndarray
+    trajectory: np.ndarray
+    targets: np.ndarray
+    consistency: wire.Consistency
+
+
+@dataclass
+class Episode:
+    seed: int
+    family: str
+    success: bool
+    gaps: list[float]  # position_mean_m of each chunk, in order
+    holds: dict[str, int]
+
+
+def windowed(gaps: list[float], window: int) -> np.ndarray:
+    """The monitor's signal after each chunk: the mean of the last ``window`` chunks' gaps."""
+    values = np.asarray(gaps, np.float64)
+    return np.array([values[max(0, i - window + 1) : i + 1].mean() for i in range(len(values))])
+
+
+def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of ``scores`` for ``positive`` (Mann-Whitney, ties counted half)."""
+    pos, neg = scores[positive], scores[~positive]
+    if not len(pos) or not len(neg):
+        return float("nan")
+    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+    return float(greater / (len(pos) * len(neg)))
+
+
+def run_episode(
+    robot: MockRobot,
+    policy: Policy,
+    seed: int,
+    family: str,
+    limits: MonitorLimits | None = None,
+    fault: str | None = None,
+    fault_tick: int = 0,
+) -> Episode:
+    instruction = robot.reset(task=family, seed=seed)
+    metadata = policy.metadata
+    extrinsic = np.asarray(metadata.extrinsics[metadata.trajectory_frame])
+    gaps: list[float] = []
+
+    def answer(images: Mapping[str, Any], state: np.ndarray, said: str) -> ComparedPlan:
+        out = policy.infer([Observation(dict(images), state, said)])[0]
+        figures = consistency(out.trajectory, out.targets, extrinsic)
+        gaps.append(figures.position_mean_m)
+        return ComparedPlan(out.actions, out.trajectory, out.targets, figures)
+
+    cameras = list(metadata.cameras)
+    policy_fn = answer if fault is None else with_fault(answer, robot, fault, fault_tick, cameras, cameras[0])
+    summary = run_simulated(
+        robot, policy_fn, instruction, chunk_size=metadata.chunk_size, cameras=cameras, monitor=limits
+    )
+    return Episode(seed, family, bool(summary.success), gaps, dict(summary.hold_reasons))
+
+
+def progress(label: str, done: int, total: int, started: float) -> None:
+    rate = done / max(time.perf_counter() - started, 1e-9)
+    print(f"\r{label}: {done}/{total} episodes, {rate:.2f} ep/s", end="\n" if done == total else "", file=sys.stderr)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ckpt", help="checkpoint (default: the bundled one)")
+    parser.add_argument("--robot-config", default=str(REPO / "configs/robot/mock.yaml"))
+    parser.add_argument("--episodes", type=int, default=150, help="the unchanged suite (default 150)")
+    parser.add_argument("--seed", type=int, default=0, help="its first scene seed (default 0)")
+    parser.add_argument("--fault-episodes", type=int, default=12, help="episodes per fault (default 12)")
+    parser.add_argument("--fault-tick", type=int, default=10, help="the tick a fault strikes at (default 10)")
+    parser.add_argument("--compare", type=int, default=50, help="episodes run again with the monitor on (default 50)")
+    parser.add_argument("--window", type=int, default=5, help="chunks the signal averages (default 5)")
+    parser.add_argument("--slow-factor", type=float, default=0.5)
+    parser.add_argument("--slow-above", type=float, help="metres (default: the checkpoint's calibration)")
+    parser.add_argument("--hold-above", type=float, help="metres (default: the checkpoint's calibration)")
+    args = parser.parse_args()
+
+    policy = Policy.from_checkpoint(checkpoint_to_load(args.ckpt), device="cpu")
+    calibration = policy.metadata.monitor
+    slow = args.slow_above if args.slow_above is not None else calibration.get("slow_above")
+    hold = args.hold_above if args.hold_above is not None else calibration.get("hold_above")
+    if slow is None or hold is None:
+        parser.error("no thresholds: the checkpoint is not calibrated (oasis-ckpt calibrate-monitor); or give both")
+    limits = MonitorLimits(float(slow), float(hold), args.window, args.slow_factor, "benchmark")
+    robot = MockRobot(RobotConfig.from_yaml(args.robot_config))
+    hz = robot.config.control_hz
+    print(
+        f"{policy.metadata.name} ({policy.metadata.sha256[:12]}) | stream, {hz:g} Hz | signal: mean position gap "
+        f"over {args.window} chunks | slow above {slow * 100:.2f} cm, hold above {hold * 100:.2f} cm"
+    )
+
+    started = time.perf_counter()
+    suite = []
+    plan = episode_plan(args.episodes, args.seed, robot.settings.families)
+    for i, (seed, family) in enumerate(plan):
+        suite.append(run_episode(robot, policy, seed, family))
+        progress("suite", i + 1, len(plan), started)
+    failed = np.array([not e.success for e in suite])
+    highest = np.array([windowed(e.gaps, args.window).max() for e in suite])
+    signals = np.concatenate([windowed(e.gaps, args.window) for e in suite])
+    print(
+        f"1. suite, monitor off: {sum(e.success for e in suite)}/{len(suite)} succeed; AUROC of the episode's "
+        f"highest signal for failure {auroc(highest, failed):.3f} ({int(failed.sum())} failed, "
+        f"{int((~failed).sum())} succeeded; chance 0.5); ticks above hold {np.mean(signals > hold) * 100:.2f}% "
+        f"(above slow {np.mean(signals > slow) * 100:.2f}%) of {len(signals)}; signal p50 / p95 / p98 "
+        f"{np.percentile(signals, 50) * 100:.2f} / {np.percentile(signals, 95) * 100:.2f} / "
+        f"{np.percentile(signals, 98) * 100:.2f} cm"
+    )
+
+    one_second = int(round(hz))
+    fault_plan = episode_plan(args.fault_episodes, args.seed, robot.settings.families)
+    for fault in FAULTS:
+        started = time.perf_counter()
+        delays, peaks = [], []
+        for i, (seed, family) in enumerate(fault_plan):
+            episode = run_episode(robot, policy, seed, family, fault=fault, fault_tick=args.fault_tick)
+            after = windowed(episode.gaps, args.window)[args.fault_tick : args.fault_tick + one_second]
+            peaks.append(after.max())
+            above = np.flatnonzero(after > hold)
+            if len(above):
+                delays.append((above[0] + 1) / hz)
+            progress(fault, i + 1, len(fault_plan), started)
+        when = f", median {np.median(delays):.1f} s after" if delays else ""
+        print(
+            f"2. {fault:16s} above hold within 1 s in {len(delays)}/{len(fault_plan)} episodes{when}; highest "
+            f"signal in that second p50 {np.median(peaks) * 100:.2f} cm (min {min(peaks) * 100:.2f})"
+        )
+
+    compare = plan[: args.compare]
+    started = time.perf_counter()
+    on = []
+    for i, (seed, family) in enumerate(compare):
+        on.append(run_episode(robot, policy, seed, family, limits=limits))
+        progress("monitor on", i + 1, len(compare), started)
+    off_wins = sum(e.success for e in suite[: len(compare)])
+    holds = sum(e.holds.get("monitor", 0) for e in on)
+    print(
+        f"3. the first {len(compare)} episodes: {off_wins} succeed with the monitor off, "
+        f"{sum(e.success for e in on)} with it on ({holds} monitor holds)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
