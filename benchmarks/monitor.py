@@ -5,9 +5,11 @@ closed-loop evaluation does, each chunk carrying the server's consistency figure
 signal is the client monitor's: the mean ``position_mean_m`` over the last ``--window`` chunks. Thresholds:
 ``--slow-above`` / ``--hold-above``, else the checkpoint's calibration (``oasis-ckpt calibrate-monitor``).
 
-1. The unchanged suite (``--episodes``, from ``--seed``), monitor off: success; how well each episode's highest
-   signal predicts its failure (AUROC, with the counts: the baseline is chance, 0.5); the share of ticks whose
-   signal is above the hold threshold (what the monitor would hold on).
+1. The unchanged suite (``--episodes``, from ``--seed``), monitor off: success; how well an episode's signal
+   predicts its failure (AUROC, with the counts: chance is 0.5) by its highest value, its mean, and its highest
+   over the first ``--early`` ticks (a failed episode runs to the step limit, so its highest value has more ticks
+   to peak in); the share of ticks whose signal is above the hold threshold (what the monitor would hold on), over
+   all episodes and over the successful ones.
 2. Faults (oasis_client.sim.faults), ``--fault-episodes`` each, struck at tick ``--fault-tick``: how many raise
    the signal above the hold threshold within 1 s, and how soon.
 3. The first ``--compare`` episodes of the suite again with the monitor on: success against off.
@@ -119,6 +121,7 @@ def main() -> int:
     parser.add_argument("--fault-tick", type=int, default=10, help="the tick a fault strikes at (default 10)")
     parser.add_argument("--compare", type=int, default=50, help="episodes run again with the monitor on (default 50)")
     parser.add_argument("--window", type=int, default=5, help="chunks the signal averages (default 5)")
+    parser.add_argument("--early", type=int, default=20, help="ticks every episode has, for a fair AUROC (20)")
     parser.add_argument("--slow-factor", type=float, default=0.5)
     parser.add_argument("--slow-above", type=float, help="metres (default: the checkpoint's calibration)")
     parser.add_argument("--hold-above", type=float, help="metres (default: the checkpoint's calibration)")
@@ -145,20 +148,32 @@ def main() -> int:
         suite.append(run_episode(robot, policy, seed, family))
         progress("suite", i + 1, len(plan), started)
     failed = np.array([not e.success for e in suite])
-    highest = np.array([windowed(e.gaps, args.window).max() for e in suite])
-    signals = np.concatenate([windowed(e.gaps, args.window) for e in suite])
+    series = [windowed(e.gaps, args.window) for e in suite]
+    # A failed episode runs to the step limit, a successful one ends early: the highest signal over the whole
+    # episode has more ticks to peak in when it fails. The first --early ticks, which every episode has, are fair.
+    scores = {
+        "highest signal": np.array([s.max() for s in series]),
+        "mean signal": np.array([s.mean() for s in series]),
+        f"highest in the first {args.early} ticks": np.array([s[: args.early].max() for s in series]),
+    }
+    counts = f"{int(failed.sum())} failed, {int((~failed).sum())} succeeded; chance 0.5"
+    rocs = ", ".join(f"{name} {auroc(score, failed):.3f}" for name, score in scores.items())
     print(
-        f"1. suite, monitor off: {sum(e.success for e in suite)}/{len(suite)} succeed; AUROC of the episode's "
-        f"highest signal for failure {auroc(highest, failed):.3f} ({int(failed.sum())} failed, "
-        f"{int((~failed).sum())} succeeded; chance 0.5); ticks above hold {np.mean(signals > hold) * 100:.2f}% "
-        f"(above slow {np.mean(signals > slow) * 100:.2f}%) of {len(signals)}; signal p50 / p95 / p98 "
-        f"{np.percentile(signals, 50) * 100:.2f} / {np.percentile(signals, 95) * 100:.2f} / "
-        f"{np.percentile(signals, 98) * 100:.2f} cm"
+        f"1. suite, monitor off: {sum(e.success for e in suite)}/{len(suite)} succeed; AUROC for failure: {rocs} "
+        f"({counts})"
     )
+    for label, chosen in (("all", np.ones_like(failed)), ("successful", ~failed)):
+        signals = np.concatenate([s for s, keep in zip(series, chosen) if keep])
+        print(
+            f"   ticks of {label} episodes: above hold {np.mean(signals > hold) * 100:.2f}%, above slow "
+            f"{np.mean(signals > slow) * 100:.2f}% of {len(signals)}; signal p50 / p95 / p98 "
+            f"{np.percentile(signals, 50) * 100:.2f} / {np.percentile(signals, 95) * 100:.2f} / "
+            f"{np.percentile(signals, 98) * 100:.2f} cm"
+        )
 
     one_second = int(round(hz))
     fault_plan = episode_plan(args.fault_episodes, args.seed, robot.settings.families)
-    for fault in FAULTS:
+    for fault in FAULTS if args.fault_episodes > 0 else ():
         started = time.perf_counter()
         delays, peaks = [], []
         for i, (seed, family) in enumerate(fault_plan):
@@ -176,6 +191,8 @@ def main() -> int:
         )
 
     compare = plan[: args.compare]
+    if not compare:
+        return 0
     started = time.perf_counter()
     on = []
     for i, (seed, family) in enumerate(compare):
