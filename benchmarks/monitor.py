@@ -2,16 +2,18 @@
 
 The policy (``--ckpt``, default the bundled checkpoint) runs in-process in simulated time, stream mode, as the
 closed-loop evaluation does, each chunk carrying the server's consistency figures (oasis_server.consistency). The
-signal is the client monitor's: the mean ``position_mean_m`` over the last ``--window`` chunks. Thresholds:
-``--slow-above`` / ``--hold-above``, else the checkpoint's calibration (``oasis-ckpt calibrate-monitor``).
+signal is the client monitor's: the mean ``position_mean_m`` over the last ``--window`` chunks; the monitor also
+holds on a chunk whose ``previous_m`` (its jump from the previous chunk) passes ``jump_above``. Thresholds:
+``--slow-above`` / ``--hold-above`` / ``--jump-above``, else the checkpoint's calibration
+(``oasis-ckpt calibrate-monitor``).
 
 1. The unchanged suite (``--episodes``, from ``--seed``), monitor off: success; how well an episode's signal
    predicts its failure (AUROC, with the counts: chance is 0.5) by its highest value, its mean, and its highest
    over the first ``--early`` ticks (a failed episode runs to the step limit, so its highest value has more ticks
-   to peak in); the share of ticks whose signal is above the hold threshold (what the monitor would hold on), over
-   all episodes and over the successful ones.
-2. Faults (oasis_client.sim.faults), ``--fault-episodes`` each, struck at tick ``--fault-tick``: how many raise
-   the signal above the hold threshold within 1 s, and how soon.
+   to peak in); the share of ticks the monitor would hold on (heads signal above hold, or a jump above jump_above),
+   over all episodes and over the successful ones.
+2. Faults (oasis_client.sim.faults), ``--fault-episodes`` each, struck at tick ``--fault-tick``: how many the
+   monitor would hold on within 1 s (by the heads signal, by the jump, either), and how soon.
 3. The first ``--compare`` episodes of the suite again with the monitor on: success against off.
 
     python benchmarks/monitor.py [--ckpt CKPT] [--episodes 150] [--fault-episodes 12] [--compare 50]
@@ -22,36 +24,24 @@ Not a test: it prints figures and never gates on them.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from oasis_client import wire
 from oasis_client.monitor import MonitorLimits
 from oasis_client.sim.episodes import run_simulated
 from oasis_client.sim.faults import FAULTS, with_fault
 from oasis_client.sim.robot import MockRobot, RobotConfig
 from oasis_client.sim.scoring import episode_plan
 from oasis_server import checkpoint_to_load
-from oasis_server.consistency import consistency
-from oasis_server.policy import Observation, Policy
+from oasis_server.policy import Policy
+from oasis_server.train.evaluate import MonitoredAnswers
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-@dataclass
-class ComparedPlan:
-    """A policy output with its consistency figures, as a served chunk carries them."""
-
-    actions: np.ndarray
-    trajectory: np.ndarray
-    targets: np.ndarray
-    consistency: wire.Consistency
 
 
 @dataclass
@@ -60,6 +50,7 @@ class Episode:
     family: str
     success: bool
     gaps: list[float]  # position_mean_m of each chunk, in order
+    jumps: list[float]  # previous_m of each chunk (0 for the first: nothing to compare)
     holds: dict[str, int]
 
 
@@ -89,21 +80,15 @@ def run_episode(
 ) -> Episode:
     instruction = robot.reset(task=family, seed=seed)
     metadata = policy.metadata
-    extrinsic = np.asarray(metadata.extrinsics[metadata.trajectory_frame])
-    gaps: list[float] = []
-
-    def answer(images: Mapping[str, Any], state: np.ndarray, said: str) -> ComparedPlan:
-        out = policy.infer([Observation(dict(images), state, said)])[0]
-        figures = consistency(out.trajectory, out.targets, extrinsic)
-        gaps.append(figures.position_mean_m)
-        return ComparedPlan(out.actions, out.trajectory, out.targets, figures)
-
+    answer = MonitoredAnswers(policy, robot)
     cameras = list(metadata.cameras)
     policy_fn = answer if fault is None else with_fault(answer, robot, fault, fault_tick, cameras, cameras[0])
     summary = run_simulated(
         robot, policy_fn, instruction, chunk_size=metadata.chunk_size, cameras=cameras, monitor=limits
     )
-    return Episode(seed, family, bool(summary.success), gaps, dict(summary.hold_reasons))
+    gaps = [figures.position_mean_m for figures in answer.figures]
+    jumps = [figures.previous_m or 0.0 for figures in answer.figures]
+    return Episode(seed, family, bool(summary.success), gaps, jumps, dict(summary.hold_reasons))
 
 
 def progress(label: str, done: int, total: int, started: float) -> None:
@@ -125,20 +110,24 @@ def main() -> int:
     parser.add_argument("--slow-factor", type=float, default=0.5)
     parser.add_argument("--slow-above", type=float, help="metres (default: the checkpoint's calibration)")
     parser.add_argument("--hold-above", type=float, help="metres (default: the checkpoint's calibration)")
+    parser.add_argument("--jump-above", type=float, help="metres (default: the checkpoint's calibration, if any)")
     args = parser.parse_args()
 
     policy = Policy.from_checkpoint(checkpoint_to_load(args.ckpt), device="cpu")
     calibration = policy.metadata.monitor
     slow = args.slow_above if args.slow_above is not None else calibration.get("slow_above")
     hold = args.hold_above if args.hold_above is not None else calibration.get("hold_above")
+    jump = args.jump_above if args.jump_above is not None else calibration.get("jump_above")
     if slow is None or hold is None:
         parser.error("no thresholds: the checkpoint is not calibrated (oasis-ckpt calibrate-monitor); or give both")
-    limits = MonitorLimits(float(slow), float(hold), args.window, args.slow_factor, "benchmark")
+    limits = MonitorLimits(float(slow), float(hold), args.window, args.slow_factor, "benchmark", jump)
+    jump_limit = math.inf if jump is None else float(jump)
     robot = MockRobot(RobotConfig.from_yaml(args.robot_config))
     hz = robot.config.control_hz
     print(
         f"{policy.metadata.name} ({policy.metadata.sha256[:12]}) | stream, {hz:g} Hz | signal: mean position gap "
-        f"over {args.window} chunks | slow above {slow * 100:.2f} cm, hold above {hold * 100:.2f} cm"
+        f"over {args.window} chunks | slow above {slow * 100:.2f} cm, hold above {hold * 100:.2f} cm, jump above "
+        f"{'none' if jump is None else f'{jump * 100:.2f} cm'}"
     )
 
     started = time.perf_counter()
@@ -164,8 +153,10 @@ def main() -> int:
     )
     for label, chosen in (("all", np.ones_like(failed)), ("successful", ~failed)):
         signals = np.concatenate([s for s, keep in zip(series, chosen) if keep])
+        jumped = np.concatenate([np.asarray(e.jumps) > jump_limit for e, keep in zip(suite, chosen) if keep])
         print(
-            f"   ticks of {label} episodes: above hold {np.mean(signals > hold) * 100:.2f}%, above slow "
+            f"   ticks of {label} episodes: held {np.mean((signals > hold) | jumped) * 100:.2f}% (heads above hold "
+            f"{np.mean(signals > hold) * 100:.2f}%, jumps {np.mean(jumped) * 100:.2f}%), above slow "
             f"{np.mean(signals > slow) * 100:.2f}% of {len(signals)}; signal p50 / p95 / p98 "
             f"{np.percentile(signals, 50) * 100:.2f} / {np.percentile(signals, 95) * 100:.2f} / "
             f"{np.percentile(signals, 98) * 100:.2f} cm"
@@ -175,19 +166,26 @@ def main() -> int:
     fault_plan = episode_plan(args.fault_episodes, args.seed, robot.settings.families)
     for fault in FAULTS if args.fault_episodes > 0 else ():
         started = time.perf_counter()
-        delays, peaks = [], []
+        delays, peaks, by_heads, by_jump = [], [], 0, 0
         for i, (seed, family) in enumerate(fault_plan):
             episode = run_episode(robot, policy, seed, family, fault=fault, fault_tick=args.fault_tick)
-            after = windowed(episode.gaps, args.window)[args.fault_tick : args.fault_tick + one_second]
+            # Chunk i answers tick i (stream mode asks every tick): the second after the fault is chunks
+            # fault_tick .. fault_tick + hz - 1.
+            second = slice(args.fault_tick, args.fault_tick + one_second)
+            after = windowed(episode.gaps, args.window)[second]
+            jumped = np.asarray(episode.jumps)[second] > jump_limit
             peaks.append(after.max())
-            above = np.flatnonzero(after > hold)
-            if len(above):
-                delays.append((above[0] + 1) / hz)
+            by_heads += bool((after > hold).any())
+            by_jump += bool(jumped.any())
+            held = np.flatnonzero((after > hold) | jumped)
+            if len(held):
+                delays.append((held[0] + 1) / hz)
             progress(fault, i + 1, len(fault_plan), started)
         when = f", median {np.median(delays):.1f} s after" if delays else ""
         print(
-            f"2. {fault:16s} above hold within 1 s in {len(delays)}/{len(fault_plan)} episodes{when}; highest "
-            f"signal in that second p50 {np.median(peaks) * 100:.2f} cm (min {min(peaks) * 100:.2f})"
+            f"2. {fault:16s} held within 1 s in {len(delays)}/{len(fault_plan)} episodes{when} (heads {by_heads}, "
+            f"jump {by_jump}); highest heads signal in that second p50 {np.median(peaks) * 100:.2f} cm "
+            f"(min {min(peaks) * 100:.2f})"
         )
 
     compare = plan[: args.compare]

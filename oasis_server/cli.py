@@ -40,7 +40,8 @@ def _ckpt_parser() -> argparse.ArgumentParser:
         description="Run the policy on every frame of held-out episodes of a LeRobot v3 dataset; on the frames "
         "it was right on (its targets' mean position error against the demonstration's within --right-within-m) "
         "take the split-conformal quantiles (the ceil((n+1)q)-th smallest of n) of each chunk's position_mean_m, "
-        "the gap between the trajectory head and the actions, as slow_above and hold_above. They are stored as "
+        "the gap between the trajectory head and the actions, as slow_above and hold_above, and over all frames the "
+        "quantile of how far each chunk lies from the previous frame's as jump_above. They are stored as "
         "the checkpoint's oasis.monitor metadata: only the header is rewritten (atomically), every tensor stays "
         "byte-identical, but the file's sha256 changes.",
     )
@@ -64,6 +65,9 @@ def _ckpt_parser() -> argparse.ArgumentParser:
     )
     calibrate.add_argument("--slow-quantile", type=float, default=0.95, help="quantile for slow_above (0.95)")
     calibrate.add_argument("--hold-quantile", type=float, default=0.995, help="quantile for hold_above (0.995)")
+    calibrate.add_argument(
+        "--jump-quantile", type=float, default=0.995, help="quantile of all frames' chunk jumps for jump_above (0.995)"
+    )
     calibrate.add_argument(
         "--camera-map",
         nargs="+",
@@ -138,6 +142,7 @@ def ckpt_main(argv: list[str] | None = None) -> int:
                 right_within_m=args.right_within_m,
                 slow_quantile=args.slow_quantile,
                 hold_quantile=args.hold_quantile,
+                jump_quantile=args.jump_quantile,
                 camera_map=dict(pairs),
                 device=args.device,
                 dtype=args.dtype,

@@ -161,7 +161,8 @@ class EpisodeRunner:
         self._connected = True
         self._started = 0.0  # clock at the reset's ack
         self._done_ticks = 0  # simulated: ticks after which the task was seen done
-        self._monitor_logged: tuple[float | None, str] | None = None  # the monitor's signal and state, last seen
+        # The monitor's signal, jump and state, last seen.
+        self._monitor_logged: tuple[float | None, float | None, str] | None = None
         self._no_consistency_seen = False  # a chunk without consistency was met (warned once) while monitoring
 
     def stop(self) -> None:
@@ -355,18 +356,27 @@ class EpisodeRunner:
         monitor = self.executor.monitor
         if monitor is None:
             return
-        current = (monitor.signal, monitor.state)
+        current = (monitor.signal, monitor.jump, monitor.state)
         if current == self._monitor_logged:
             return
-        before = self._monitor_logged[1] if self._monitor_logged is not None else "ok"
+        before = self._monitor_logged[-1] if self._monitor_logged is not None else "ok"
         self._monitor_logged = current
-        if current[1] == "slow" and before != "slow":
+        if current[-1] == "slow" and before != "slow":
             log.warning("monitor: slowing the arm to %gx: %s", monitor.limits.slow_factor, monitor.describe())
-        elif current[1] == "ok" and before != "ok":
+        elif current[-1] == "ok" and before != "ok":
             log.info("monitor: full speed again: %s", monitor.describe())
         if self.viz is not None:
             limits = monitor.limits
-            self.viz.log_monitor(tick, now, monitor.signal, monitor.state, limits.slow_above, limits.hold_above)
+            self.viz.log_monitor(
+                tick,
+                now,
+                monitor.signal,
+                monitor.state,
+                limits.slow_above,
+                limits.hold_above,
+                monitor.jump,
+                limits.jump_above,
+            )
 
     def _track(self, obs: RobotObservation) -> None:
         """How far the arm is from the target it was sent a tick ago (the lag the policy's next state shows)."""

@@ -385,14 +385,26 @@ class ExecutionViz(BackgroundLogger):
         return self.submit("event", (int(tick), float(t), "events/safety", reason, "WARN"))
 
     def log_monitor(
-        self, tick: int, t: float, signal_m: float | None, state: str, slow_above_m: float, hold_above_m: float
+        self,
+        tick: int,
+        t: float,
+        signal_m: float | None,
+        state: str,
+        slow_above_m: float,
+        hold_above_m: float,
+        jump_m: float | None = None,
+        jump_above_m: float | None = None,
     ) -> bool:
         """The consistency monitor (``monitor/...``): its signal in metres (None before a chunk carried one) beside
-        its thresholds, its state as a level (0 ok, 1 slow, 2 hold) and, when it changes, ``events/monitor``."""
+        its thresholds, the newest chunk's jump beside ``jump_above`` (each where there is one), its state as a level
+        (0 ok, 1 slow, 2 hold) and, when it changes, ``events/monitor``."""
         if state not in MONITOR_LEVELS:
             raise ValueError(f"monitor state must be one of {list(MONITOR_LEVELS)}, got {state!r}")
         signal = None if signal_m is None else float(signal_m)
-        return self.submit("monitor", (int(tick), float(t), signal, state, float(slow_above_m), float(hold_above_m)))
+        jump = None if jump_m is None else float(jump_m)
+        jump_above = None if jump_above_m is None else float(jump_above_m)
+        item = (int(tick), float(t), signal, state, float(slow_above_m), float(hold_above_m), jump, jump_above)
+        return self.submit("monitor", item)
 
     def _write_executed(
         self, rec: rr.RecordingStream, tick: int, t: float, pose: np.ndarray, gripper: float, cmd: np.ndarray | None
@@ -410,7 +422,16 @@ class ExecutionViz(BackgroundLogger):
         rec.log("executed/gripper", rr.Scalars(gripper))
 
     def _write_monitor(
-        self, rec: rr.RecordingStream, tick: int, t: float, signal: float | None, state: str, slow: float, hold: float
+        self,
+        rec: rr.RecordingStream,
+        tick: int,
+        t: float,
+        signal: float | None,
+        state: str,
+        slow: float,
+        hold: float,
+        jump: float | None,
+        jump_above: float | None,
     ) -> None:
         rr = self.rr
         rec.set_time("tick", sequence=tick)
@@ -419,6 +440,10 @@ class ExecutionViz(BackgroundLogger):
             rec.log("monitor/position_mean_m", rr.Scalars(signal))
         rec.log("monitor/slow_above_m", rr.Scalars(slow))
         rec.log("monitor/hold_above_m", rr.Scalars(hold))
+        if jump is not None:
+            rec.log("monitor/previous_m", rr.Scalars(jump))
+        if jump_above is not None:
+            rec.log("monitor/jump_above_m", rr.Scalars(jump_above))
         rec.log("monitor/state", rr.Scalars(MONITOR_LEVELS[state]))
         if state != self._monitor_state:
             self._monitor_state = state

@@ -34,13 +34,15 @@ safety:
   max_frame_age_s: 0.1
 # The consistency monitor (docs/robot-client.md, "Consistency monitor"): when the policy's trajectory and action heads
 # disagree (the mean of the chunks' position_mean_m over the last `window` chunks), commands take slow_factor of
-# the clamp's step past slow_above and the arm holds past hold_above. `calibrated`: the checkpoint's thresholds, from
-# the server's hello; a checkpoint without them leaves the monitor off, with a warning. Delete the block to turn it off.
+# the clamp's step past slow_above and the arm holds past hold_above, or while a chunk jumps from the previous one by
+# more than jump_above. `calibrated`: the checkpoint's thresholds, from the server's hello; a checkpoint without them
+# leaves the monitor off (without jump_above, the jump check), with a warning. Delete the block to turn it off.
 monitor:
   slow_above: calibrated  # metres, or calibrated
   hold_above: calibrated
   window: 5  # chunks
   slow_factor: 0.5
+  jump_above: calibrated  # a chunk this far (metres) from the previous one holds the arm; delete: no jump check
 adapter:
   episode_steps: 150  # 15 s at 10 Hz
   max_speed_m_s: 0.5

@@ -115,13 +115,20 @@ def format_inspection(info: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _jump(monitor: Mapping[str, Any]) -> str:
+    if "jump_above" not in monitor:
+        return ""
+    return f", jump above {monitor['jump_above']:.4g} (quantile {monitor['jump_quantile']:g} of all frames)"
+
+
 def _monitor_line(monitor: Mapping[str, Any]) -> str:
     """The consistency monitor's thresholds and where they came from, or that there are none."""
     if not monitor:
         return "monitor      not calibrated (oasis-ckpt calibrate-monitor)"
     return (
         f"monitor      {monitor['signal']}: slow above {monitor['slow_above']:.4g}, hold above "
-        f"{monitor['hold_above']:.4g}  (quantiles {monitor['slow_quantile']:g} / {monitor['hold_quantile']:g} of "
+        f"{monitor['hold_above']:.4g}{_jump(monitor)}  (quantiles {monitor['slow_quantile']:g} / "
+        f"{monitor['hold_quantile']:g} of "
         f"{monitor['frames_right']} of {monitor['frames']} frames right within {monitor['right_within_m']:g} m; "
         f"dataset {monitor['dataset']}, episodes {_ranges(monitor['episodes'])})"
     )

@@ -106,6 +106,9 @@ def _validate_monitor(monitor: Any) -> dict[str, Any]:
         raise CheckpointError(f"{key_name}.slow_above {slow} must not exceed {key_name}.hold_above {hold}")
     number("slow_quantile", 0.0, 1.0)
     number("hold_quantile", 0.0, 1.0)
+    if "jump_above" in monitor:  # absent in calibrations from before the jump check
+        number("jump_above", 0.0)
+        number("jump_quantile", 0.0, 1.0)
     number("right_within_m", 0.0)
     for key in ("frames", "frames_right"):
         value = monitor.get(key)

@@ -42,7 +42,8 @@ def build_hello(
 ) -> wire.ServerHello:
     model: dict[str, object] = {"name": metadata.name, "sha256": metadata.sha256, "params": metadata.params}
     if metadata.monitor:  # the checkpoint's calibration, for robot configs that say `calibrated`
-        model["monitor"] = {key: metadata.monitor[key] for key in ("signal", "slow_above", "hold_above")}
+        keys = ("signal", "slow_above", "hold_above", "jump_above")
+        model["monitor"] = {key: metadata.monitor[key] for key in keys if key in metadata.monitor}
     return wire.ServerHello(
         server=f"oasis-serve {__version__}",
         model=model,

@@ -7,6 +7,11 @@ threshold is the finite-sample-corrected quantile of those scores: the ``ceil((n
 new frame like those, a policy that is right passes ``slow_above`` with probability at most 1 - q (frames of one
 episode are not independent, so read that as a guide, not a guarantee).
 
+``jump_above`` is the same quantile (``jump_quantile``) of every held-out frame's jump: how far its chunk's targets
+lie from the previous frame's chunk over the steps both cover (``consistency.previous_gap``, as the server reports
+``previous_m``). All frames, not the right ones: the scenes are unchanged, and on them the policy changes its mind
+by this much whether or not it is right; a jump past it says that what the policy sees changed under it.
+
 A frame's demonstrated targets are the trainer's (:mod:`oasis_server.train.dataset`): its relative actions, built
 from the checkpoint's ``pose_source``, composed with the frame's state in the checkpoint's action frame exactly as
 the Policy composes its own; step h is the pose h ticks on (clamped at the episode's end).
@@ -29,7 +34,7 @@ from oasis_client import se3
 from oasis_server.checkpoint.format import write_monitor
 from oasis_server.checkpoint.header import read_header
 from oasis_server.checkpoint.metadata import _parse_metadata
-from oasis_server.consistency import consistency
+from oasis_server.consistency import consistency, previous_gap
 from oasis_server.policy import Observation, Policy
 from oasis_server.train.dataset import DemonstrationDataset
 
@@ -74,6 +79,7 @@ class Calibration:
     errors_m: np.ndarray  # (N,) mean position error of the policy's targets against the demonstration's
     scores: np.ndarray  # (N,) position_mean_m of each frame's chunk
     right: np.ndarray  # (N,) bool: errors_m <= right_within_m
+    jumps: np.ndarray  # (N,) each frame's chunk against the previous frame's (previous_m); NaN on first frames
     note: str  # which episodes were used and why
 
     def summary(self) -> str:
@@ -91,8 +97,21 @@ class Calibration:
                 f"hold_above {m['hold_above']:.4f} m (quantile {m['hold_quantile']:g}); "
                 f"{np.mean(self.scores > m['slow_above']):.1%} of all frames above slow, "
                 f"{np.mean(self.scores > m['hold_above']):.1%} above hold",
+                f"jump_above {m['jump_above']:.4f} m (quantile {m['jump_quantile']:g} of the jumps from the previous "
+                f"frame's chunk, {int(np.isfinite(self.jumps).sum())} frames; median {np.nanmedian(self.jumps):.4f} m)",
             ]
         )
+
+
+def chunk_jumps(targets: np.ndarray, episode: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """(N,) how far each frame's chunk (``targets`` (N, H, 3)) lies from the previous frame's of its episode over the
+    steps both cover (a frame one control step on); NaN where there is none to compare."""
+    jumps = np.full(len(targets), np.nan)
+    for i in range(1, len(targets)):
+        if episode[i] == episode[i - 1]:
+            gap, _ = previous_gap(targets[i - 1], targets[i], int(frame[i] - frame[i - 1]))
+            jumps[i] = np.nan if gap is None else gap
+    return jumps
 
 
 def demonstrated_positions(data: DemonstrationDataset, rows: np.ndarray, frame: se3.Frame) -> np.ndarray:
@@ -170,6 +189,7 @@ def calibrate(
     right_within_m: float = 0.02,
     slow_quantile: float = 0.95,
     hold_quantile: float = 0.995,
+    jump_quantile: float = 0.995,
     camera_map: Mapping[str, str] | None = None,
     device: str = "auto",
     dtype: str = "auto",
@@ -181,6 +201,8 @@ def calibrate(
         raise ValueError(
             f"quantiles must satisfy 0 < --slow-quantile <= --hold-quantile < 1, got {slow_quantile}, {hold_quantile}"
         )
+    if not 0.0 < jump_quantile < 1.0:
+        raise ValueError(f"--jump-quantile must lie in (0, 1), got {jump_quantile}")
     if not right_within_m > 0.0:
         raise ValueError(f"--right-within-m must be positive, got {right_within_m}")
     if batch_size < 1:
@@ -209,6 +231,7 @@ def calibrate(
     frame = policy.action_space["frame"]
     n = len(data)
     errors, scores = np.empty(n), np.empty(n)
+    targets = np.empty((n, config.heads.chunk_size, 3))
     with tqdm(total=n, desc="calibrate", unit="frame", leave=False, disable=None if progress else True) as bar:
         for start in range(0, n, batch_size):
             rows = range(start, min(start + batch_size, n))
@@ -225,7 +248,9 @@ def calibrate(
             for j, (i, out) in enumerate(zip(rows, outputs)):
                 errors[i] = np.linalg.norm(out.targets[:, :3] - demonstrated[j], axis=-1).mean()
                 scores[i] = getattr(consistency(out.trajectory, out.targets, base_from_camera), SIGNAL)
+                targets[i] = out.targets[:, :3]
             bar.update(len(batch))
+    jumps = chunk_jumps(targets, data.episode_index, data.frame_index)
 
     right = errors <= right_within_m
     right_scores = scores[right]
@@ -236,19 +261,27 @@ def calibrate(
             f"{hold_quantile:g} quantile needs at least {need}: use more held-out episodes, a larger "
             "--right-within-m or a lower --hold-quantile"
         )
+    compared = jumps[np.isfinite(jumps)]
+    if len(compared) < minimum_frames(jump_quantile):
+        raise ValueError(
+            f"only {len(compared)} frames ({note}) follow another of their episode; the {jump_quantile:g} quantile of "
+            f"the jumps needs at least {minimum_frames(jump_quantile)}: use more held-out episodes"
+        )
     monitor = {
         "signal": SIGNAL,
         "slow_above": conformal_quantile(right_scores, slow_quantile),
         "hold_above": conformal_quantile(right_scores, hold_quantile),
         "slow_quantile": slow_quantile,
         "hold_quantile": hold_quantile,
+        "jump_above": conformal_quantile(compared, jump_quantile),
+        "jump_quantile": jump_quantile,
         "right_within_m": right_within_m,
         "frames": n,
         "frames_right": int(right.sum()),
         "episodes": chosen,
         "dataset": Path(dataset).resolve().name,  # a name, never a path of this machine
     }
-    return Calibration(monitor=monitor, errors_m=errors, scores=scores, right=right, note=note)
+    return Calibration(monitor=monitor, errors_m=errors, scores=scores, right=right, jumps=jumps, note=note)
 
 
 def calibrate_monitor(

@@ -16,12 +16,14 @@ import argparse
 import sys
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn, TextIO
 
 import numpy as np
 import yaml
 
+from oasis_client import wire
 from oasis_client.sim.episodes import MODES, Mode, run_simulated
 from oasis_client.sim.robot import MockRobot, RobotConfig
 from oasis_client.sim.scoring import (
@@ -37,9 +39,44 @@ from oasis_client.sim.scoring import (
 from oasis_server import checkpoint_to_load
 from oasis_server.checkpoint.errors import CheckpointError
 from oasis_server.config_models import yaml_error_line
+from oasis_server.consistency import consistency
 from oasis_server.policy import Observation, Policy, PolicyLike, PolicyOutput
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass
+class MonitoredPlan:
+    """A policy output with its consistency figures, as a served chunk carries them."""
+
+    actions: np.ndarray
+    trajectory: np.ndarray
+    targets: np.ndarray
+    consistency: wire.Consistency
+
+
+class MonitoredAnswers:
+    """An in-process policy for one episode on ``robot`` whose plans carry what the server sends with each chunk
+    (:func:`oasis_server.consistency.consistency`: the heads' gap, and the jump from this episode's previous plan
+    over the control steps since it), so a run's consistency monitor sees what it sees against ``oasis-serve``.
+    ``figures``: each plan's, in order."""
+
+    def __init__(self, policy: Policy, robot: MockRobot) -> None:
+        metadata = policy.metadata
+        self.policy = policy
+        self.robot = robot
+        self.extrinsic = np.asarray(metadata.extrinsics[metadata.trajectory_frame])
+        self.figures: list[wire.Consistency] = []
+        self._previous: tuple[np.ndarray, int] | None = None  # the last plan's targets and the tick it answered
+
+    def __call__(self, images: Mapping[str, Any], state: np.ndarray, instruction: str) -> MonitoredPlan:
+        out = self.policy.infer([Observation(dict(images), state, instruction)])[0]
+        tick = self.robot.steps
+        since = None if self._previous is None else (self._previous[0], tick - self._previous[1])
+        figures = consistency(out.trajectory, out.targets, self.extrinsic, since)
+        self._previous = (out.targets, tick)
+        self.figures.append(figures)
+        return MonitoredPlan(out.actions, out.trajectory, out.targets, figures)
 
 
 def run_policy_episode(

@@ -48,11 +48,14 @@ SAFETY = SafetyConfig(
 LIMITS = MonitorLimits(slow_above=0.02, hold_above=0.035, window=3, slow_factor=0.5)
 
 
-def consistency(position_mean_m: float) -> wire.Consistency:
-    """A chunk's consistency as the server computes it: every step the same distance apart (and 2 mm from the
-    previous chunk over the 7 steps both cover)."""
+def consistency(position_mean_m: float, previous_m: float | None = 0.002) -> wire.Consistency:
+    """A chunk's consistency as the server computes it: every step the same distance apart (and ``previous_m``
+    from the previous chunk over the 7 steps both cover; None: the first chunk, with nothing to compare)."""
     steps = np.full(8, position_mean_m, np.float32)
-    return wire.Consistency(steps, np.zeros(8, np.float32), position_mean_m, position_mean_m, 0.0, 0.0, 0.002, 7)
+    shared = 0 if previous_m is None else 7
+    return wire.Consistency(
+        steps, np.zeros(8, np.float32), position_mean_m, position_mean_m, 0.0, 0.0, previous_m, shared
+    )
 
 
 def as_sent(chunk: wire.Chunk) -> wire.Chunk:
@@ -71,6 +74,7 @@ def chunk(
     velocity: tuple[float, float, float] = (0.01, 0.0, 0.0),
     yaw_per_step: float = 0.0,
     episode: int = 0,
+    jump: float | None = 0.002,
 ) -> ChunkArrival:
     """Targets from pose ``origin``: step k at (k + 1) x ``velocity`` and yawed (k + 1) x ``yaw_per_step`` from it,
     with ``disagreement`` as its consistency's position_mean_m (None: the server sent no consistency)."""
@@ -81,7 +85,7 @@ def chunk(
         targets[k, 3:6] = se3.so3_log(origin[:3, :3] @ yaw)
     timing = wire.Timing(0.0, 0.0, 0.0, 0.0, 0.0)
     zeros = np.zeros((8, 7), np.float32)
-    extra = None if disagreement is None else consistency(disagreement)
+    extra = None if disagreement is None else consistency(disagreement, jump)
     message = wire.Chunk(seq, t, episode, zeros, np.zeros((8, 6), np.float32), targets, timing, 0, extra)
     return ChunkArrival(as_sent(message), t, episode)
 
@@ -115,7 +119,9 @@ def drive(ex: ChunkExecutor, disagreements: list[float | None], **kwargs: Any) -
 @pytest.mark.parametrize("path", ROBOT_CONFIGS, ids=[p.stem for p in ROBOT_CONFIGS])
 def test_the_default_configs_take_the_checkpoints_calibrated_thresholds(path: Path) -> None:
     config = RobotConfig.from_yaml(path)
-    assert config.monitor == MonitorConfig(slow_above="calibrated", hold_above="calibrated", window=5, slow_factor=0.5)
+    assert config.monitor == MonitorConfig(
+        slow_above="calibrated", hold_above="calibrated", window=5, slow_factor=0.5, jump_above="calibrated"
+    )
 
 
 def test_no_block_or_null_is_off_and_the_executor_behaves_as_without_a_monitor() -> None:
@@ -148,7 +154,8 @@ def write_config(tmp_path: Path, monitor: str) -> Path:
     [
         (
             "monitor: {slow_above: 0.02, hold_above: 0.03, windw: 5}",
-            r"monitor: unknown keys \['windw'\] \(known: \['hold_above', 'slow_above', 'slow_factor', 'window'\]\)",
+            r"monitor: unknown keys \['windw'\] \(known: \['hold_above', 'jump_above', 'slow_above', 'slow_factor', "
+            r"'window'\]\)",
         ),
         ("monitor: {slow_above: 0.02}", r"monitor: missing key 'hold_above'"),
         ("monitor: 0.03", r"monitor: expected a mapping, got 0.03"),
@@ -231,7 +238,7 @@ CALIBRATION = {"signal": "position_mean_m", "slow_above": 0.018, "hold_above": 0
 
 def test_calibrated_thresholds_are_resolved_from_the_hello() -> None:
     model = hello({"name": "oasis-tiny", "sha256": "0" * 64, "params": 1, "monitor": CALIBRATION}).model
-    config = RobotConfig.from_yaml(MOCK_CONFIG).monitor
+    config = dataclasses.replace(RobotConfig.from_yaml(MOCK_CONFIG).monitor, jump_above=None)  # the heads alone
     limits, problem = resolve_monitor(config, model)
     assert problem is None
     assert limits == MonitorLimits(0.018, 0.042, 5, 0.5, "the checkpoint's calibration")
@@ -411,7 +418,8 @@ def test_the_runner_slows_holds_counts_and_logs_the_monitor_on_the_mock(
     robot = MockRobot(config, seed=4)
     clock = SimulatedClock(config.control_hz)
     robot.clock = clock.now
-    limits = MonitorLimits(slow_above=0.02, hold_above=0.035, window=5, slow_factor=0.5)
+    # Every chunk lies 2 mm from its predecessor: the jump check (5 cm) never holds, and is drawn.
+    limits = MonitorLimits(slow_above=0.02, hold_above=0.035, window=5, slow_factor=0.5, jump_above=0.05)
     executor = ChunkExecutor(config.control_hz, safety=Safety(config.safety), monitor=limits)
 
     # Frames 0-9 agree, 10-14 drift apart, 15-19 disagree badly, then the heads agree again.
@@ -466,6 +474,8 @@ def test_the_runner_slows_holds_counts_and_logs_the_monitor_on_the_mock(
     signal = rows(rrd, "/monitor/position_mean_m", "Scalars:scalars", index="tick")
     assert signal[12] == [pytest.approx(0.0196)] and signal[15] == [pytest.approx(0.04)]
     assert rows(rrd, "/monitor/hold_above_m", "Scalars:scalars", index="tick")[15] == [pytest.approx(0.035)]
+    assert rows(rrd, "/monitor/previous_m", "Scalars:scalars", index="tick")[15] == [pytest.approx(0.002)]
+    assert rows(rrd, "/monitor/jump_above_m", "Scalars:scalars", index="tick")[15] == [pytest.approx(0.05)]
     state = rows(rrd, "/monitor/state", "Scalars:scalars", index="tick")
     assert [state[tick] for tick in (0, 13, 15, 22, 23)] == [[0.0], [1.0], [2.0], [1.0], [0.0]]
     events = rows(rrd, "/events/monitor", "TextLog:text", index="tick")
@@ -486,3 +496,53 @@ def test_the_runner_slows_holds_counts_and_logs_the_monitor_on_the_mock(
     assert executor.monitor is not None and executor.monitor.signal is None
     warnings = [r.getMessage() for r in caplog.records if r.getMessage().startswith("monitor:")]
     assert len(warnings) == 1 and "carries no consistency" in warnings[0]
+
+
+# --- the jump check -----------------------------------------------------------------------------------------------
+
+
+def test_a_chunk_that_jumps_from_its_predecessor_holds_until_one_stays_near_it() -> None:
+    ex = executor(monitor=dataclasses.replace(LIMITS, jump_above=0.03))
+    # The heads agree throughout (1 cm, below slow_above): only the jumps decide.
+    jumps = [None, 0.01, 0.045, 0.02, 0.2]
+    outputs: list[Command | Hold] = []
+    for tick, jump in enumerate(jumps):
+        now = tick * DT
+        assert ex.add_chunk(chunk(tick, now, 0.01, jump=jump), now) is None
+        outputs.append(ex.tick(now + 1e-4, HOME))
+    kinds = ["hold" if isinstance(o, Hold) else "ok" for o in outputs]
+    assert kinds == ["ok", "ok", "hold", "ok", "hold"]
+    jumped, again = outputs[2], outputs[4]
+    assert isinstance(jumped, Hold) and isinstance(again, Hold)
+    assert jumped.reason == "monitor: the chunk jumped 4.5 cm from the previous one (hold above 3.0 cm)"
+    assert again.reason == "monitor: the chunk jumped 20.0 cm from the previous one (hold above 3.0 cm)"
+    assert hold_kind(jumped.reason) == "monitor"
+    # Without a jump check the same chunks never hold.
+    plain = executor()
+    for tick, jump in enumerate(jumps):
+        assert plain.add_chunk(chunk(tick, tick * DT, 0.01, jump=jump), tick * DT) is None
+        assert isinstance(plain.tick(tick * DT + 1e-4, HOME), Command)
+
+
+def test_jump_above_is_resolved_from_the_hello_and_its_absence_only_turns_the_jump_check_off() -> None:
+    config = RobotConfig.from_yaml(MOCK_CONFIG).monitor
+    model = hello({"name": "oasis-tiny", "monitor": {**CALIBRATION, "jump_above": 0.041}}).model
+    limits, warning = resolve_monitor(config, model)
+    assert warning is None and limits == MonitorLimits(0.018, 0.042, 5, 0.5, "the checkpoint's calibration", 0.041)
+    assert "hold on a chunk that jumps 4.1 cm" in limits.describe()
+    for block, problem in [
+        (CALIBRATION, "its calibration has no jump_above (calibrated before it was measured: calibrate again)"),
+        (
+            {**CALIBRATION, "jump_above": -1},
+            "the server's model.monitor.jump_above is -1, not a positive number of metres",
+        ),
+    ]:
+        limits, warning = resolve_monitor(config, hello({"name": "oasis-tiny", "monitor": block}).model)
+        assert limits == MonitorLimits(0.018, 0.042, 5, 0.5, "the checkpoint's calibration")  # the heads still count
+        assert (
+            warning == f"monitor: jump check off: the robot config takes jump_above from the checkpoint but {problem}"
+        )
+    own = dataclasses.replace(config, jump_above=0.05)
+    assert resolve_monitor(own, model)[0] == MonitorLimits(0.018, 0.042, 5, 0.5, "the checkpoint's calibration", 0.05)
+    with pytest.raises(ValueError, match="^monitor: need jump_above > 0"):
+        MonitorLimits(0.01, 0.02, 5, 0.5, jump_above=0.0)

@@ -339,7 +339,8 @@ def test_bad_configs_and_arguments_are_one_line_and_exit_2(tmp_path: Path) -> No
         (
             "  window: 5",
             "  windw: 5",
-            "monitor: unknown keys ['windw'] (known: ['hold_above', 'slow_above', 'slow_factor', 'window'])",
+            "monitor: unknown keys ['windw'] (known: "
+            "['hold_above', 'jump_above', 'slow_above', 'slow_factor', 'window'])",
         ),
         ("  slow_factor: 0.5", "  slow_factor: 2", "monitor.slow_factor: expected a number in (0, 1], got 2"),
     ]:

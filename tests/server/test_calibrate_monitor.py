@@ -27,6 +27,7 @@ from oasis_server.checkpoint.header import read_header
 from oasis_server.cli import ckpt_main
 from oasis_server.policy import Policy
 from oasis_server.train.calibrate import (
+    chunk_jumps,
     conformal_quantile,
     demonstrated_positions,
     held_out_episodes,
@@ -38,7 +39,7 @@ from oasis_server.train.dataset import DemonstrationDataset
 REPO = Path(__file__).resolve().parents[2]
 TRAINED_SEEDS = (1_000_000, 1_000_999)  # the bundled checkpoint's oasis.train dataset_seeds
 # Loose quantiles, so a few episodes are enough: 0.9 needs 9 right frames (0.995 would need 199).
-LOOSE = ("--slow-quantile", "0.5", "--hold-quantile", "0.9")
+LOOSE = ("--slow-quantile", "0.5", "--hold-quantile", "0.9", "--jump-quantile", "0.9")
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +92,9 @@ def test_calibrate_monitor_stores_thresholds_that_inspect_and_the_policy_show(
     assert minimum_frames(0.9) <= monitor["frames_right"] <= frames
     assert 0.0 < monitor["slow_above"] <= monitor["hold_above"]
     assert (monitor["slow_quantile"], monitor["hold_quantile"], monitor["right_within_m"]) == (0.5, 0.9, 0.02)
+    assert monitor["jump_quantile"] == 0.9 and 0.0 < monitor["jump_above"]
+    compared = frames - len(held_out)  # an episode's first frame has no previous one to jump from
+    assert f"of the jumps from the previous frame's chunk, {compared} frames" in printed
 
     # Only the header changed: every tensor byte is the same, the file's hash is not; the source is untouched.
     assert _data_section(out) == _data_section(bundled) and _sha(bundled) == before != _sha(out)
@@ -100,6 +104,7 @@ def test_calibrate_monitor_stores_thresholds_that_inspect_and_the_policy_show(
     assert ckpt_main(["inspect", str(out)]) == 0
     text = capsys.readouterr().out
     assert f"monitor      position_mean_m: slow above {monitor['slow_above']:.4g}" in text
+    assert f"jump above {monitor['jump_above']:.4g} (quantile 0.9 of all frames)" in text
     assert f"dataset held-demos, episodes {held_out[0]}-{held_out[-1]}" in text
     assert ckpt_main(["inspect", str(bundled), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["monitor"] == {}
@@ -191,6 +196,15 @@ def test_demonstrated_targets_are_the_poses_one_to_eight_ticks_on(demos: Path, f
         assert np.allclose(got[t - rows[0]], poses[ticks, :3], atol=1e-5), (t, frame, source)
 
 
+def test_a_frames_jump_is_from_the_previous_frame_of_its_own_episode() -> None:
+    steps = np.arange(1, 9, dtype=np.float64)[:, None] * np.array([0.01, 0.0, 0.0])  # (8, 3): 1 cm a step along x
+    targets = np.stack([steps, steps + [0.01, 0, 0], steps + [0.05, 0, 0], steps])
+    jumps = chunk_jumps(targets, episode=np.array([0, 0, 0, 1]), frame=np.array([0, 1, 2, 0]))
+    # Frame 1 is frame 0's plan one step on (no jump); frame 2 lies 3 cm past its; frame 3 starts an episode.
+    np.testing.assert_allclose(jumps[1:3], [0.0, 0.03], atol=1e-12)
+    assert np.isnan(jumps[0]) and np.isnan(jumps[3])
+
+
 def test_conformal_quantile_is_the_corrected_rank() -> None:
     scores = np.arange(1.0, 20.0)[::-1]  # 19 scores, shuffled order must not matter
     assert conformal_quantile(scores, 0.95) == 19.0  # ceil(20 * 0.95) = 19th smallest
@@ -230,7 +244,8 @@ def test_a_calibrated_checkpoint_turns_the_default_robot_configs_monitor_on(
         with websockets.sync.client.connect(running.stream_url, open_timeout=30) as ws:
             hello = wire.decode_server_message(ws.recv(timeout=30))
         assert isinstance(hello, wire.ServerHello)
-        assert hello.model["monitor"] == {k: stored[k] for k in ("signal", "slow_above", "hold_above")}
+        keys = ("signal", "slow_above", "hold_above", "jump_above")
+        assert hello.model["monitor"] == {k: stored[k] for k in keys}
         run = subprocess.run(
             [str(Path(sys.executable).with_name("oasis-robot")), "run", "--server", f"ws://127.0.0.1:{running.port}"]
             + ["--robot", "mock", "--max-steps", "10"],
@@ -245,3 +260,4 @@ def test_a_calibrated_checkpoint_turns_the_default_robot_configs_monitor_on(
     slow, hold = stored["slow_above"] * 100, stored["hold_above"] * 100
     assert len(on) == 1 and f"{slow:.1f} cm" in on[0] and f"{hold:.1f} cm" in on[0], run.stderr
     assert "checkpoint's calibration" in on[0]
+    assert f"hold on a chunk that jumps {stored['jump_above'] * 100:.1f} cm" in on[0]

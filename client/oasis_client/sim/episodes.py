@@ -22,7 +22,7 @@ from oasis_client.clock import SimulatedClock
 from oasis_client.executor import MODES, ChunkArrival, ChunkExecutor, Mode
 from oasis_client.monitor import MonitorLimits
 from oasis_client.report import EpisodeSummary
-from oasis_client.runner import EpisodeRunner
+from oasis_client.runner import EpisodeRunner, TickRecord
 from oasis_client.safety import Safety
 from oasis_client.sim.robot import GRIPPER_HALF_CLOSED, MockRobot
 from oasis_client.sim.scene import BLOCK_SIZE
@@ -178,12 +178,14 @@ def run_simulated(
     crossfade_steps: int = 2,
     success_ticks: int = 1,
     monitor: MonitorLimits | None = None,
+    on_tick: Callable[[TickRecord], None] | None = None,
 ) -> EpisodeSummary:
     """One episode of ``policy`` on ``robot`` (already reset to ``instruction``'s task) in simulated time.
 
     ``cameras``: the robot cameras the policy is sent (none: the frame carries the state only and nothing is
     rendered). The episode ends once the task has been seen done on ``success_ticks`` ticks, or at the mock's
     ``episode_steps``. ``monitor``: the consistency monitor's limits (None: off), read from the plans' figures.
+    ``on_tick``: called with each tick's record, as the runner's.
     """
     clock = SimulatedClock(robot.config.control_hz)
     safety = Safety(robot.config.safety, chunk_size=chunk_size)
@@ -201,6 +203,7 @@ def run_simulated(
             simulated=True,
             clock=clock,
             success_ticks=success_ticks,
+            on_tick=on_tick,
         )
         return runner.run()
     finally:
