@@ -72,7 +72,7 @@ def bundled(tmp_path: Path) -> Path:
 
 
 def test_calibrate_monitor_stores_thresholds_that_inspect_and_the_policy_show(
-    demos: Path, bundled: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    demos: Path, bundled: Path, tiny_checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     seeds = _episode_seeds(demos)
     held_out = sorted(i for i, s in seeds.items() if not TRAINED_SEEDS[0] <= s <= TRAINED_SEEDS[1])
@@ -106,13 +106,15 @@ def test_calibrate_monitor_stores_thresholds_that_inspect_and_the_policy_show(
     assert f"monitor      position_mean_m: slow above {monitor['slow_above']:.4g}" in text
     assert f"jump above {monitor['jump_above']:.4g} (quantile 0.9 of all frames)" in text
     assert f"dataset held-demos, episodes {held_out[0]}-{held_out[-1]}" in text
-    assert ckpt_main(["inspect", str(bundled), "--json"]) == 0
+    assert ckpt_main(["inspect", str(tiny_checkpoint), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["monitor"] == {}
-    assert ckpt_main(["inspect", str(bundled)]) == 0
+    assert ckpt_main(["inspect", str(tiny_checkpoint)]) == 0
     assert "monitor      not calibrated" in capsys.readouterr().out
 
     assert Policy.from_checkpoint(out, device="cpu").metadata.monitor == monitor
-    assert Policy.from_checkpoint(bundled, device="cpu").metadata.monitor == {}  # an old checkpoint loads as it was
+    # The source keeps its own calibration (the bundled checkpoint ships with one); an uncalibrated one loads as it was.
+    assert Policy.from_checkpoint(bundled, device="cpu").metadata.monitor == load_checkpoint(BUNDLED_CHECKPOINT).monitor
+    assert Policy.from_checkpoint(tiny_checkpoint, device="cpu").metadata.monitor == {}
 
 
 def test_calibrate_monitor_in_place_with_explicit_episodes(
@@ -231,6 +233,14 @@ def test_held_out_episodes_by_seed_and_its_refusals() -> None:
     assert parse_episodes("0-2,5, 7") == [0, 1, 2, 5, 7]
     with pytest.raises(ValueError, match="indices and ranges"):
         parse_episodes("first")
+
+
+def test_the_bundled_checkpoint_ships_calibrated_as_docs_training_md_says() -> None:
+    monitor = load_checkpoint(BUNDLED_CHECKPOINT).monitor
+    assert (monitor["dataset"], monitor["episodes"], monitor["frames"]) == ("held-out-2000000", list(range(20)), 797)
+    assert (monitor["slow_above"], monitor["hold_above"], monitor["jump_above"]) == pytest.approx(
+        (0.0210, 0.0450, 0.0441), abs=1e-4
+    )
 
 
 def test_a_calibrated_checkpoint_turns_the_default_robot_configs_monitor_on(
