@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Sequence
 from typing import cast
 
@@ -24,6 +25,7 @@ from oasis_client import __version__, wire
 from oasis_client.connection import AuthenticationError, stream_url
 from oasis_client.executor import MODES, ChunkExecutor
 from oasis_client.monitor import resolve_monitor
+from oasis_client.operator import LineCommands, Operator, TerminalKeys
 from oasis_client.preflight import (
     CliError,
     check_hello,
@@ -82,6 +84,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-steps",
         type=int,
         help="control ticks per episode at most (default: the mock's episode length; unlimited on a real robot)",
+    )
+    run.add_argument(
+        "--operator",
+        choices=["auto", "keys", "lines", "off"],
+        default="auto",
+        help="the operator's commands (pause, success, failure, retry, instruction, quit; docs/robot-client.md): "
+        "keys on the terminal, or lines on stdin for scripts; auto: keys when stdin is a terminal, else lines",
     )
     run.add_argument(
         "--camera-map",
@@ -276,8 +285,11 @@ def run_command(args: argparse.Namespace) -> int:
         except (ImportError, RobotError) as e:
             raise CliError(str(e)) from None
         stack.callback(_disconnect_robot, robot)
+        operator = make_operator(args.operator)
+        if operator is not None:
+            stack.callback(operator.close)  # before the robot disconnects: the terminal is the user's again
         try:
-            summaries = run_episodes(args, robot, stream, executor, cameras, viz, simulated)
+            summaries = run_episodes(args, robot, stream, executor, cameras, viz, simulated, operator)
         except KeyboardInterrupt:
             # Interrupted between episodes (the runner handles it inside one): the arm must not be left moving.
             robot.hold("operator interrupt (Ctrl-C)")
@@ -293,7 +305,10 @@ def run_command(args: argparse.Namespace) -> int:
             return EXIT_FAILED
     if len(summaries) > 1:
         print(totals_line(summaries), flush=True)
-    if simulated and summaries:
+    operated = [s for s in summaries if s.instructions or s.stopped.startswith("operator") or s.stopped == "quit"]
+    if simulated and summaries and operated:
+        print("mock baselines left out: the operator labelled, changed or quit episodes", file=sys.stderr)
+    elif simulated and summaries:
         print(mock_success_table(args, summaries, hello.model.get("name") or "policy"), flush=True)
     if summaries and summaries[-1].stopped == "interrupted":
         print("oasis-robot: interrupted: the robot holds; disconnected", file=sys.stderr)
@@ -309,11 +324,13 @@ def run_episodes(
     cameras: dict[str, str],
     viz: ExecutionViz | None,
     simulated: bool,
+    operator: Operator | None = None,
 ) -> list[EpisodeSummary]:
     status = None if args.quiet else StatusLine(sys.stderr)
     summaries: list[EpisodeSummary] = []
     first_tick = 0
-    for index in range(args.episodes):
+    index, retried = 0, False
+    while index < args.episodes:
         if simulated:
             from oasis_client.sim.robot import MockRobot
 
@@ -321,9 +338,12 @@ def run_episodes(
             mock = cast(MockRobot, robot)
             instruction = mock.reset(task=mock_task(args, index, mock.settings.families), seed=args.seed + index)
         else:
+            if index > 0 or retried:
+                waited = wait_for_start(operator, f"episode {index + 1}/{args.episodes}: reset the scene, then")
+                if waited is None:
+                    break
+                args.instruction = waited or args.instruction
             instruction = args.instruction
-            if index > 0 and sys.stdin.isatty():
-                input(f"episode {index + 1}/{args.episodes}: reset the scene, then press Enter ")
         log.info("episode %d/%d: %r", index + 1, args.episodes, instruction)
         runner = EpisodeRunner(
             robot,
@@ -340,6 +360,7 @@ def run_episodes(
             episodes=args.episodes,
             first_tick=first_tick,
             server_wait_s=args.connect_timeout,
+            operator=operator,
         )
         try:
             summary = runner.run()
@@ -349,11 +370,48 @@ def run_episodes(
                 "that restarts)"
             ) from None
         first_tick += summary.steps
+        retried = summary.stopped == "retry"
+        if retried:
+            print(f"episode {index + 1}/{args.episodes}: discarded (retry): running it again", flush=True)
+            continue
         summaries.append(summary)
         print(summary.line(args.episodes), flush=True)
-        if summary.stopped == "interrupted":
+        if summary.stopped in ("interrupted", "quit"):
             break
+        index += 1
     return summaries
+
+
+def make_operator(choice: str) -> Operator | None:
+    """``--operator``: keys on a terminal, lines on stdin, or none."""
+    if choice == "off" or sys.stdin is None:
+        return None
+    if choice == "keys" or (choice == "auto" and sys.stdin.isatty()):
+        if not sys.stdin.isatty():
+            raise CliError("--operator keys: stdin is not a terminal (use --operator lines for scripts)")
+        return TerminalKeys()
+    return LineCommands()
+
+
+def wait_for_start(operator: Operator | None, prompt: str) -> str | None:
+    """Between a real robot's episodes, with the arm holding: the operator's go. "" to start, the new instruction if
+    one was given meanwhile, None to quit. Without an operator, or with a script's stdin at its end, nothing waits."""
+    if operator is None or operator.exhausted:
+        return ""
+    print(f"{prompt} press Enter (or send 'start'); q quits", file=sys.stderr, flush=True)
+    instruction = ""
+    while True:
+        for command in operator.poll():
+            if command.action == "start":
+                return instruction
+            if command.action == "quit":
+                return None
+            if command.action == "instruction":
+                instruction = command.text
+                print(f"next instruction: {instruction!r}", file=sys.stderr, flush=True)
+        if operator.exhausted:
+            return instruction
+        time.sleep(0.05)  # a person's key, not a control tick: polling at 20 Hz is plenty
 
 
 def mock_success_table(args: argparse.Namespace, summaries: Sequence[EpisodeSummary], policy: str) -> str:

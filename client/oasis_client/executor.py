@@ -238,6 +238,14 @@ class ChunkExecutor:
         if self.monitor is not None:
             self.monitor.reset()
 
+    def resume(self, now: float) -> None:
+        """The arm held outside the executor (the operator paused it): drop every plan, and take only chunks that
+        answer frames captured from ``now`` on, as after a camera hold."""
+        self._clear_plans()
+        self._sync = _SyncState()
+        self._frames_stale_at = math.nextafter(now, -math.inf)  # a frame captured at ``now`` is fresh
+        self.watchdog.refresh(now)
+
     def link_lost(self, detail: str = "connection closed") -> None:
         self.watchdog.link_lost(detail)
 
@@ -254,7 +262,8 @@ class ChunkExecutor:
         if chunk.episode < self.epoch:
             return f"chunk seq {chunk.seq} is from epoch {chunk.episode}, the episode is at epoch {self.epoch}"
         if chunk.t <= self._frames_stale_at:
-            # Its frame went out before the cameras stalled: the arm resumes only on a frame seen after they came back.
+            # Its frame went out before the cameras stalled (or the operator paused): the arm resumes only on a frame
+            # seen after the hold.
             return f"chunk seq {chunk.seq} answers a frame from before the camera hold (capture t {chunk.t:.3f})"
         problem = self.safety.check_chunk(chunk)
         if problem is not None:

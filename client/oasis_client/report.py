@@ -34,8 +34,11 @@ class EpisodeSummary:
     tracking_mm: list[float] = field(default_factory=list)
     first_command_s: float | None = None  # episode start -> first command
     wall_s: float = 0.0  # first tick -> last tick
-    success: bool | None = None  # None: the robot cannot tell
-    stopped: str = ""  # "success" | "episode over" | "step limit" | "stopped" | "interrupted"
+    success: bool | None = None  # None: the robot cannot tell (and no operator said)
+    # "success" | "episode over" | "step limit" | "stopped" | "interrupted"; by the operator: "operator success" |
+    # "operator failure" | "retry" | "quit"
+    stopped: str = ""
+    instructions: list[str] = field(default_factory=list)  # the instructions the operator changed to, in order
 
     @property
     def rate_hz(self) -> float:

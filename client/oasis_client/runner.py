@@ -31,6 +31,7 @@ import numpy as np
 from oasis_client import wire
 from oasis_client.clock import Clock, Pacer
 from oasis_client.executor import ChunkArrival, ChunkExecutor, Command, Hold
+from oasis_client.operator import KEY_HINT, Operator
 from oasis_client.report import EpisodeSummary, StatusLine, hold_kind
 from oasis_client.robots.base import Robot, RobotObservation
 from oasis_client.viz import ExecutionViz
@@ -100,6 +101,9 @@ class EpisodeRunner:
     too, since chunks are anchored to them. A :class:`SimulatedClock` instead runs the episode in the simulated
     robot's own time (its ``advances_on_command`` must be on, its observations stamped with ``clock.now``), and
     ``success_ticks`` keeps a simulated episode running until the task has been seen done on that many ticks.
+    ``operator`` (:mod:`oasis_client.operator`): its commands act at each tick: a pause holds the arm, a label ends
+    the episode as ``"operator success"`` / ``"operator failure"`` (the label is its success), ``"retry"`` and
+    ``"quit"`` end it for the caller to act on, a new instruction resets the server's episode and goes on.
     """
 
     def __init__(
@@ -122,6 +126,7 @@ class EpisodeRunner:
         server_wait_s: float = 10.0,
         clock: Clock | None = None,
         success_ticks: int = 1,
+        operator: Operator | None = None,
     ) -> None:
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"runner: max_steps must be at least 1, got {max_steps}")
@@ -150,6 +155,9 @@ class EpisodeRunner:
         self.on_tick = on_tick
         self.server_wait_s = server_wait_s
         self.success_ticks = success_ticks
+        self.operator = operator
+        self._paused: str | None = None  # why the operator holds the arm, None while the policy drives
+        self._labelled = False  # the operator judged the episode
         self._stop = threading.Event()
         self.summary = EpisodeSummary(episode, instruction)
         # the loop's own state
@@ -184,6 +192,10 @@ class EpisodeRunner:
                 if self._stop.is_set():
                     summary.stopped = "stopped"
                     break
+                ended = self._operate(now)
+                if ended is not None:
+                    summary.stopped = ended
+                    break
                 if first_tick_at is None:
                     first_tick_at = now
                 elif self._sim is not None and not pacer.simulated:
@@ -208,7 +220,7 @@ class EpisodeRunner:
 
     def _end(self, summary: EpisodeSummary, reason: str) -> None:
         # Judged before the final hold: in simulated time that hold advances the world once more.
-        if self._sim is not None:
+        if self._sim is not None and not self._labelled:
             summary.success = bool(self._sim.success())
         self._hold_robot(reason)
 
@@ -236,12 +248,50 @@ class EpisodeRunner:
         self.executor.link_restored()
         return number
 
+    # --- the operator -----------------------------------------------------------------------------------------
+
+    def _operate(self, now: float) -> str | None:
+        """Act on the operator's commands since the last tick; how the episode ends, when one ends it."""
+        if self.operator is None:
+            return None
+        for command in self.operator.poll():
+            action = command.action
+            if action == "toggle":
+                action = "resume" if self._paused else "pause"
+            if action == "pause" and not self._paused:
+                self._paused = "operator: paused"
+                log.warning("operator: paused: the arm holds (space or 'resume' goes on)")
+            elif action == "resume" and self._paused:
+                self._paused = None
+                self.executor.resume(now)  # plans from before the pause are stale: wait for a fresh chunk
+                log.info("operator: resumed: waiting for a fresh chunk")
+            elif action in ("success", "failure"):
+                self.summary.success, self._labelled = action == "success", True
+                return f"operator {action}"
+            elif action in ("retry", "quit"):
+                return action
+            elif action == "instruction":
+                self._change_instruction(command.text)
+        return None
+
+    def _change_instruction(self, instruction: str) -> None:
+        """Go on with ``instruction``: a new server episode (plans for the old words are dropped), the arm held
+        until its first chunk."""
+        log.info("operator: new instruction %r", instruction)
+        self.instruction = self.summary.instruction = instruction
+        self.summary.instructions.append(instruction)
+        self._hold_robot("operator: new instruction")
+        self.executor.start_episode(self._reset_server())
+
     # --- one tick ---------------------------------------------------------------------------------------------
 
     def _tick(self, now: float) -> None:
         summary = self.summary
         index = summary.steps
         obs = self._sim.get_observation(render=False) if self._sim is not None else self.robot.get_observation()
+        if self._paused or (self.operator is not None and self.operator.typing):
+            self._operator_hold(obs, now, index)
+            return
         sent = None
         if self.clock.simulated:
             sent = self._observe(obs, now)  # inference takes no simulated time: answered before this tick's command
@@ -260,6 +310,17 @@ class EpisodeRunner:
         summary.steps += 1
         if self.on_tick is not None:
             self.on_tick(TickRecord(index, now, outcome, accepted, sent, self._connected))
+        if self.status is not None:
+            self.status.update(now, self._status_text(now))
+
+    def _operator_hold(self, obs: RobotObservation, now: float, index: int) -> None:
+        """A tick the operator holds the arm through: no frame goes out, no chunk is taken."""
+        reason = self._paused or "operator: typing an instruction"
+        outcome = Hold(reason)
+        self._hold(outcome, now, self.first_tick + index, obs)
+        self.summary.steps += 1
+        if self.on_tick is not None:
+            self.on_tick(TickRecord(index, now, outcome, (), None, self._connected))
         if self.status is not None:
             self.status.update(now, self._status_text(now))
 
@@ -434,7 +495,12 @@ class EpisodeRunner:
         if self._holding is None and monitor is not None and monitor.state == "slow":
             state = "run (slow: monitor)"
         link = "" if self._connected else " | link DOWN"
+        keys = (
+            f" | {KEY_HINT}"
+            if self.operator is not None and self.status is not None and self.status.interactive
+            else ""
+        )
         return (
             f"ep {self.episode}{of} step {summary.steps}{limit} | {state} | latency {latency} | chunk age {age} "
-            f"| frame age {frame_age} | holds {summary.holds}{link}"
+            f"| frame age {frame_age} | holds {summary.holds}{link}{keys}"
         )

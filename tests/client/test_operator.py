@@ -1,0 +1,253 @@
+"""The operator at the arm (oasis_client.operator): keys on a real pseudo-terminal, command lines, the runner acting
+on them tick by tick, and ``oasis-robot run`` driven by keys under a pseudo-terminal against the real server."""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import signal
+import subprocess
+import termios
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import poll_until
+from test_robot_cli import ROBOT_CLI, address, cli_env, fields
+
+from oasis_client.clock import SimulatedClock
+from oasis_client.executor import ChunkExecutor, Command, Hold
+from oasis_client.operator import Command as Order
+from oasis_client.operator import LineCommands, TerminalKeys, parse_line
+from oasis_client.robots.base import RobotConfig
+from oasis_client.runner import EpisodeRunner, TickRecord
+from oasis_client.safety import Safety
+from oasis_client.sim.episodes import ExpertPolicy, InProcessStream
+from oasis_client.sim.robot import MockRobot
+
+REPO = Path(__file__).resolve().parents[2]
+MOCK_CONFIG = REPO / "configs" / "robot" / "mock.yaml"
+
+
+def test_command_lines_are_parsed_and_unknown_ones_ignored() -> None:
+    assert parse_line("  Pause\n") == Order("pause")
+    assert parse_line("instruction push the red block to the left") == Order(
+        "instruction", "push the red block to the left"
+    )
+    assert parse_line("instruction   ") is None and parse_line("jump") is None and parse_line("toggle") is None
+    lines = LineCommands(io.StringIO("start\nnonsense\nsuccess\nquit\n"))
+    got = poll_until(lambda: lines.exhausted and lines.poll() or None, timeout_s=5)
+    assert got == [Order("start"), Order("success"), Order("quit")] and lines.exhausted
+
+
+def test_terminal_keys_act_at_once_and_an_instruction_is_typed_and_restored() -> None:
+    master, slave = os.openpty()
+    with open(slave, closefd=False) as stream, io.StringIO() as echo:
+        before = termios.tcgetattr(slave)
+        with TerminalKeys(stream, echo) as keys:
+            assert not termios.tcgetattr(slave)[3] & termios.ICANON  # cbreak: no Enter needed
+            os.write(master, b" sq")
+            assert poll_until(lambda: keys.poll() or None, timeout_s=5) == [
+                Order("toggle"),
+                Order("success"),
+                Order("quit"),
+            ]
+            os.write(master, b"ipush the rex\x7fd block\r")
+            assert poll_until(lambda: keys.poll() or None, timeout_s=5) == [Order("instruction", "push the red block")]
+            assert not keys.typing and "new instruction" in echo.getvalue()
+            os.write(master, b"iabc\x1b")  # Esc: nothing changes
+            poll_until(lambda: "unchanged" in echo.getvalue() or keys.poll(), timeout_s=5)
+            assert not keys.typing and keys.poll() == []
+        assert termios.tcgetattr(slave) == before
+    os.close(master)
+    os.close(slave)
+
+
+class Scripted:
+    """An operator whose commands come at given ticks of the mock (the runner's input, deterministic)."""
+
+    typing = False
+    exhausted = False
+
+    def __init__(self, robot: MockRobot, at: dict[int, list[Order]]) -> None:
+        self.robot, self.at = robot, at
+
+    def poll(self) -> list[Order]:
+        return self.at.pop(self.robot.steps, [])
+
+    def close(self) -> None:
+        pass
+
+
+def run(robot: MockRobot, at: dict[int, list[Order]]) -> tuple[Any, list[TickRecord], InProcessStream]:
+    config = robot.config
+    clock = SimulatedClock(config.control_hz)
+    robot.clock = clock.now
+    stream = InProcessStream(ExpertPolicy(robot))
+    executor = ChunkExecutor(
+        config.control_hz, safety=Safety(config.safety, chunk_size=1), chunk_size=1, crossfade_steps=0
+    )
+    records: list[TickRecord] = []
+    runner = EpisodeRunner(
+        robot,
+        stream,
+        executor,
+        robot.instruction,
+        simulated=True,
+        clock=clock,
+        cameras={},
+        on_tick=records.append,
+        operator=Scripted(robot, at),
+    )
+    return runner.run(), records, stream
+
+
+def test_a_pause_holds_the_arm_until_resumed_and_only_fresh_chunks_drive_it_after() -> None:
+    robot = MockRobot(RobotConfig.from_yaml(MOCK_CONFIG), seed=0)
+    robot.reset(task="stack", seed=1)
+    summary, records, _ = run(robot, {5: [Order("toggle")], 9: [Order("resume")], 14: [Order("success")]})
+    kinds = ["hold" if isinstance(r.outcome, Hold) else "run" for r in records]
+    assert kinds[5:9] == ["hold"] * 4 and all(r.outcome.reason == "operator: paused" for r in records[5:9])
+    assert all(r.sent_seq is None and not r.accepted for r in records[5:9])  # nothing sent or taken while paused
+    assert "run" in kinds[1:5] and "run" in kinds[9:]
+    resumed = next(r for r in records[9:] if isinstance(r.outcome, Command))
+    first = records[9].sent_seq
+    assert first is not None and all(part.seq >= first for part in resumed.outcome.contributions)  # frames after resume
+    # The operator's label ends the episode, whatever the mock would judge (the stack is not done at tick 14).
+    assert summary.stopped == "operator success" and summary.success is True and summary.steps == 14
+    assert summary.hold_reasons["operator"] == 1
+
+
+@pytest.mark.parametrize(
+    ("order", "stopped", "success"),
+    [(Order("failure"), "operator failure", False), (Order("retry"), "retry", None), (Order("quit"), "quit", None)],
+)
+def test_failure_retry_and_quit_end_the_episode_with_the_arm_held(order: Order, stopped: str, success: Any) -> None:
+    robot = MockRobot(RobotConfig.from_yaml(MOCK_CONFIG), seed=0)
+    robot.reset(task="put_in_bowl", seed=2)
+    summary, records, _ = run(robot, {6: [order]})
+    assert summary.stopped == stopped and summary.steps == 6
+    if success is not None:
+        assert summary.success is success
+    assert robot.last_hold_reason == f"episode ended ({stopped})"  # the runner's last word to the robot
+
+
+def test_a_new_instruction_resets_the_servers_episode_and_goes_on() -> None:
+    robot = MockRobot(RobotConfig.from_yaml(MOCK_CONFIG), seed=0)
+    first = robot.reset(task="push", seed=3)
+    new = "push the red block to the right"
+    summary, records, stream = run(robot, {4: [Order("instruction", new)], 12: [Order("failure")]})
+    assert summary.instruction == new and summary.instructions == [new] and first != new
+    assert stream._episode == 2 and stream._instruction == new  # a second reset, with the new words
+    assert any(isinstance(r.outcome, Command) for r in records[5:])
+
+
+# --- oasis-robot run under a pseudo-terminal ------------------------------------------------------------------
+
+
+class PtyCli:
+    """``oasis-robot`` on a pseudo-terminal of its own (stdin, stdout and stderr): its output collected as a
+    person's terminal shows it, keys typed into it."""
+
+    def __init__(self, *args: str) -> None:
+        self.master, self.slave = os.openpty()
+        self.proc = subprocess.Popen(
+            [str(ROBOT_CLI), *args],
+            stdin=self.slave,
+            stdout=self.slave,
+            stderr=self.slave,
+            env=cli_env(),
+            cwd=REPO,
+            start_new_session=True,
+        )
+        self._text = ""
+        self._lock = threading.Lock()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                data = os.read(self.master, 4096)
+            except OSError:  # EIO: every writer closed
+                return
+            if not data:
+                return
+            with self._lock:
+                self._text += data.decode(errors="replace")
+
+    @property
+    def text(self) -> str:
+        with self._lock:
+            return self._text
+
+    def wait_for(self, pattern: str, after: int = 0, timeout_s: float = 60.0) -> re.Match[str]:
+        """The first match of ``pattern`` in the output past character ``after``."""
+        compiled = re.compile(pattern)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            found = compiled.search(self.text, after)
+            if found:
+                return found
+            time.sleep(0.05)  # poll interval
+        pytest.fail(f"no {pattern!r} within {timeout_s} s past {after}; the terminal showed:\n{self.text[-3000:]}")
+
+    def press(self, keys: str) -> int:
+        """Type ``keys``; where the output stood before them."""
+        mark = len(self.text)
+        os.write(self.master, keys.encode())
+        return mark
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            self.proc.wait(timeout=30)
+        os.close(self.master)
+        os.close(self.slave)
+
+
+@pytest.fixture(scope="module")
+def server(served: Any, tiny_checkpoint: Path) -> Iterator[Any]:
+    with served(tiny_checkpoint, "--rate-hz", "10") as running:
+        yield running
+
+
+def test_keys_label_retry_change_the_instruction_and_quit_a_mock_session(server: Any, tmp_path: Path) -> None:
+    # A random checkpoint never does the task, and a long mock episode never runs out: only the keys end episodes.
+    config = tmp_path / "mock.yaml"
+    config.write_text(MOCK_CONFIG.read_text().replace("episode_steps: 150", "episode_steps: 6000"))
+    cli = PtyCli("run", "--server", address(server), "--robot", "mock", "--config", str(config), "--episodes", "3")
+    try:
+        cli.wait_for(r"ep 1/3 step \d+ \| run .*keys: space pause")
+        mark = cli.press(" ")
+        cli.wait_for(r"operator: paused", mark)
+        cli.wait_for(r"HOLD \(operator\)", mark)
+        mark = cli.press(" ")
+        cli.wait_for(r"operator: resumed", mark)
+        cli.wait_for(r"ep 1/3 step \d+ \| run", cli.wait_for("operator: resumed", mark).end())
+        mark = cli.press("s")
+        first = cli.wait_for(r"episode 1/3: success=yes stopped=operator success .*", mark).group(0)
+
+        mark = cli.wait_for(r"ep 2/3 step", mark).start()
+        mark = cli.press("r")
+        cli.wait_for(r"episode 2/3: discarded \(retry\): running it again", mark)
+        mark = cli.press("ipush the red block to the left\r")
+        cli.wait_for(r"new instruction 'push the red block to the left'", mark)
+        mark = cli.press("f")
+        second = cli.wait_for(r"episode 2/3: success=no stopped=operator failure .*", mark).group(0)
+
+        mark = cli.wait_for(r"ep 3/3 step", mark).start()
+        mark = cli.press("q")
+        third = cli.wait_for(r"episode 3/3: success=\S+ stopped=quit .*", mark).group(0)
+        assert cli.proc.wait(timeout=60) == 0, cli.text
+        assert termios.tcgetattr(cli.slave)[3] & termios.ICANON  # the terminal is the user's again
+    finally:
+        cli.close()
+    assert "robot disconnected" in cli.text
+    assert "mock baselines left out: the operator labelled, changed or quit episodes" in cli.text
+    assert fields(first)["success"] == "yes" and "instruction='push" not in first
+    assert "instruction='push the red block to the left'" in second
+    assert "hold_reasons=[" in third
