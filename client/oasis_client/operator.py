@@ -6,12 +6,13 @@ Keys (no Enter needed; Ctrl-C still interrupts at once and holds the arm)::
     space  pause / resume (the arm holds while paused)
     s / f  end the episode as a success / a failure (the operator's label)
     r      retry: discard the episode and run it again
+    h      go home: a slow move to the robot config's ``home`` pose through the safety clamp, then paused there
     i      change the instruction: type it, Enter (Esc cancels); the arm holds while you type
     q      quit: the arm holds, then the client disconnects
 
 A script writes the same as lines on stdin: ``start``, ``pause``, ``resume``, ``success``, ``failure``, ``retry``,
-``instruction TEXT``, ``quit``. :class:`TerminalKeys` and :class:`LineCommands` both only queue what was asked;
-the runner acts on it at its next control tick.
+``home``, ``instruction TEXT``, ``quit``. :class:`TerminalKeys` and :class:`LineCommands` both only queue what was
+asked; the runner acts on it at its next control tick.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from typing import Literal, Protocol, TextIO
 
 log = logging.getLogger(__name__)
 
-Action = Literal["start", "pause", "resume", "toggle", "success", "failure", "retry", "instruction", "quit"]
+Action = Literal["start", "pause", "resume", "toggle", "success", "failure", "retry", "home", "instruction", "quit"]
 KEYS: dict[str, Action] = {
     "\r": "start",
     "\n": "start",
@@ -35,11 +36,12 @@ KEYS: dict[str, Action] = {
     "s": "success",
     "f": "failure",
     "r": "retry",
+    "h": "home",
     "i": "instruction",
     "q": "quit",
 }
-WORDS: tuple[Action, ...] = ("start", "pause", "resume", "success", "failure", "retry", "instruction", "quit")
-KEY_HINT = "keys: space pause, s success, f failure, r retry, i instruction, q quit"
+WORDS: tuple[Action, ...] = ("start", "pause", "resume", "success", "failure", "retry", "home", "instruction", "quit")
+KEY_HINT = "keys: space pause, s success, f failure, r retry, h home, i instruction, q quit"
 ESC, BACKSPACES = "\x1b", ("\x7f", "\b")
 
 

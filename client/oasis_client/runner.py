@@ -28,7 +28,7 @@ from typing import Any, Protocol, cast
 
 import numpy as np
 
-from oasis_client import wire
+from oasis_client import se3, wire
 from oasis_client.clock import Clock, Pacer
 from oasis_client.executor import ChunkArrival, ChunkExecutor, Command, Hold
 from oasis_client.operator import KEY_HINT, Operator
@@ -86,6 +86,10 @@ class TickRecord:
     accepted: tuple[ChunkArrival, ...]  # chunks the executor took this tick
     sent_seq: int | None  # the frame sent this tick
     connected: bool
+
+
+HOME_SPEED = 0.25  # the operator's move home takes this share of the safety clamp's per-tick step
+HOME_TOLERANCE_M, HOME_TOLERANCE_RAD = 0.002, 0.02  # home is reached within these
 
 
 class EpisodeRunner:
@@ -157,6 +161,7 @@ class EpisodeRunner:
         self.success_ticks = success_ticks
         self.operator = operator
         self._paused: str | None = None  # why the operator holds the arm, None while the policy drives
+        self._homing = False  # the operator sent the arm home: it moves there, then pauses
         self._labelled = False  # the operator judged the episode
         self._stop = threading.Event()
         self.summary = EpisodeSummary(episode, instruction)
@@ -272,7 +277,38 @@ class EpisodeRunner:
                 return action
             elif action == "instruction":
                 self._change_instruction(command.text)
+            elif action == "home":
+                if self.robot.config.home is None:
+                    log.warning("operator: no home pose in the robot config (home: [x, y, z, rx, ry, rz]): ignored")
+                else:
+                    self._homing, self._paused = True, None
+                    log.info("operator: going home at %gx the safety limits", HOME_SPEED)
         return None
+
+    def _home_tick(self, obs: RobotObservation, now: float, index: int) -> None:
+        """One step of the move home: the safety clamp at ``HOME_SPEED``; paused there once within tolerance."""
+        home = se3.pose_to_matrix(np.asarray(self.robot.config.home, dtype=np.float64))
+        apart = np.linalg.inv(obs.pose) @ home
+        if np.linalg.norm(apart[:3, 3]) <= HOME_TOLERANCE_M and se3.rotation_angle(apart[:3, :3]) <= HOME_TOLERANCE_RAD:
+            self._homing, self._paused = False, "operator: paused at home"
+            log.info("operator: at home: the arm holds (space or 'resume' goes on)")
+            self._operator_hold(obs, now, index)
+            return
+        gripper = obs.gripper if obs.gripper is not None else 0.0  # the hand stays as it is
+        pose, gripper, events = self.executor.safety.clamp(home, gripper, obs.pose, obs.gripper, HOME_SPEED)
+        command = Command(pose, gripper, "home", (), tuple(events), "home")
+        self._track(obs)
+        self._holding = None
+        self.robot.send_target(command.pose, command.gripper)
+        self._sent_target = np.asarray(command.pose)
+        self.summary.commands += 1
+        self.summary.steps += 1
+        if self.viz is not None:
+            self.viz.log_executed(self.first_tick + index, now, obs.pose, obs.gripper, commanded=command.pose)
+        if self.on_tick is not None:
+            self.on_tick(TickRecord(index, now, command, (), None, self._connected))
+        if self.status is not None:
+            self.status.update(now, self._status_text(now))
 
     def _change_instruction(self, instruction: str) -> None:
         """Go on with ``instruction``: a new server episode (plans for the old words are dropped), the arm held
@@ -289,6 +325,9 @@ class EpisodeRunner:
         summary = self.summary
         index = summary.steps
         obs = self._sim.get_observation(render=False) if self._sim is not None else self.robot.get_observation()
+        if self._homing:
+            self._home_tick(obs, now, index)
+            return
         if self._paused or (self.operator is not None and self.operator.typing):
             self._operator_hold(obs, now, index)
             return
@@ -491,6 +530,8 @@ class EpisodeRunner:
         captured = self._frames_captured_at
         frame_age = f"{(now - min(captured.values())) * 1e3:.0f} ms" if captured else "-"
         state = "run" if self._holding is None else f"HOLD ({hold_kind(self._holding)})"
+        if self._homing:
+            state = "HOME (moving)"
         monitor = self.executor.monitor
         if self._holding is None and monitor is not None and monitor.state == "slow":
             state = "run (slow: monitor)"

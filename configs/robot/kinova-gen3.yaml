@@ -37,6 +37,11 @@ safety:
   watchdog_s: 0.5
   # A camera frame older than this holds the arm and is never sent: two periods of a 30 fps camera, plus jitter.
   max_frame_age_s: 0.1
+# Where the operator's `h` (go home) moves the arm, slowly and through the safety clamp: [x, y, z, rx, ry, rz], base
+# frame, inside the safety workspace. Without it, `h` is refused with a warning.
+# Kortex's Home puts the tool near (0.457, 0.001, 0.434) m: measure the pose this config reports there before you
+# set it.
+# home: [x, y, z, rx, ry, rz]
 # The consistency monitor (docs/robot-client.md, "Consistency monitor"): when the policy's trajectory and action heads
 # disagree (the mean of the chunks' position_mean_m over the last `window` chunks), commands take slow_factor of
 # the clamp's step past slow_above and the arm holds past hold_above, or while a chunk jumps from the previous one by

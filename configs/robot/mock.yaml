@@ -32,6 +32,9 @@ safety:
   watchdog_s: 0.5
   # Rendered frames are of the tick's own instant; a camera source given to MockRobot is held to this age.
   max_frame_age_s: 0.1
+# Where the operator's `h` (go home) moves the arm, slowly and through the safety clamp: [x, y, z, rx, ry, rz], base
+# frame. The mock's episodes start near its adapter.home; this is the same pose.
+home: [0.45, 0.0, 0.30, 3.141593, 0.0, 0.0]
 # The consistency monitor (docs/robot-client.md, "Consistency monitor"): when the policy's trajectory and action heads
 # disagree (the mean of the chunks' position_mean_m over the last `window` chunks), commands take slow_factor of
 # the clamp's step past slow_above and the arm holds past hold_above, or while a chunk jumps from the previous one by

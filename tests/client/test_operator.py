@@ -3,7 +3,9 @@ on them tick by tick, and ``oasis-robot run`` driven by keys under a pseudo-term
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import logging
 import os
 import re
 import signal
@@ -15,16 +17,19 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+import yaml
 from conftest import poll_until
 from test_robot_cli import ROBOT_CLI, address, cli_env, fields
 
+from oasis_client import se3
 from oasis_client.clock import SimulatedClock
 from oasis_client.executor import ChunkExecutor, Command, Hold
 from oasis_client.operator import Command as Order
 from oasis_client.operator import LineCommands, TerminalKeys, parse_line
 from oasis_client.robots.base import RobotConfig
-from oasis_client.runner import EpisodeRunner, TickRecord
+from oasis_client.runner import HOME_SPEED, EpisodeRunner, TickRecord
 from oasis_client.safety import Safety
 from oasis_client.sim.episodes import ExpertPolicy, InProcessStream
 from oasis_client.sim.robot import MockRobot
@@ -215,7 +220,7 @@ def server(served: Any, tiny_checkpoint: Path) -> Iterator[Any]:
         yield running
 
 
-def test_keys_label_retry_change_the_instruction_and_quit_a_mock_session(server: Any, tmp_path: Path) -> None:
+def test_keys_label_retry_change_the_instruction_go_home_and_quit_a_mock_session(server: Any, tmp_path: Path) -> None:
     # A random checkpoint never does the task, and a long mock episode never runs out: only the keys end episodes.
     config = tmp_path / "mock.yaml"
     config.write_text(MOCK_CONFIG.read_text().replace("episode_steps: 150", "episode_steps: 6000"))
@@ -240,6 +245,9 @@ def test_keys_label_retry_change_the_instruction_and_quit_a_mock_session(server:
         second = cli.wait_for(r"episode 2/3: success=no stopped=operator failure .*", mark).group(0)
 
         mark = cli.wait_for(r"ep 3/3 step", mark).start()
+        mark = cli.press("h")
+        cli.wait_for(r"operator: going home", mark)
+        cli.wait_for(r"operator: at home: the arm holds", mark)
         mark = cli.press("q")
         third = cli.wait_for(r"episode 3/3: success=\S+ stopped=quit .*", mark).group(0)
         assert cli.proc.wait(timeout=60) == 0, cli.text
@@ -251,3 +259,37 @@ def test_keys_label_retry_change_the_instruction_and_quit_a_mock_session(server:
     assert fields(first)["success"] == "yes" and "instruction='push" not in first
     assert "instruction='push the red block to the left'" in second
     assert "hold_reasons=[" in third
+
+
+def test_home_moves_the_arm_slowly_through_the_clamp_and_pauses_it_there(caplog: pytest.LogCaptureFixture) -> None:
+    robot = MockRobot(RobotConfig.from_yaml(MOCK_CONFIG), seed=0)
+    robot.reset(task="push", seed=4)
+    home = se3.pose_to_matrix(np.asarray(robot.config.home))
+    assert np.linalg.norm(robot.get_observation().pose[:3, 3] - home[:3, 3]) > 0.02  # it starts away from home
+    summary, records, _ = run(robot, {6: [Order("home")], 80: [Order("failure")]})
+    moves = [r.outcome for r in records if isinstance(r.outcome, Command) and r.outcome.mode == "home"]
+    assert len(moves) > 3
+    limit = HOME_SPEED * robot.config.safety.max_step_translation_m
+    for before, after in zip(moves, moves[1:]):
+        assert np.linalg.norm(after.pose[:3, 3] - before.pose[:3, 3]) <= limit + 1e-9
+    at_home = [r for r in records if isinstance(r.outcome, Hold) and r.outcome.reason == "operator: paused at home"]
+    assert at_home and at_home[-1].index == 79  # paused there until the operator's label
+    reached = robot.get_observation().pose
+    assert np.linalg.norm(reached[:3, 3] - home[:3, 3]) <= 0.002
+    assert summary.stopped == "operator failure"
+
+    # A robot config without a home pose refuses the key, saying so, and the policy drives on.
+    bare = MockRobot(dataclasses.replace(RobotConfig.from_yaml(MOCK_CONFIG), home=None), seed=0)
+    bare.reset(task="push", seed=4)
+    with caplog.at_level(logging.WARNING, logger="oasis_client.runner"):
+        _, records, _ = run(bare, {6: [Order("home")], 12: [Order("failure")]})
+    assert "operator: no home pose in the robot config" in caplog.text
+    assert not any(isinstance(r.outcome, Command) and r.outcome.mode == "home" for r in records)
+
+
+def test_a_home_outside_the_safety_workspace_is_refused_naming_it() -> None:
+    data = yaml.safe_load(MOCK_CONFIG.read_text())
+    with pytest.raises(ValueError, match=r"^home: position \[2.0, 0.0, 0.3\] lies outside the safety workspace"):
+        RobotConfig.from_dict({**data, "home": [2.0, 0.0, 0.3, 3.14, 0.0, 0.0]})
+    with pytest.raises(ValueError, match=r"^home: expected 6 finite numbers"):
+        RobotConfig.from_dict({**data, "home": [0.4, 0.0, 0.3]})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +38,8 @@ class RobotConfig:
     cameras: list[CameraConfig] = field(default_factory=list)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     monitor: MonitorConfig | None = None  # the consistency monitor; absent: off
+    # The pose the operator's "home" moves to: [x, y, z, rx, ry, rz] (metres, axis-angle), base frame; absent: none.
+    home: list[float] | None = None
     # Checked by the adapter, against its settings dataclass (load_strict(..., "adapter")).
     adapter: dict[str, Any] = field(default_factory=dict)  # e.g. {host: ..., dynamics_factor: ...}
 
@@ -48,6 +51,8 @@ class RobotConfig:
             raise ValueError(f"robot config: safety.max_frame_age_s must be a positive number of seconds, got {age!r}")
         if config.monitor is not None:
             config.monitor.check()
+        if config.home is not None:
+            _check_home(config.home, config.safety)
         return config
 
     @classmethod
@@ -62,6 +67,15 @@ class RobotConfig:
             return cls.from_dict(data)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{path}: {e}") from None
+
+
+def _check_home(home: list[float], safety: SafetyConfig) -> None:
+    """ValueError naming the problem when ``home`` is not a pose the safety box allows."""
+    if len(home) != 6 or not all(math.isfinite(v) for v in home):
+        raise ValueError(f"home: expected 6 finite numbers [x, y, z, rx, ry, rz], got {home!r}")
+    low, high = safety.workspace_min, safety.workspace_max
+    if not all(lo <= v <= hi for v, lo, hi in zip(home[:3], low, high)):
+        raise ValueError(f"home: position {home[:3]} lies outside the safety workspace {low} .. {high}")
 
 
 @dataclass
