@@ -42,10 +42,9 @@ safety:
   # A camera frame older than this holds the arm and is never sent: two periods of a 30 fps camera, plus jitter.
   max_frame_age_s: 0.1
 # Where the operator's `h` (go home) moves the arm, slowly and through the safety clamp: [x, y, z, rx, ry, rz], base
-# frame, inside the safety workspace. Without it, `h` is refused with a warning.
-# franky's home joints [0, 0, 0, -1.57, 0, 1.57, 0.785] put the flange near [0.554, 0.0, 0.521, 3.141593, 0.0, 0.0]:
-# measure your own (the end-effector frame this config reports) before you set it.
-# home: [x, y, z, rx, ry, rz]
+# frame, inside the safety workspace. Without it, `h` is refused with a warning. This is where franky's home joints
+# [0, 0, 0, -1.57, 0, 1.57, 0.785] put the hand, as this adapter reports it (measured on franky-sim): pointing down.
+home: [0.554, 0.0, 0.521, 3.141593, 0.0, 0.0]
 # The consistency monitor (docs/robot-client.md, "Consistency monitor"): when the policy's trajectory and action heads
 # disagree (the mean of the chunks' position_mean_m over the last `window` chunks), commands take slow_factor of
 # the clamp's step past slow_above and the arm holds past hold_above, or while a chunk jumps from the previous one by

@@ -29,12 +29,14 @@ from conftest import StandInPolicy
 from test_runner import ScriptedStream, check_camera_fault, drift_x, run_camera_fault
 
 from oasis_client import cameras
-from oasis_client.executor import ChunkExecutor, Command
+from oasis_client.executor import ChunkExecutor, Command, Hold
+from oasis_client.operator import Command as OperatorCommand
 from oasis_client.robots.base import RobotConfig, RobotObservation
 from oasis_client.robots.franka import DynamicsFactor, FrankaError, FrankaRobot, FrankaSettings, MotionLimits
-from oasis_client.runner import EpisodeRunner, TickRecord
+from oasis_client.runner import HOME_SPEED, EpisodeRunner, TickRecord
 from oasis_client.safety import Safety
 from oasis_client.se3 import pose_to_matrix, rotation_angle
+from oasis_client.sim.episodes import InProcessStream, zero_action
 from oasis_client.streaming import StreamClient
 
 CONFIG_PATH = Path(__file__).resolve().parents[2] / "configs" / "robot" / "franka-fr3.yaml"
@@ -696,3 +698,57 @@ def test_config_and_cameras_are_validated() -> None:
     with pytest.raises(ValueError, match="cam_wrist"):
         FrankaRobot(config, cameras={"cam_high": SyntheticCamera()})
     assert FrankaRobot(config, cameras={"cam_high": SyntheticCamera(), "cam_wrist": SyntheticCamera()}).settings.sim
+
+
+class HomeThenLabel:
+    """The operator at the sim: sends the arm home at tick 3, labels the episode once it holds there."""
+
+    typing = False
+    exhausted = False
+
+    def __init__(self) -> None:
+        self.polls = 0
+        self.at_home = False
+
+    def poll(self) -> list[OperatorCommand]:
+        self.polls += 1
+        if self.polls == 3:
+            return [OperatorCommand("home")]
+        return [OperatorCommand("failure")] if self.at_home else []
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_operators_home_moves_the_arm_slowly_to_the_configs_home_pose(at_home: FrankaRobot) -> None:
+    config = at_home.config
+    home = pose_to_matrix(np.asarray(config.home))
+    assert position_error(at_home.get_observation().pose, home) < 0.01  # the config's home is the sim's own
+    settle_at(at_home, left_of(home, 0.08))
+    operator = HomeThenLabel()
+    records: list[TickRecord] = []
+
+    def on_tick(record: TickRecord) -> None:
+        records.append(record)
+        operator.at_home = isinstance(record.outcome, Hold) and record.outcome.reason == "operator: paused at home"
+
+    executor = ChunkExecutor(config.control_hz, "stream", safety=Safety(config.safety))
+    runner = EpisodeRunner(
+        at_home,
+        InProcessStream(zero_action),  # no policy: only the operator moves the arm
+        executor,
+        "go home",
+        cameras={},
+        max_steps=600,
+        on_tick=on_tick,
+        operator=operator,
+    )
+    summary = runner.run()
+    assert summary.stopped == "operator failure", summary.line()
+    moves = [r.outcome.pose for r in records if isinstance(r.outcome, Command) and r.outcome.mode == "home"]
+    limit = HOME_SPEED * config.safety.max_step_translation_m
+    assert len(moves) >= 0.08 / limit * 0.9
+    assert all(position_error(a, b) <= limit + 1e-9 for a, b in zip(moves, moves[1:]))
+    assert position_error(at_home.get_observation().pose, home) < 0.003
+    at_home.arm.poll_motion()
+    assert not at_home.arm.has_errors
