@@ -29,7 +29,7 @@ from typing import Any, Protocol, cast
 import numpy as np
 
 from oasis_client import se3, wire
-from oasis_client.clock import Clock, Pacer
+from oasis_client.clock import Clock, Pacer, SimulatedClock
 from oasis_client.executor import ChunkArrival, ChunkExecutor, Command, Hold
 from oasis_client.operator import KEY_HINT, Operator
 from oasis_client.report import EpisodeSummary, StatusLine, hold_kind
@@ -189,7 +189,8 @@ class EpisodeRunner:
         # connection), so they are the epochs the executor compares chunks against.
         self.executor.start_episode(self._reset_server())
         pacer = self.clock
-        self._started = time.monotonic()
+        # On the clock the ticks run on: a simulated episode's first command is that many simulated seconds in.
+        self._started = pacer.now() if isinstance(pacer, SimulatedClock) else time.monotonic()
         first_tick_at = previous = None
         try:
             while True:

@@ -125,6 +125,7 @@ def test_a_pause_holds_the_arm_until_resumed_and_only_fresh_chunks_drive_it_afte
     # The operator's label ends the episode, whatever the mock would judge (the stack is not done at tick 14).
     assert summary.stopped == "operator success" and summary.success is True and summary.steps == 14
     assert summary.hold_reasons["operator"] == 1
+    assert summary.first_command_s == 0.0  # in simulated seconds: the expert answers the first frame at once
 
 
 @pytest.mark.parametrize(
