@@ -138,6 +138,9 @@ def resolve_compile(mode: str) -> str | None:
     return None if mode == "off" else mode
 
 
+FORWARD_INPUTS = ("vlm_pixels", "depth_pixels", "input_ids", "attention_mask", "state")  # OASIS.forward's
+
+
 def compiled_frames() -> int:
     """Frames torch.compile (dynamo) has compiled in this process so far: a forward of a new shape adds one."""
     if "torch._dynamo" not in sys.modules:  # never compiled; importing dynamo would stall /metrics a second
@@ -214,6 +217,7 @@ class Policy:
         self.prompt_buckets = tuple(self._template + n for n in prompt_buckets)  # prompt lengths in tokens
         self.batch_buckets = batch_buckets(max_batch)
         self._beyond: set[tuple[int, int]] = set()  # shapes past the buckets seen so far
+        self._warmed = False  # warmup() has run every bucket
         self._forward = self.model
         if self.compile_mode is not None:
             # Static shapes, a graph per bucket (dynamo's automatic dynamic shapes would recompile at the second
@@ -311,6 +315,7 @@ class Policy:
         )
         ids = self.prompt(dummy.instruction)
         shapes = [(b, n) for n in self.prompt_buckets for b in self.batch_buckets] if self.bucketed else [(1, len(ids))]
+        self._warmed = False
         for batch, length in shapes:
             prompt = (ids + [self._pad_id] * length)[:length]  # a prompt of the bucket's length: only shapes matter
             started = time.perf_counter()
@@ -319,6 +324,7 @@ class Policy:
             log.info("warm-up: batch %d, prompt %d tokens: %.1f s", batch, length, time.perf_counter() - started)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
+        self._warmed = True
 
     def infer(self, batch: list[Observation]) -> list[PolicyOutput]:
         """One forward pass for all of `batch`; timings are the batch's (shared by its items)."""
@@ -332,7 +338,12 @@ class Policy:
         with torch.inference_mode():
             inputs, states = self.preprocess(batch, prompts)
             ready = time.perf_counter()
+            compiled = compiled_frames() if self.compile_mode is not None else 0
             out = self._forward(*inputs)
+            if self.compile_mode is not None and self._warmed and compiled_frames() != compiled:
+                # What /metrics counts as compiles_after_ready, with the shapes that caused it.
+                shapes = {name: tuple(x.shape) for name, x in zip(FORWARD_INPUTS, inputs) if x is not None}
+                log.warning("compiled a new graph after the warm-up, for inputs %s", shapes)
             n = len(batch)  # the rows past it pad the batch to a bucket
             # one copy to the host for both heads' outputs; it waits for the device
             both = torch.cat([out.trajectory[:n], out.actions[:n]], dim=-1).float().cpu().numpy()

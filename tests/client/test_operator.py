@@ -4,6 +4,7 @@ on them tick by tick, and ``oasis-robot run`` driven by keys under a pseudo-term
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import io
 import logging
 import os
@@ -169,6 +170,8 @@ class PtyCli:
             env=cli_env(),
             cwd=REPO,
             start_new_session=True,
+            # Its controlling terminal, as a shell's: Ctrl-C typed into it interrupts the client.
+            preexec_fn=lambda: fcntl.ioctl(0, termios.TIOCSCTTY, 0),
         )
         self._text = ""
         self._lock = threading.Lock()
@@ -294,3 +297,17 @@ def test_a_home_outside_the_safety_workspace_is_refused_naming_it() -> None:
         RobotConfig.from_dict({**data, "home": [2.0, 0.0, 0.3, 3.14, 0.0, 0.0]})
     with pytest.raises(ValueError, match=r"^home: expected 6 finite numbers"):
         RobotConfig.from_dict({**data, "home": [0.4, 0.0, 0.3]})
+
+
+def test_ctrl_c_typed_on_the_terminal_holds_the_arm_and_gives_the_terminal_back(server: Any) -> None:
+    cli = PtyCli("run", "--server", address(server), "--robot", "mock", "--episodes", "2")
+    try:
+        cli.wait_for(r"ep 1/2 step \d+ \| run")
+        mark = cli.press("\x03")
+        cli.wait_for(r"episode 1/2: success=\S+ stopped=interrupted", mark)
+        assert cli.proc.wait(timeout=60) == 130, cli.text
+        assert termios.tcgetattr(cli.slave)[3] & termios.ICANON
+    finally:
+        cli.close()
+    assert "oasis-robot: interrupted: the robot holds; disconnected" in cli.text
+    assert "episode 2/2" not in cli.text
