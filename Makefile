@@ -4,6 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 OPENPI_VENV ?= .venv-openpi
+LEROBOT_VENV ?= .venv-lerobot
 
 .PHONY: help venv demo lint test clean
 
@@ -30,16 +31,28 @@ $(OPENPI_VENV)/.installed:
 	$(OPENPI_VENV)/bin/python -m pip install -q openpi-client==0.1.2 typing_extensions
 	touch $@
 
+# The real lerobot package, to load our recordings as LeRobot does. It pins torch<2.8 and pulls in training stacks we
+# do not need, so it is installed without its dependencies beside the test venv (whose torch, numpy and pyarrow it
+# sees through a .pth file), with the few more that loading a dataset imports.
+$(LEROBOT_VENV)/.installed: $(VENV)/.installed
+	$(PYTHON) -m venv $(LEROBOT_VENV)
+	$(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])' > \
+		"$$($(LEROBOT_VENV)/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/oasis-test-venv.pth"
+	$(LEROBOT_VENV)/bin/python -m pip install -q --no-deps lerobot==0.4.0 accelerate==1.16.0 av==18.1.1
+	$(LEROBOT_VENV)/bin/python -m pip install -q datasets==4.1.1 huggingface-hub==0.35.3 jsonlines==4.0.0 \
+		draccus==0.10.0 deepdiff==9.3.0 termcolor==3.4.0 einops==0.8.2
+	touch $@
+
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-test: $(VENV)/.installed $(OPENPI_VENV)/.installed
-	OASIS_OPENPI_PYTHON=$(OPENPI_VENV)/bin/python $(PY) -m pytest -q
+test: $(VENV)/.installed $(OPENPI_VENV)/.installed $(LEROBOT_VENV)/.installed
+	OASIS_OPENPI_PYTHON=$(OPENPI_VENV)/bin/python OASIS_LEROBOT_PYTHON=$(LEROBOT_VENV)/bin/python $(PY) -m pytest -q
 
 # The server (with Rerun's web viewer) and the mock robot on loopback; settings in scripts/demo.sh's header.
 demo: $(VENV)/.installed
 	@VENV=$(VENV) bash scripts/demo.sh
 
 clean:
-	rm -rf $(VENV) $(OPENPI_VENV) .pytest_cache
+	rm -rf $(VENV) $(OPENPI_VENV) $(LEROBOT_VENV) .pytest_cache

@@ -437,11 +437,21 @@ def _train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--warmup-steps", type=int, help="linear warm-up steps (default 5%% of --steps)")
     parser.add_argument("--seed", type=int, help="weight-init and data-order seed (default 0)")
     parser.add_argument("--save-every", type=int, help="save the training state every N steps (default 500)")
-    parser.add_argument("--action-frame", choices=["ee", "base"], help="frame of the relative actions (default ee)")
+    parser.add_argument(
+        "--action-frame",
+        choices=["ee", "base"],
+        help="frame of the relative actions (default ee; when fine-tuning a trained --init, its own)",
+    )
     parser.add_argument(
         "--pose-source",
         choices=["state", "action"],
         help="poses the actions are derived from: measured state (default) or the action column",
+    )
+    parser.add_argument(
+        "--episodes",
+        choices=["successful", "all"],
+        help="which episodes to train on where the dataset labels success (oasis-robot run --record): the "
+        "successful ones (default) or all",
     )
     parser.add_argument(
         "--camera-map",

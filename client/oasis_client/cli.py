@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
+import datetime
 import logging
 import os
 import signal
@@ -17,6 +19,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import cast
 
 import numpy as np
@@ -24,7 +27,7 @@ import numpy as np
 from oasis_client import __version__, wire
 from oasis_client.connection import AuthenticationError, stream_url
 from oasis_client.executor import MODES, ChunkExecutor
-from oasis_client.monitor import resolve_monitor
+from oasis_client.monitor import MonitorLimits, resolve_monitor
 from oasis_client.operator import LineCommands, Operator, TerminalKeys
 from oasis_client.preflight import (
     CliError,
@@ -36,9 +39,11 @@ from oasis_client.preflight import (
     probe_server,
 )
 from oasis_client.report import EpisodeSummary, StatusLine
-from oasis_client.robots.base import Robot, RobotError
+from oasis_client.robots.base import Robot, RobotConfig, RobotError
+from oasis_client.rollout import RolloutRecorder
 from oasis_client.runner import EpisodeRunner, ServerUnavailable
 from oasis_client.safety import Safety
+from oasis_client.session_report import read_session, write_report
 from oasis_client.streaming import StreamClient
 from oasis_client.viz import ExecutionViz, add_rerun_argument, new_recording_id, rerun_sink
 
@@ -108,8 +113,24 @@ def build_parser() -> argparse.ArgumentParser:
         "down as an episode starts, for it to come back (the arm holds and the client reconnects with capped "
         "backoff; a real checkpoint takes minutes to load); then the run ends, saying so (default 300)",
     )
+    run.add_argument(
+        "--record",
+        metavar="DIR",
+        help="record every episode into DIR (a new LeRobot v3 dataset): each tick's images, state and command, the "
+        "chunk behind it, holds and their reasons, the success label; oasis-train --dataset DIR fine-tunes on the "
+        "successful episodes (docs/robot-client.md, 'Recording rollouts')",
+    )
     add_rerun_argument(run)
     run.set_defaults(func=run_command)
+
+    report = commands.add_parser(
+        "report",
+        parents=[common],
+        help="the session report of a recording (oasis-robot run --record DIR): success per instruction with "
+        "Wilson intervals, latency, jitter, holds, paths; printed and written as DIR/report.json and DIR/report.html",
+    )
+    report.add_argument("dir", metavar="DIR", help="the recorded session's dataset directory")
+    report.set_defaults(func=report_command)
 
     record = commands.add_parser(
         "record", parents=[common], help="record scripted-expert demonstrations on the mock robot"
@@ -285,11 +306,15 @@ def run_command(args: argparse.Namespace) -> int:
         except (ImportError, RobotError) as e:
             raise CliError(str(e)) from None
         stack.callback(_disconnect_robot, robot)
+        recorder = None
+        if args.record:
+            recorder = open_recorder(args, config, hello, monitor)
+            stack.callback(_finish_recording, recorder)
         operator = make_operator(args.operator)
         if operator is not None:
             stack.callback(operator.close)  # before the robot disconnects: the terminal is the user's again
         try:
-            summaries = run_episodes(args, robot, stream, executor, cameras, viz, simulated, operator)
+            summaries = run_episodes(args, robot, stream, executor, cameras, viz, simulated, operator, recorder)
         except KeyboardInterrupt:
             # Interrupted between episodes (the runner handles it inside one): the arm must not be left moving.
             robot.hold("operator interrupt (Ctrl-C)")
@@ -325,6 +350,7 @@ def run_episodes(
     viz: ExecutionViz | None,
     simulated: bool,
     operator: Operator | None = None,
+    recorder: RolloutRecorder | None = None,
 ) -> list[EpisodeSummary]:
     status = None if args.quiet else StatusLine(sys.stderr)
     summaries: list[EpisodeSummary] = []
@@ -361,6 +387,8 @@ def run_episodes(
             first_tick=first_tick,
             server_wait_s=args.connect_timeout,
             operator=operator,
+            on_tick=None if recorder is None else recorder.on_tick,
+            render_every_tick=recorder is not None,
         )
         try:
             summary = runner.run()
@@ -372,14 +400,67 @@ def run_episodes(
         first_tick += summary.steps
         retried = summary.stopped == "retry"
         if retried:
+            if recorder is not None:
+                recorder.discard_episode()
             print(f"episode {index + 1}/{args.episodes}: discarded (retry): running it again", flush=True)
             continue
+        if recorder is not None:
+            recorder.save_episode(summary)
         summaries.append(summary)
         print(summary.line(args.episodes), flush=True)
         if summary.stopped in ("interrupted", "quit"):
             break
         index += 1
     return summaries
+
+
+def open_recorder(
+    args: argparse.Namespace, config: RobotConfig, hello: wire.ServerHello, monitor: MonitorLimits | None
+) -> RolloutRecorder:
+    """``--record DIR``: the dataset the episodes go to, with what they ran with (model, server, robot config)."""
+    recording = {
+        "source": "oasis-robot run",
+        "client": f"oasis-robot {__version__}",
+        "server": hello.server,
+        "model": {key: hello.model.get(key) for key in ("name", "sha256", "params")},
+        "mode": args.mode,
+        "robot_config": dataclasses.asdict(config),  # as loaded: cameras, safety, monitor, home
+        "monitor": None if monitor is None else monitor.describe(),
+        "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    try:
+        return RolloutRecorder(args.record, config, hello.chunk_size, hello.action_dim, recording)
+    except FileExistsError:
+        raise CliError(
+            f"--record {args.record} is not empty: choose a new directory (a recording never writes into one)"
+        ) from None
+    except (ImportError, ValueError) as e:
+        raise CliError(f"--record: {e}") from None
+
+
+def _finish_recording(recorder: RolloutRecorder) -> None:
+    summary = recorder.finish()
+    if summary is None:
+        print(f"recorded nothing to {recorder.writer.root}: no episode ran to its end", file=sys.stderr)
+        return
+    print(f"recorded {summary.episodes} episodes ({summary.frames} frames) to {summary.root}", flush=True)
+    report_session(summary.root)
+
+
+def report_session(root: str | Path) -> None:
+    """The session report of a recording: printed, and written beside it as report.json and report.html."""
+    report = read_session(root)
+    _, page = write_report(report, root)
+    print(report.text(), flush=True)
+    print(f"report: {page}", flush=True)
+
+
+def report_command(args: argparse.Namespace) -> int:
+    try:
+        report_session(args.dir)
+    except (FileNotFoundError, ImportError, ValueError) as e:
+        raise CliError(str(e)) from None
+    return 0
 
 
 def make_operator(choice: str) -> Operator | None:

@@ -12,6 +12,8 @@ Layout written (the one LeRobot ``v3.0`` reads)::
 ``observation.state`` and ``action`` are float32[7] ``[x, y, z, rx, ry, rz, gripper]`` in the robot base frame:
 the measured end-effector pose, and the absolute pose + gripper command sent at that tick. Relative actions are
 derived from consecutive states by the training reader, so either action frame can be trained from one recording.
+More per-frame columns (a recorded rollout's chunk, holds, latency) are declared as :class:`Feature` s; a frame may
+name its own task (the operator changed the instruction mid-episode).
 
 pyarrow (and OpenCV for PNG / MP4 encoding) are imported lazily: they are the client's ``record`` extra.
 """
@@ -42,6 +44,7 @@ POSE_NAMES = ["x", "y", "z", "rx", "ry", "rz", "gripper"]
 IMAGE_KEY_PREFIX = "observation.images."
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
+FEATURE_DTYPES = ("float32", "int64", "bool", "string")
 INDEX_FEATURES = {
     "timestamp": "float32",
     "frame_index": "int64",
@@ -51,7 +54,7 @@ INDEX_FEATURES = {
 }
 
 
-def _pyarrow() -> tuple[Any, Any]:
+def import_pyarrow() -> tuple[Any, Any]:
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -130,6 +133,28 @@ class _ImageMoments:
         }
 
 
+@dataclass(frozen=True)
+class Feature:
+    """A per-frame column beyond the images, state and action, as LeRobot's info.json declares it: shape (1,) is a
+    scalar, (N,) a vector, (H, N) a matrix."""
+
+    dtype: str  # one of FEATURE_DTYPES (meta/stats.json covers the images, state and action only)
+    shape: tuple[int, ...]
+    names: list[str] | None = None
+
+    def __post_init__(self) -> None:
+        if self.dtype not in FEATURE_DTYPES:
+            raise ValueError(f"feature dtype must be one of {FEATURE_DTYPES}, got {self.dtype!r}")
+        if not 1 <= len(self.shape) <= 2 or any(n < 1 for n in self.shape):
+            raise ValueError(f"feature shape must be (N,) or (H, N) with positive sizes, got {self.shape}")
+        if self.dtype == "string" and self.shape != (1,):
+            raise ValueError(f"a string feature is a scalar: shape (1,), got {self.shape}")
+
+    @property
+    def scalar(self) -> bool:
+        return self.shape == (1,)
+
+
 @dataclass
 class DatasetSummary:
     """What a finished recording holds."""
@@ -162,6 +187,7 @@ class DatasetWriter:
         overwrite: bool = False,
         robot_settings: dict[str, Any] | None = None,
         recording: dict[str, Any] | None = None,
+        features: Mapping[str, Feature] | None = None,
     ) -> None:
         if fps <= 0:
             raise ValueError(f"fps must be a positive integer, got {fps}")
@@ -175,7 +201,7 @@ class DatasetWriter:
                 raise FileExistsError(f"{self.root} is not empty and holds no LeRobot dataset: refusing to delete it")
             shutil.rmtree(self.root)
         (self.root / "meta").mkdir(parents=True, exist_ok=True)
-        self.pa, self.pq = _pyarrow()
+        self.pa, self.pq = import_pyarrow()
         self.fps = int(fps)
         self.cameras = list(cameras)
         self.robot_type = robot_type
@@ -185,6 +211,11 @@ class DatasetWriter:
         self.data_file_size_bytes = data_file_size_mb * 1024 * 1024
         self.video_file_size_bytes = video_file_size_mb * 1024 * 1024
         self._image_keys = {cam.name: IMAGE_KEY_PREFIX + cam.name for cam in self.cameras}
+        self.features = dict(features or {})
+        taken = {*INDEX_FEATURES, STATE_KEY, ACTION_KEY, *self._image_keys.values()}
+        clash = sorted(taken & set(self.features))
+        if clash:
+            raise ValueError(f"features {clash} are the writer's own columns")
         self._schema = self._build_schema()
         self._frames: list[dict[str, Any]] = []
         self._episodes: list[dict[str, Any]] = []
@@ -202,8 +233,16 @@ class DatasetWriter:
 
     # --- recording -------------------------------------------------------------------------------------------
 
-    def add_frame(self, images: Mapping[str, np.ndarray], state: np.ndarray, action: np.ndarray) -> None:
-        """Buffer one tick: an RGB image per camera, the measured state and the command sent."""
+    def add_frame(
+        self,
+        images: Mapping[str, np.ndarray],
+        state: np.ndarray,
+        action: np.ndarray,
+        extra: Mapping[str, Any] | None = None,
+        task: str | None = None,
+    ) -> None:
+        """Buffer one tick: an RGB image per camera, the measured state and the command sent; ``extra`` holds a
+        value for each declared :class:`Feature`; ``task`` is this frame's, when not the episode's."""
         missing = set(self._image_keys) - set(images)
         if missing:
             raise ValueError(f"add_frame: no image for camera(s) {sorted(missing)}")
@@ -220,7 +259,28 @@ class DatasetWriter:
                     f"got {image.dtype} {image.shape}"
                 )
             frame[cam.name] = image
+        frame["extra"] = self._check_extra(extra or {})
+        frame["task"] = task
         self._frames.append(frame)
+
+    def _check_extra(self, extra: Mapping[str, Any]) -> dict[str, Any]:
+        if set(extra) != set(self.features):
+            raise ValueError(
+                f"add_frame: extra values for {sorted(extra)}, the dataset declares features {sorted(self.features)}"
+            )
+        checked: dict[str, Any] = {}
+        for key, feature in self.features.items():
+            value = extra[key]
+            if feature.dtype == "string":
+                if not isinstance(value, str):
+                    raise ValueError(f"add_frame: feature {key!r} must be a str, got {type(value).__name__}")
+                checked[key] = value
+                continue
+            array = np.asarray(value, dtype=feature.dtype)
+            if array.shape != feature.shape and not (feature.scalar and array.shape == ()):
+                raise ValueError(f"add_frame: feature {key!r} must have shape {feature.shape}, got {array.shape}")
+            checked[key] = array.reshape(() if feature.scalar else feature.shape)
+        return checked
 
     def discard_episode(self) -> None:
         """Drop the frames buffered since the last saved episode."""
@@ -229,14 +289,17 @@ class DatasetWriter:
     def save_episode(self, task: str, extra: Mapping[str, bool | int | float | str] | None = None) -> int:
         """Write the buffered frames as one episode of ``task``; returns its episode index.
 
-        ``extra`` adds scalar columns to the episode's metadata row (e.g. ``success``, ``seed``).
+        ``extra`` adds scalar columns to the episode's metadata row (e.g. ``success``, ``seed``). Frames that named
+        a task of their own keep it; the episode's ``tasks`` lists every task its frames have, in order.
         """
         if not self._frames:
             raise ValueError("save_episode: no frames were added")
         if not task:
             raise ValueError("save_episode: the task (instruction) must not be empty")
         episode_index = len(self._episodes)
-        task_index = self._tasks.setdefault(task, len(self._tasks))
+        frame_tasks = [f["task"] or task for f in self._frames]
+        tasks = list(dict.fromkeys(frame_tasks))
+        task_indices = [self._tasks.setdefault(t, len(self._tasks)) for t in frame_tasks]
         length = len(self._frames)
         start = self._total_frames
         states = np.stack([f[STATE_KEY] for f in self._frames])
@@ -247,13 +310,16 @@ class DatasetWriter:
             "frame_index": np.arange(length, dtype=np.int64),
             "episode_index": np.full(length, episode_index, dtype=np.int64),
             "index": np.arange(start, start + length, dtype=np.int64),
-            "task_index": np.full(length, task_index, dtype=np.int64),
+            "task_index": np.asarray(task_indices, dtype=np.int64),
             STATE_KEY: states,
             ACTION_KEY: actions,
         }
+        for key, feature in self.features.items():
+            values = [f["extra"][key] for f in self._frames]
+            columns[key] = values if feature.dtype == "string" else np.stack(values)
         episode: dict[str, Any] = {
             "episode_index": episode_index,
-            "tasks": [task],
+            "tasks": tasks,
             "length": length,
             "dataset_from_index": start,
             "dataset_to_index": start + length,
@@ -281,6 +347,7 @@ class DatasetWriter:
         for key, values in ((STATE_KEY, states), (ACTION_KEY, actions)):
             for stat, value in _numeric_stats(values).items():
                 episode[f"stats/{key}/{stat}"] = value
+
         for k, v in (extra or {}).items():
             episode[k] = v
 
@@ -306,15 +373,23 @@ class DatasetWriter:
             self._finalized = True
         return DatasetSummary(self.root, len(self._episodes), self._total_frames, list(self._tasks), self.fps)
 
+    @property
+    def saved_episodes(self) -> int:
+        return len(self._episodes)
+
+    def close(self) -> DatasetSummary | None:
+        """:meth:`finalize` when an episode was saved; else close the files (None: the directory holds no dataset)."""
+        if self._episodes:
+            return self.finalize()
+        self._close_data_file()
+        self._close_videos()
+        return None
+
     def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self._episodes:
-            self.finalize()
-        else:
-            self._close_data_file()
-            self._close_videos()
+        self.close()
 
     # --- files -------------------------------------------------------------------------------------------------
 
@@ -324,9 +399,15 @@ class DatasetWriter:
 
     def _build_schema(self) -> Any:
         pa = self.pa
-        types = {"float32": pa.float32(), "int64": pa.int64()}
+        types = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_(), "string": pa.string()}
         fields = [pa.field(name, types[dtype]) for name, dtype in INDEX_FEATURES.items()]
         fields += [pa.field(STATE_KEY, pa.list_(pa.float32(), 7)), pa.field(ACTION_KEY, pa.list_(pa.float32(), 7))]
+        for key, feature in self.features.items():
+            arrow = types[feature.dtype]
+            if not feature.scalar:
+                for size in reversed(feature.shape):  # (H, N): H fixed-size lists of N
+                    arrow = pa.list_(arrow, size)
+            fields.append(pa.field(key, arrow))
         if not self.video:
             image = pa.struct([pa.field("bytes", pa.binary()), pa.field("path", pa.string())])
             fields += [pa.field(key, image) for key in self._image_keys.values()]
@@ -338,8 +419,14 @@ class DatasetWriter:
         for f in self._schema:
             value = columns[f.name]
             if pa.types.is_fixed_size_list(f.type):
-                flat = pa.array(np.asarray(value, dtype=np.float32).reshape(-1), pa.float32())
-                arrays.append(pa.FixedSizeListArray.from_arrays(flat, 7))
+                sizes, leaf = [], f.type
+                while pa.types.is_fixed_size_list(leaf):
+                    sizes.append(leaf.list_size)
+                    leaf = leaf.value_type
+                array = pa.array(np.asarray(value, dtype=leaf.to_pandas_dtype()).reshape(-1), leaf)
+                for size in reversed(sizes):
+                    array = pa.FixedSizeListArray.from_arrays(array, size)
+                arrays.append(array)
             else:
                 arrays.append(pa.array(value, f.type))
         return pa.Table.from_arrays(arrays, schema=self._schema)
@@ -461,6 +548,8 @@ class DatasetWriter:
             }
         for key in (STATE_KEY, ACTION_KEY):
             features[key] = {"dtype": "float32", "shape": [7], "names": POSE_NAMES}
+        for key, feature in self.features.items():
+            features[key] = {"dtype": feature.dtype, "shape": list(feature.shape), "names": feature.names}
         for name, dtype in INDEX_FEATURES.items():
             features[name] = {"dtype": dtype, "shape": [1], "names": None}
         info_json = {

@@ -86,6 +86,8 @@ class TickRecord:
     accepted: tuple[ChunkArrival, ...]  # chunks the executor took this tick
     sent_seq: int | None  # the frame sent this tick
     connected: bool
+    observation: RobotObservation  # what the robot reported at the tick (with images when the runner renders them)
+    instruction: str  # the instruction in force
 
 
 HOME_SPEED = 0.25  # the operator's move home takes this share of the safety clamp's per-tick step
@@ -105,9 +107,11 @@ class EpisodeRunner:
     too, since chunks are anchored to them. A :class:`SimulatedClock` instead runs the episode in the simulated
     robot's own time (its ``advances_on_command`` must be on, its observations stamped with ``clock.now``), and
     ``success_ticks`` keeps a simulated episode running until the task has been seen done on that many ticks.
-    ``operator`` (:mod:`oasis_client.operator`): its commands act at each tick: a pause holds the arm, a label ends
-    the episode as ``"operator success"`` / ``"operator failure"`` (the label is its success), ``"retry"`` and
-    ``"quit"`` end it for the caller to act on, a new instruction resets the server's episode and goes on.
+    ``render_every_tick``: a simulated robot renders its cameras on every tick, not only for the frames sent (the
+    ticks' observations are recorded). ``operator`` (:mod:`oasis_client.operator`): its commands act at each tick: a
+    pause holds the arm, a label ends the episode as ``"operator success"`` / ``"operator failure"`` (the label is its
+    success), ``"retry"`` and ``"quit"`` end it for the caller to act on, a new instruction resets the server's episode
+    and goes on.
     """
 
     def __init__(
@@ -131,6 +135,7 @@ class EpisodeRunner:
         clock: Clock | None = None,
         success_ticks: int = 1,
         operator: Operator | None = None,
+        render_every_tick: bool = False,
     ) -> None:
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"runner: max_steps must be at least 1, got {max_steps}")
@@ -160,6 +165,7 @@ class EpisodeRunner:
         self.server_wait_s = server_wait_s
         self.success_ticks = success_ticks
         self.operator = operator
+        self.render_every_tick = render_every_tick
         self._paused: str | None = None  # why the operator holds the arm, None while the policy drives
         self._homing = False  # the operator sent the arm home: it moves there, then pauses
         self._labelled = False  # the operator judged the episode
@@ -307,7 +313,7 @@ class EpisodeRunner:
         if self.viz is not None:
             self.viz.log_executed(self.first_tick + index, now, obs.pose, obs.gripper, commanded=command.pose)
         if self.on_tick is not None:
-            self.on_tick(TickRecord(index, now, command, (), None, self._connected))
+            self.on_tick(TickRecord(index, now, command, (), None, self._connected, obs, self.instruction))
         if self.status is not None:
             self.status.update(now, self._status_text(now))
 
@@ -325,7 +331,10 @@ class EpisodeRunner:
     def _tick(self, now: float) -> None:
         summary = self.summary
         index = summary.steps
-        obs = self._sim.get_observation(render=False) if self._sim is not None else self.robot.get_observation()
+        if self._sim is not None:
+            obs = self._sim.get_observation(render=self.render_every_tick)
+        else:
+            obs = self.robot.get_observation()
         if self._homing:
             self._home_tick(obs, now, index)
             return
@@ -349,7 +358,7 @@ class EpisodeRunner:
             sent = self._observe(obs, now)
         summary.steps += 1
         if self.on_tick is not None:
-            self.on_tick(TickRecord(index, now, outcome, accepted, sent, self._connected))
+            self.on_tick(TickRecord(index, now, outcome, accepted, sent, self._connected, obs, self.instruction))
         if self.status is not None:
             self.status.update(now, self._status_text(now))
 
@@ -360,7 +369,7 @@ class EpisodeRunner:
         self._hold(outcome, now, self.first_tick + index, obs)
         self.summary.steps += 1
         if self.on_tick is not None:
-            self.on_tick(TickRecord(index, now, outcome, (), None, self._connected))
+            self.on_tick(TickRecord(index, now, outcome, (), None, self._connected, obs, self.instruction))
         if self.status is not None:
             self.status.update(now, self._status_text(now))
 
@@ -486,7 +495,8 @@ class EpisodeRunner:
 
     def _send_frame(self, obs: RobotObservation, now: float) -> int | None:
         # A simulated robot renders only when a frame goes out; its state has not changed since the read above.
-        captured = self._sim.get_observation(render=bool(self.cameras)) if self._sim is not None else obs
+        rendered = self._sim is None or self.render_every_tick
+        captured = obs if rendered else self._sim.get_observation(render=bool(self.cameras))
         if self.executor.stale_frames(self._captured_at(captured), now) is not None:
             return None  # a stale image never reaches the policy (the executor holds the arm for it)
         images = captured.images

@@ -105,6 +105,7 @@ def load_dataset(cfg: TrainConfig, config: OasisConfig) -> tuple[DemonstrationDa
         chunk_size=config.heads.chunk_size,
         resize=lambda image: resize_image(image, config.image_size).permute(1, 2, 0).numpy(),
         pose_source=cfg.pose_source,
+        successful_only=cfg.episodes == "successful",
     )
     return dataset, dataset_cameras
 

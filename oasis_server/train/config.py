@@ -19,7 +19,7 @@ class TrainConfig(StrictModel):
     dataset: str
     # The model config YAML; ignored when ``init`` gives a checkpoint (its config is used). ``model_config`` in a
     # recipe and in the saved state: pydantic keeps that attribute name for itself.
-    model_config_path: str = Field(alias="model_config")
+    model_config_path: str | None = Field(default=None, alias="model_config")
     out: str
     steps: int = 2000
     batch_size: int = 32  # samples per optimizer step, split evenly across the processes under torchrun
@@ -32,8 +32,11 @@ class TrainConfig(StrictModel):
     grad_clip: float = 1.0
     seed: int = 0
     save_every: int = 500
-    action_frame: Literal["ee", "base"] = "ee"
+    # None: "ee" from scratch, a trained init checkpoint's own frame when fine-tuning
+    action_frame: Literal["ee", "base"] | None = None
     pose_source: Literal["state", "action"] = "state"
+    # "successful": where meta/episodes labels success (recorded rollouts), only those episodes; "all": every one
+    episodes: Literal["successful", "all"] = "successful"
     camera_map: dict[str, str] = Field(default_factory=dict)  # model camera -> dataset camera (default: same name)
     extrinsic: str | None = None  # JSON file with the trajectory camera's base_from_camera
     init: str | None = None  # a checkpoint to fine-tune (LoRA on the VLM)

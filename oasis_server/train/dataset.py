@@ -171,8 +171,9 @@ class DemonstrationDataset:
     dataset records none. ``resize`` maps each decoded HxWx3 frame to what training wants (the Policy's resize,
     so training sees exactly what inference will). ``pose_source`` says which poses define the motion: the
     measured ``state`` (default) or the commanded absolute ``action`` (for datasets whose action column is one).
-    ``episodes`` restricts the samples to those episode indices; ``load_images=False`` reads only the numbers
-    (targets and normalisation statistics without decoding a frame).
+    ``episodes`` restricts the samples to those episode indices; ``successful_only`` to the episodes whose ``success``
+    is true, where meta/episodes has that column (a recorded rollout, labelled by the operator); ``load_images=False``
+    reads only the numbers (targets and normalisation statistics without decoding a frame).
     """
 
     def __init__(
@@ -189,6 +190,7 @@ class DemonstrationDataset:
         action_key: str = "action",
         pose_source: PoseSource = "state",
         episodes: Sequence[int] | None = None,
+        successful_only: bool = False,
         load_images: bool = True,
     ) -> None:
         if action_frame not in ("ee", "base"):
@@ -227,7 +229,7 @@ class DemonstrationDataset:
         self.extrinsic = base_from_camera
 
         self.tasks = self._load_tasks()
-        self.episodes = self._load_episodes(episodes)
+        self.episodes = self._load_episodes(episodes, successful_only)
         self._load_frames(state_key, action_key, load_images)
         self._build_targets(pose_source)
 
@@ -278,7 +280,7 @@ class DemonstrationDataset:
             raise DatasetError(f"{path}: expected columns task_index and task, got {sorted(table)}")
         return {int(i): str(t) for i, t in zip(table["task_index"], table[text_column])}
 
-    def _load_episodes(self, selected: Sequence[int] | None) -> list[dict[str, Any]]:
+    def _load_episodes(self, selected: Sequence[int] | None, successful_only: bool) -> list[dict[str, Any]]:
         pq = _pyarrow_parquet()
         files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         if not files:
@@ -294,6 +296,14 @@ class DemonstrationDataset:
             episodes = [e for e in episodes if e["episode_index"] in wanted]
             if not episodes:
                 raise DatasetError(f"{self.root}: none of the selected episodes {sorted(wanted)} exists")
+        if successful_only and any("success" in e for e in episodes):
+            kept = [e for e in episodes if e.get("success") is True]
+            if not kept:
+                raise DatasetError(
+                    f"{self.root}: none of its {len(episodes)} episodes is labelled successful (meta/episodes "
+                    "'success'): label them when recording, or train on every episode (--episodes all)"
+                )
+            episodes = kept
         return episodes
 
     # --- frames ------------------------------------------------------------------------------------------------

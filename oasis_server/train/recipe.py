@@ -130,7 +130,8 @@ def load_recipe(
             if "until" in stage:
                 data["pointing_until"] = stage["until"]
     data.update(overrides)
-    missing = [key for key in ("dataset", "model_config", "out") if not data.get(key)]
+    required = ("dataset", "out") if data.get("init") else ("dataset", "model_config", "out")  # init has a config
+    missing = [key for key in required if not data.get(key)]
     if missing:
         flags = {"dataset": "--dataset", "model_config": "--config", "out": "--out"}
         raise ValueError(f"missing {', '.join(flags[k] for k in missing)} (on the command line or in the recipe)")

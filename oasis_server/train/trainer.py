@@ -246,6 +246,7 @@ def train(
             "stages=oasis_server.train.mock_recipe.stage.stages(cfg) to train()"
         )
     run = prepare(cfg, stages)
+    cfg = run.cfg  # as resolved (a fine-tune's action frame)
     if stages and not cfg.resume:
         ctx = StageContext(
             cfg=cfg,
@@ -311,7 +312,9 @@ def prepare(cfg: TrainConfig, stages: Sequence[Stage] = ()) -> Run:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed + rank)
-    model, config, tokenizer_json, lora = initial_model(cfg)
+    initial = initial_model(cfg)
+    cfg = cfg.replace(action_frame=initial.action_frame or cfg.action_frame or "ee")
+    model, config, tokenizer_json, lora = initial.model, initial.config, initial.tokenizer_json, initial.lora
     model.train().to(device)
     dataset, dataset_cameras = load_dataset(cfg, config)
     pretrain = None
@@ -324,7 +327,7 @@ def prepare(cfg: TrainConfig, stages: Sequence[Stage] = ()) -> Run:
             *(prompt for stage in stages for prompt in stage.prompts()),
         ]
         tokenizer_json = scratch_tokenizer(tasks, config.llm.vocab_size, config.prompt).to_str()
-    normalization = Normalization.from_stats(dataset.normalization_stats())
+    normalization = initial.normalization or Normalization.from_stats(dataset.normalization_stats())
     optimizer, trainable = adamw(model, cfg)
     start_step, history = 0, []
     if cfg.resume:
@@ -358,12 +361,29 @@ def prepare(cfg: TrainConfig, stages: Sequence[Stage] = ()) -> Run:
     )
 
 
-def initial_model(cfg: TrainConfig) -> tuple[OASIS, OasisConfig, str | None, dict[str, Any] | None]:
-    """The model to train, its config, its tokenizer and its LoRA settings: from scratch (no tokenizer yet, it is
-    built from the tasks; no LoRA) or from the ``init`` checkpoint, with LoRA on its VLM."""
+@dataclass
+class Initial:
+    """What training starts from: the model, its config and tokenizer (None: built from the tasks), its LoRA settings,
+    and what a trained ``init`` keeps (its normalisation and action frame; None: the dataset's, the config's)."""
+
+    model: OASIS
+    config: OasisConfig
+    tokenizer_json: str | None = None
+    lora: dict[str, Any] | None = None
+    normalization: Normalization | None = None
+    action_frame: str | None = None
+
+
+def initial_model(cfg: TrainConfig) -> Initial:
+    """From scratch (no LoRA, the dataset's normalisation) or from the ``init`` checkpoint, with LoRA on its VLM. A
+    trained ``init`` keeps its normalisation and its action frame: its heads learned to answer in that scale and that
+    frame, and a new dataset's quantiles (a few recorded episodes) or another frame would change every answer at step
+    0. An imported or random one, whose heads learned nothing, takes the dataset's and the config's."""
     if not cfg.init:
+        if not cfg.model_config_path:
+            raise ValueError("a model trained from scratch needs a model config (--config)")
         config = OasisConfig.from_yaml(cfg.model_config_path)
-        return build_model(config, cfg.variant, cfg.seed), config, None, None
+        return Initial(build_model(config, cfg.variant, cfg.seed), config)
     loaded = load_checkpoint(cfg.init)
     if cfg.variant == "no_traj":
         raise ValueError("the w/o Traj. ablation trains from scratch; drop --init")
@@ -372,7 +392,15 @@ def initial_model(cfg: TrainConfig) -> tuple[OASIS, OasisConfig, str | None, dic
     model.depth.requires_grad_(not loaded.config.depth.frozen)
     wrapped = apply_lora(model.vlm, cfg.lora_rank, cfg.lora_alpha)  # freezes the VLM's own weights
     lora = {"rank": cfg.lora_rank, "alpha": cfg.lora_alpha, "wrapped": wrapped}
-    return model, loaded.config, loaded.tokenizer_json, lora
+    if loaded.train.get("kind") != "trained":
+        return Initial(model, loaded.config, loaded.tokenizer_json, lora)
+    frame = str(loaded.action_space["frame"])
+    if cfg.action_frame is not None and cfg.action_frame != frame:
+        raise ValueError(
+            f"--action-frame {cfg.action_frame}: {cfg.init} was trained to answer in the {frame!r} frame; fine-tuning "
+            "keeps it (leave --action-frame out)"
+        )
+    return Initial(model, loaded.config, loaded.tokenizer_json, lora, loaded.normalization, frame)
 
 
 def adamw(model: nn.Module, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, list[nn.Parameter]]:
@@ -461,7 +489,8 @@ def provenance(run: Run, losses: list[float], wall_s: float) -> dict[str, Any]:
         "kind": "trained",
         "variant": cfg.variant,
         "dataset": Path(cfg.dataset).name,
-        "dataset_episodes": len(dataset.episodes),
+        "dataset_episodes": len(dataset.episodes),  # with cfg.episodes "successful": the successful ones
+        "episodes": cfg.episodes,
         "dataset_frames": len(dataset),
         "dataset_seeds": dataset.episode_seeds(),
         "tasks": sorted(dataset.tasks.values()),

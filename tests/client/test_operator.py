@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import io
+import json
 import logging
 import os
 import re
@@ -19,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import yaml
 from conftest import poll_until
@@ -32,8 +34,10 @@ from oasis_client.operator import LineCommands, TerminalKeys, parse_line
 from oasis_client.robots.base import RobotConfig
 from oasis_client.runner import HOME_SPEED, EpisodeRunner, TickRecord
 from oasis_client.safety import Safety
+from oasis_client.session_report import wilson_interval
 from oasis_client.sim.episodes import ExpertPolicy, InProcessStream
 from oasis_client.sim.robot import MockRobot
+from oasis_server.train.dataset import DemonstrationDataset
 
 REPO = Path(__file__).resolve().parents[2]
 MOCK_CONFIG = REPO / "configs" / "robot" / "mock.yaml"
@@ -224,11 +228,17 @@ def server(served: Any, tiny_checkpoint: Path) -> Iterator[Any]:
         yield running
 
 
-def test_keys_label_retry_change_the_instruction_go_home_and_quit_a_mock_session(server: Any, tmp_path: Path) -> None:
+def test_keys_label_retry_change_the_instruction_go_home_and_quit_a_recorded_mock_session(
+    server: Any, tmp_path: Path
+) -> None:
     # A random checkpoint never does the task, and a long mock episode never runs out: only the keys end episodes.
     config = tmp_path / "mock.yaml"
     config.write_text(MOCK_CONFIG.read_text().replace("episode_steps: 150", "episode_steps: 6000"))
-    cli = PtyCli("run", "--server", address(server), "--robot", "mock", "--config", str(config), "--episodes", "3")
+    record = tmp_path / "session"
+    cli = PtyCli(
+        "run", "--server", address(server), "--robot", "mock", "--config", str(config), "--episodes", "3",
+        "--record", str(record),
+    )  # fmt: skip
     try:
         cli.wait_for(r"ep 1/3 step \d+ \| run .*keys: space pause")
         mark = cli.press(" ")
@@ -263,6 +273,35 @@ def test_keys_label_retry_change_the_instruction_go_home_and_quit_a_mock_session
     assert fields(first)["success"] == "yes" and "instruction='push" not in first
     assert "instruction='push the red block to the left'" in second
     assert "hold_reasons=[" in third
+    check_recorded_session(record, [first, second, third], cli.text)
+
+
+def check_recorded_session(root: Path, lines: list[str], terminal: str) -> None:
+    """The session's dataset holds the three episodes as the operator judged them (not the retried attempt), each
+    tick's hold or command with its reason, and the report counts them so."""
+    assert f"recorded 3 episodes ({sum(int(fields(line)['steps']) for line in lines)} frames)" in terminal
+    episodes = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [(e["success"], e["stopped"], e["labelled"]) for e in episodes] == [
+        (True, "operator success", True),
+        (False, "operator failure", True),
+        (False, "quit", False),  # the mock judged it: the task was not done
+    ]
+    assert len(episodes[1]["tasks"]) == 2 and episodes[1]["tasks"][1] == "push the red block to the left"
+    data = pq.read_table(root / "data/chunk-000/file-000.parquet").to_pydict()
+    ticks = list(
+        zip(data["episode_index"], data["rollout.commanded"], data["rollout.hold_reason"], data["rollout.chunk_seq"])
+    )
+    assert any(e == 0 and reason == "operator: paused" for e, _, reason, _ in ticks)
+    assert any(e == 2 and reason == "operator: paused at home" for e, _, reason, _ in ticks)
+    assert any(e == 2 and commanded and seq == -1 for e, commanded, _, seq in ticks)  # the moves home: no chunk
+    report = json.loads((root / "report.json").read_text())
+    assert report["success"][-1] == {
+        "instruction": "all", "episodes": 3, "successes": 1, "rate": 1 / 3, "interval": list(wilson_interval(1, 3))
+    }  # fmt: skip
+    assert report["holds"]["operator"]["ticks"] >= 2 and report["unlabelled"] == 0
+    assert DemonstrationDataset(root, chunk_size=8, successful_only=True, load_images=False).episodes[0]["length"] == (
+        int(fields(lines[0])["steps"])
+    )
 
 
 def test_home_moves_the_arm_slowly_through_the_clamp_and_pauses_it_there(caplog: pytest.LogCaptureFixture) -> None:

@@ -18,9 +18,9 @@ import torch
 import yaml
 
 from oasis_client import se3
+from oasis_client.lerobot_writer import DatasetWriter
 from oasis_client.robots.base import CameraConfig, RobotConfig
 from oasis_client.sim.demonstrations import RECORDER_VERSION
-from oasis_client.sim.lerobot_writer import DatasetWriter
 from oasis_client.sim.robot import MockRobot
 from oasis_client.sim.scoring import EXPERT, ZERO, format_table, run_expert_episode, run_zero_action_episode
 from oasis_server.checkpoint.format import load_checkpoint

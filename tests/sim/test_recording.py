@@ -1,4 +1,4 @@
-"""LeRobot v3 writer (sim.lerobot_writer) and the mock-expert recorder (sim.demonstrations), read back."""
+"""LeRobot v3 writer (lerobot_writer) and the mock-expert recorder (sim.demonstrations), read back."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from oasis_client import se3
+from oasis_client.lerobot_writer import DatasetWriter, Feature
 from oasis_client.robots.base import CameraConfig, RobotConfig
 from oasis_client.sim.demonstrations import record_episodes
-from oasis_client.sim.lerobot_writer import DatasetWriter
 from oasis_client.sim.robot import MockRobot
 from oasis_server.train.dataset import DatasetError, DemonstrationDataset
 
@@ -94,6 +94,63 @@ def test_written_dataset_has_the_lerobot_v3_layout(tmp_path: Path) -> None:
     assert np.array(stats["observation.images.front"]["mean"]).shape == (3, 1, 1)
     first_coordinates = [0.401 + 0.01 * t for t in range(6)]
     assert stats["action"]["q99"][0] == pytest.approx(np.quantile(first_coordinates, 0.99), abs=0.011)
+
+
+def test_declared_features_and_per_frame_tasks_are_written_and_checked(tmp_path: Path) -> None:
+    features = {
+        "held": Feature("bool", (1,)),
+        "why": Feature("string", (1,)),
+        "seq": Feature("int64", (1,)),
+        "plan": Feature("float32", (3, 2), ["step", "xy"]),
+        "figures": Feature("float32", (2,)),
+    }
+    rng = np.random.default_rng(3)
+    plans = []
+    with DatasetWriter(tmp_path / "ds", 10, _cameras(), "test", features=features) as writer:
+        for tasks, success in ((["a", "a", "b"], True), (["c", "c"], False)):
+            for t, task in enumerate(tasks):
+                images = {"front": np.zeros((24, 32, 3), np.uint8), "hand": np.zeros((16, 16, 3), np.uint8)}
+                plans.append(rng.normal(size=(3, 2)).astype(np.float32))
+                extra = {"held": t == 0, "why": "wait" if t == 0 else "", "seq": t - 1, "plan": plans[-1]}
+                writer.add_frame(images, np.zeros(7), np.zeros(7), {**extra, "figures": [t, np.nan]}, task=task)
+            writer.save_episode(tasks[-1], {"success": success})
+        with pytest.raises(ValueError, match=r"extra values for \['held'\], the dataset declares features"):
+            writer.add_frame(images, np.zeros(7), np.zeros(7), {"held": True})
+        with pytest.raises(ValueError, match=r"feature 'plan' must have shape \(3, 2\), got \(2, 3\)"):
+            writer.add_frame(images, np.zeros(7), np.zeros(7), {**extra, "figures": [0, 0], "plan": np.zeros((2, 3))})
+    info = json.loads((tmp_path / "ds/meta/info.json").read_text())
+    assert info["features"]["plan"] == {"dtype": "float32", "shape": [3, 2], "names": ["step", "xy"]}
+    assert info["features"]["why"] == {"dtype": "string", "shape": [1], "names": None}
+    data = pq.read_table(tmp_path / "ds/data/chunk-000/file-000.parquet").to_pydict()
+    assert data["held"] == [True, False, False, True, False] and data["why"][:2] == ["wait", ""]
+    assert data["seq"] == [-1, 0, 1, -1, 0] and np.allclose(np.array(data["plan"]), np.stack(plans))
+    assert data["figures"][1][0] == 1.0 and np.isnan(data["figures"][1][1])
+    assert data["task_index"] == [0, 0, 1, 2, 2]
+    episodes = pq.read_table(tmp_path / "ds/meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [e["tasks"] for e in episodes] == [["a", "b"], ["c"]]
+
+    everything = DemonstrationDataset(tmp_path / "ds", chunk_size=2)
+    assert [everything.instruction(i) for i in range(5)] == list("aabcc")
+    successful = DemonstrationDataset(tmp_path / "ds", chunk_size=2, successful_only=True, load_images=False)
+    assert len(successful) == 3 and [e["episode_index"] for e in successful.episodes] == [0]
+    with pytest.raises(ValueError, match=r"feature dtype must be one of"):
+        Feature("float64", (1,))
+    with pytest.raises(ValueError, match=r"a string feature is a scalar"):
+        Feature("string", (2,))
+
+
+def test_training_on_episodes_none_of_which_succeeded_says_how_to_train_on_all(tmp_path: Path) -> None:
+    with DatasetWriter(tmp_path / "ds", 10, _cameras(), "test") as writer:
+        for _ in range(3):
+            writer.add_frame(
+                {"front": np.zeros((24, 32, 3), np.uint8), "hand": np.zeros((16, 16, 3), np.uint8)},
+                np.zeros(7),
+                np.zeros(7),
+            )
+        writer.save_episode("a", {"success": False})
+    with pytest.raises(DatasetError, match=r"none of its 1 episodes is labelled successful .*\(--episodes all\)"):
+        DemonstrationDataset(tmp_path / "ds", chunk_size=2, successful_only=True)
+    assert len(DemonstrationDataset(tmp_path / "ds", chunk_size=2)) == 3
 
 
 def test_reader_reads_back_exactly_what_the_writer_wrote(tmp_path: Path) -> None:

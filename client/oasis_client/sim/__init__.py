@@ -8,6 +8,6 @@ Nothing here drives a real arm. ``oasis-robot run --robot mock`` and ``oasis-rob
 - :mod:`~oasis_client.sim.expert`: the scripted expert that solves a task
 - :mod:`~oasis_client.sim.robot`: :class:`MockRobot`, the ``Robot`` adapter over all of it
 - :mod:`~oasis_client.sim.scoring`: which episodes a run poses, the two baselines, the per-task table
-- :mod:`~oasis_client.sim.demonstrations`: scripted-expert demonstrations (``oasis-robot record``)
-- :mod:`~oasis_client.sim.lerobot_writer`: the LeRobot v3 dataset those demonstrations are written to
+- :mod:`~oasis_client.sim.demonstrations`: scripted-expert demonstrations (``oasis-robot record``), written by
+  :mod:`~oasis_client.lerobot_writer`
 """

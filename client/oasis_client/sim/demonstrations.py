@@ -34,9 +34,9 @@ from typing import TextIO
 
 import numpy as np
 
+from oasis_client.lerobot_writer import DatasetWriter
 from oasis_client.robots.base import RobotConfig
 from oasis_client.sim.episodes import ExpertPolicy, run_expert
-from oasis_client.sim.lerobot_writer import DatasetWriter
 from oasis_client.sim.robot import MockRobot
 from oasis_client.sim.scene import MockTask, MockTaskSuite
 
