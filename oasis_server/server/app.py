@@ -45,7 +45,7 @@ def build_hello(
         keys = ("signal", "slow_above", "hold_above", "jump_above")
         model["monitor"] = {key: metadata.monitor[key] for key in keys if key in metadata.monitor}
     return wire.ServerHello(
-        server=f"oasis-serve {__version__}",
+        server=f"oasis-serve {__version__}" + (f" ({settings.instance})" if settings.instance else ""),
         model=model,
         chunk_size=metadata.chunk_size,
         state_dim=metadata.state_dim,

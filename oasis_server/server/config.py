@@ -116,6 +116,7 @@ class ServerSettings:
     request_timeout_s: float = 10.0  # a connection's request (or WebSocket upgrade) must be complete by then
     max_connections_per_ip: int = 32  # open connections from one client address; robots behind a NAT share one
     openpi: OpenpiKeys = field(default_factory=OpenpiKeys)
+    instance: str | None = None  # which server of several this is (a fleet's replica), after the hello's name
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
