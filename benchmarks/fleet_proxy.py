@@ -32,6 +32,7 @@ import yaml
 from oasis_client import wire
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "model"
+TOKEN = "fleet-proxy-benchmark"
 
 
 def free_port() -> int:
@@ -74,7 +75,11 @@ def stop(proc: subprocess.Popen[str]) -> None:
 def round_trips(urls: list[str], frames: int, image_size: int) -> list[np.ndarray]:
     """Milliseconds from send to chunk per frame, per url; the frames alternate between the urls."""
     rng = np.random.default_rng(0)
-    connections = [websockets.sync.client.connect(url, compression=None, open_timeout=60) for url in urls]
+    headers = {"Authorization": f"Bearer {TOKEN}"}  # the fleet's; oasis-serve without a token ignores it
+    connections = [
+        websockets.sync.client.connect(url, compression=None, open_timeout=60, additional_headers=headers)
+        for url in urls
+    ]
     try:
         cameras = [wire.decode_server_message(ws.recv(timeout=60)).cameras for ws in connections]
         for ws in connections:
@@ -136,6 +141,7 @@ def main() -> int:
                     "threads": args.threads,
                     "port": fleet_port,
                     "proxy": args.proxy,
+                    "token": TOKEN,  # under haproxy the replicas' ports listen on every interface
                 }
             )
         )

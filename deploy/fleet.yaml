@@ -3,6 +3,8 @@
 # deploy/ray-serve.yaml and deploy/kuberay-rayservice.yaml name this file for `serve deploy` and KubeRay.
 checkpoint: /models/model.safetensors  # relative paths are relative to this file
 # One replica per GPU: each holds the model and batches its own sessions. Fixed count, or autoscaling on sessions.
+# `kill -HUP` a running oasis-fleet to follow this file again (replicas, autoscaling, checkpoint): the replicas are
+# replaced one by one, each drained first.
 replicas: 2
 # autoscaling: {min_replicas: 1, max_replicas: 8, target_sessions: 8}
 gpus_per_replica: 1

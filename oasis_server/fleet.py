@@ -22,9 +22,9 @@ import asyncio
 import contextlib
 import logging
 import os
+import queue
 import signal
 import sys
-import threading
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any, Literal
@@ -85,6 +85,19 @@ class FleetConfig(StrictModel):
         if not checkpoint.is_absolute():  # relative to the file, so a config travels with its checkpoint
             config = config.replace(checkpoint=str((Path(path).resolve().parent / checkpoint).resolve()))
         return config
+
+    def check_exposure(self) -> None:
+        """oasis-serve's rule, where the fleet listens: beyond loopback only with a token or ``insecure``. Under
+        ``proxy: haproxy`` Ray Serve binds each replica's own port (30000-31000) on every interface, whatever
+        ``host`` says, so that fleet always listens beyond loopback."""
+        settings = self.settings()
+        settings.check_bind_safety()
+        if self.proxy == "haproxy" and settings.token is None and not self.insecure:
+            raise ValueError(
+                "proxy haproxy: Ray Serve binds every replica's port (30000-31000) on all interfaces, so anyone on "
+                "the network could reach a replica: set a token (token: or OASIS_TOKEN), or insecure: true, or "
+                "proxy: serve for a fleet on loopback without one"
+            )
 
     def settings(self) -> Any:
         """The replica's ServerSettings (the proxy owns the socket; host and port are the proxy's, for the check)."""
@@ -189,12 +202,34 @@ def build_app(args: dict[str, Any]) -> Any:
     if "config" not in args:
         raise ValueError("oasis_server.fleet:build_app needs args: {config: PATH} (the fleet config YAML)")
     config = FleetConfig.from_yaml(args["config"])
-    config.settings().check_bind_safety()
+    config.check_exposure()
     return fleet_application(config)
 
 
+def reload(path: str, running: FleetConfig) -> FleetConfig:
+    """SIGHUP: the fleet follows its config file again (replicas, autoscaling, a new checkpoint); what the proxy was
+    started with stays. Serve versions an app run from code anew each run, so it replaces the replicas one by one,
+    draining each (under HAProxy for at least 30 s). Returns the config now running."""
+    from ray import serve
+
+    try:
+        config = FleetConfig.from_yaml(path)
+        fixed = [key for key in ("proxy", "host", "port") if getattr(config, key) != getattr(running, key)]
+        if fixed:
+            raise ValueError(f"{', '.join(fixed)} changed: the proxy keeps what it started with (restart to change)")
+        config.check_exposure()
+    except ValueError as e:
+        print(f"oasis-fleet: reload refused, the fleet runs on as it was: {e}", file=sys.stderr, flush=True)
+        return running
+    serve.run(fleet_application(config), name=APP_NAME, route_prefix="/", blocking=False)
+    scale = f"autoscaling {config.autoscaling.to_dict()}" if config.autoscaling else f"{config.replicas} replicas"
+    print(f"oasis-fleet: reloaded {path}: {scale}, {config.checkpoint}", file=sys.stderr, flush=True)
+    return config
+
+
 def fleet_main(argv: list[str] | None = None) -> int:
-    """oasis-fleet: start (or join) a Ray cluster, run the fleet behind Serve's proxy until SIGTERM / SIGINT."""
+    """oasis-fleet: start (or join) a Ray cluster, run the fleet behind Serve's proxy until SIGTERM / SIGINT; SIGHUP
+    reloads the config file."""
     parser = argparse.ArgumentParser(
         prog="oasis-fleet",
         description="Serve one OASIS checkpoint from several replicas (one per GPU) behind one address, on Ray Serve.",
@@ -211,7 +246,7 @@ def fleet_main(argv: list[str] | None = None) -> int:
         config = FleetConfig.from_yaml(args.config)
         if not Path(config.checkpoint).is_file():
             raise ValueError(f"checkpoint {config.checkpoint}: no such file")
-        config.settings().check_bind_safety()
+        config.check_exposure()
     except ValueError as e:
         print(f"oasis-fleet: error: {e}", file=sys.stderr)
         return 2
@@ -227,9 +262,9 @@ def fleet_main(argv: list[str] | None = None) -> int:
         return 2
 
     ray.init(address=args.address, include_dashboard=False, logging_level=logging.WARNING)
-    stop = threading.Event()
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda *_: stop.set())
+    signals: queue.SimpleQueue[int] = queue.SimpleQueue()
+    for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(signum, lambda signum, _: signals.put(signum))
     try:
         serve.start(http_options={"host": config.host, "port": config.port})
         serve.run(fleet_application(config), name=APP_NAME, route_prefix="/", blocking=False)
@@ -239,7 +274,14 @@ def fleet_main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
             flush=True,
         )
-        stop.wait()
+        while True:
+            try:
+                signum = signals.get(timeout=1.0)  # wakes up for the signal handler: a blocked get may not
+            except queue.Empty:
+                continue
+            if signum != signal.SIGHUP:
+                break
+            config = reload(args.config, config)
     finally:
         serve.shutdown()
         ray.shutdown()

@@ -44,6 +44,7 @@ class Fleet:
     proc: subprocess.Popen[bytes]
     port: int
     log: Path
+    config: Path
 
     @property
     def url(self) -> str:
@@ -83,7 +84,7 @@ def fleet(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> It
             start_new_session=True,  # Ray's processes with it, so a failed test can take them all down
             env={**os.environ, "OMP_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"},
         )
-    running = Fleet(proc, port, log)
+    running = Fleet(proc, port, log, root / "fleet.yaml")
     try:
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
         while "oasis-fleet: ready at" not in log.read_text(errors="replace"):
@@ -109,7 +110,7 @@ class Session:
     replica (its pid, from the hello) answered each."""
 
     client: StreamClient
-    chunks: list[tuple[float, int]] = field(default_factory=list)  # (arrival, replica pid)
+    chunks: list[tuple[float, int, int]] = field(default_factory=list)  # (arrival, replica pid, episode)
     stop: threading.Event = field(default_factory=threading.Event)
 
     @property
@@ -128,11 +129,11 @@ class Session:
                 self.client.send(images, state, t=time.monotonic())
             chunk = self.client.get_chunk(max(0.0, due - time.monotonic()))
             if chunk is not None:
-                self.chunks.append((chunk.received_at, self.replica))
+                self.chunks.append((chunk.received_at, self.replica, chunk.episode))
             if time.monotonic() >= due:
                 due += FRAME_PERIOD_S
 
-    def chunks_after(self, t: float) -> list[tuple[float, int]]:
+    def chunks_after(self, t: float) -> list[tuple[float, int, int]]:
         return [c for c in self.chunks if c[0] > t]
 
 
@@ -140,6 +141,26 @@ def replica_pid(hello: wire.ServerHello) -> int:
     found = re.search(r"\(replica \S+ pid (\d+)\)", hello.server)
     assert found, hello.server
     return int(found.group(1))
+
+
+def live_replicas(fleet: Fleet, count: int, timeout_s: float) -> None:
+    """Until ``count`` replicas answer: ``count`` connections held at once (a new one goes to the replica with the
+    fewest) say hello from that many pids."""
+    headers = {"Authorization": f"Bearer {TOKEN}"}
+    deadline = time.monotonic() + timeout_s
+    while True:
+        held = [websockets.sync.client.connect(fleet.url, additional_headers=headers, open_timeout=30)]
+        try:
+            for _ in range(count - 1):
+                held.append(websockets.sync.client.connect(fleet.url, additional_headers=headers, open_timeout=30))
+            hellos = [wire.decode_server_message(ws.recv(timeout=30)) for ws in held]
+        finally:
+            for ws in held:
+                ws.close()
+        if len({replica_pid(h) for h in hellos if isinstance(h, wire.ServerHello)}) >= count:
+            return
+        assert time.monotonic() < deadline, f"{count} replicas did not answer within {timeout_s} s"
+        time.sleep(1.0)  # a replica still starting up: poll, bounded by the deadline
 
 
 def wait_for(predicate: Any, timeout_s: float, what: str) -> None:
@@ -150,9 +171,9 @@ def wait_for(predicate: Any, timeout_s: float, what: str) -> None:
 
 
 @needs_ray
-def test_sessions_spread_over_the_replicas_and_a_killed_replicas_resume_through_the_same_address(fleet: Fleet) -> None:
+def open_sessions(fleet: Fleet, count: int) -> tuple[list[Session], list[threading.Thread]]:
     sessions = []
-    for _ in range(SESSIONS):
+    for _ in range(count):
         client = StreamClient(fleet.url, token=TOKEN, connect_timeout_s=10.0, backoff_max_s=0.5).start()
         client.wait_connected(60)
         client.reset("pick up the red block", timeout_s=30)
@@ -160,6 +181,20 @@ def test_sessions_spread_over_the_replicas_and_a_killed_replicas_resume_through_
     threads = [threading.Thread(target=s.run, daemon=True) for s in sessions]
     for t in threads:
         t.start()
+    return sessions, threads
+
+
+def close_sessions(sessions: list[Session], threads: list[threading.Thread]) -> None:
+    for s in sessions:
+        s.stop.set()
+    for t in threads:
+        t.join(10)
+    for s in sessions:
+        s.client.close()
+
+
+def test_sessions_spread_over_the_replicas_and_a_killed_replicas_resume_through_the_same_address(fleet: Fleet) -> None:
+    sessions, threads = open_sessions(fleet, SESSIONS)
     try:
         wait_for(lambda: all(len(s.chunks) >= 5 for s in sessions), 60, "every session streams chunks")
         by_replica: dict[int, list[Session]] = {}
@@ -172,25 +207,20 @@ def test_sessions_spread_over_the_replicas_and_a_killed_replicas_resume_through_
         killed_at = time.monotonic()
         os.kill(victim, signal.SIGKILL)
         wait_for(
-            lambda: all(any(pid != victim for _, pid in s.chunks_after(killed_at)) for s in hit),
+            lambda: all(any(pid != victim for _, pid, _ in s.chunks_after(killed_at)) for s in hit),
             RESUME_WITHIN_S + 5,
             "the killed replica's sessions resume on a live one",
         )
-        resumed = [min(t for t, pid in s.chunks_after(killed_at) if pid != victim) - killed_at for s in hit]
+        resumed = [min(t for t, pid, _ in s.chunks_after(killed_at) if pid != victim) - killed_at for s in hit]
         assert max(resumed) <= RESUME_WITHIN_S, resumed
         assert all(s.client.stats().connects >= 2 for s in hit)  # they reconnected, through the same address
         window_end = time.monotonic()
         for s in spared:
-            times = [killed_at - 1.0] + [t for t, _ in s.chunks if killed_at - 1.0 < t <= window_end] + [window_end]
+            times = [killed_at - 1.0] + [t for t, _, _ in s.chunks if killed_at - 1.0 < t <= window_end] + [window_end]
             assert max(np.diff(times)) < 1.0, np.diff(times)  # never stopped: no gap near the client's watchdog
             assert s.client.stats().connects == 1
     finally:
-        for s in sessions:
-            s.stop.set()
-        for t in threads:
-            t.join(10)
-        for s in sessions:
-            s.client.close()
+        close_sessions(sessions, threads)
     print(f"resumed after {', '.join(f'{r:.2f}' for r in resumed)} s")  # shown with pytest -s
 
 
@@ -250,9 +280,57 @@ def test_a_proxy_on_another_address_without_a_token_is_refused_before_ray_starts
         capture_output=True, text=True, timeout=120, env=env,
     )  # fmt: skip
     assert done.returncode == 2 and "oasis-fleet: error: refusing to bind 0.0.0.0 without a token" in done.stderr
+    # Under HAProxy the replicas' own ports listen on every interface: no token, no fleet, on loopback too.
+    config.write_text(yaml.safe_dump({"checkpoint": str(REPO / "oasis_server/assets/oasis-tiny-mock.safetensors")}))
+    done = subprocess.run(
+        [str(FLEET_PYTHON), "-m", "oasis_server.fleet", "--config", str(config)],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
+    assert done.returncode == 2 and "binds every replica's port (30000-31000) on all interfaces" in done.stderr
     built = subprocess.run(
         [str(FLEET_PYTHON), "-c", "from oasis_server.fleet import build_app; "
          f"print(type(build_app({{'config': {str(REPO / 'deploy/fleet.yaml')!r}}})).__name__)"],
-        capture_output=True, text=True, timeout=120, env=env,
+        capture_output=True, text=True, timeout=120, env={**env, "OASIS_TOKEN": TOKEN},
     )  # fmt: skip
     assert built.returncode == 0 and built.stdout.strip() == "Application", built.stderr
+
+
+@needs_ray
+def test_a_reloaded_config_scales_down_moving_the_sessions_without_ending_their_episodes(fleet: Fleet) -> None:
+    # Last in the module: the fleet ends with one replica. Serve restarted the one killed above; wait for both.
+    live_replicas(fleet, 2, timeout_s=120)
+    sessions, threads = open_sessions(fleet, 4)
+    try:
+        assert len({s.replica for s in sessions}) == 2  # fewest sessions first: two on each
+        episodes = [s.client.reset("push the red block to the left", timeout_s=30) for s in sessions]
+        wait_for(lambda: all(len(s.chunks) >= 3 for s in sessions), 60, "every session streams chunks")
+        config = yaml.safe_load(fleet.config.read_text())
+        fleet.config.write_text(yaml.safe_dump({**config, "replicas": 1}))
+        reloaded_at = time.monotonic()
+        fleet.proc.send_signal(signal.SIGHUP)
+        # Serve replaces the replicas one by one (an imperatively run app is a new version each run), each drained
+        # for at least Serve's 30 s under HAProxy before it stops: minutes, not seconds.
+        wait_for(
+            lambda: "oasis-fleet: reloaded" in fleet.log.read_text(errors="replace"),
+            240,
+            "the fleet reloads its config",
+        )
+        drain = yaml.safe_load(fleet.config.read_text())["drain_timeout_s"]
+        wait_for(
+            lambda: (
+                len({s.replica for s in sessions}) == 1
+                and all(s.chunks_after(time.monotonic() - 0.5) for s in sessions)
+            ),
+            drain + 20,
+            "every session streams from the one replica left",
+        )
+        moved = [s for s in sessions if s.client.stats().connects > 1]
+        assert moved  # off the replicas that went
+        for s in moved:
+            gap = max(np.diff([t for t, _, _ in s.chunks if t > reloaded_at - 1.0]))
+            assert gap <= drain + RESUME_WITHIN_S, gap
+        # The episode goes on: the client re-sent its reset on the new connection, and the chunks answer it.
+        for s, episode in zip(sessions, episodes):
+            assert {e for t, _, e in s.chunks if t > reloaded_at} == {episode}
+    finally:
+        close_sessions(sessions, threads)
