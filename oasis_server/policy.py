@@ -316,11 +316,24 @@ class Policy:
         ids = self.prompt(dummy.instruction)
         shapes = [(b, n) for n in self.prompt_buckets for b in self.batch_buckets] if self.bucketed else [(1, len(ids))]
         self._warmed = False
+        rng = np.random.default_rng(0)
         for batch, length in shapes:
             prompt = (ids + [self._pad_id] * length)[:length]  # a prompt of the bucket's length: only shapes matter
             started = time.perf_counter()
             for _ in range(iterations):
                 self._infer([dummy] * batch, [prompt] * batch)
+            if self.compile_mode is not None:
+                # Once more as serving sees it: rows that differ, the shorter prompts padded (masked) to the bucket.
+                # A compiled forward has compiled once more after a warm-up of identical rows only (1 run in 4).
+                varied = [
+                    Observation(
+                        images={c: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for c in self.config.cameras},
+                        state=rng.uniform(-0.5, 0.5, self.config.heads.state_dim).astype(np.float32),
+                        instruction=dummy.instruction,
+                    )
+                    for _ in range(batch)
+                ]
+                self._infer(varied, [prompt] + [ids] * (batch - 1))
             log.info("warm-up: batch %d, prompt %d tokens: %.1f s", batch, length, time.perf_counter() - started)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
