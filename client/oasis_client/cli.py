@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
-import datetime
 import logging
 import os
 import signal
@@ -19,7 +17,6 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import cast
 
 import numpy as np
@@ -40,10 +37,10 @@ from oasis_client.preflight import (
 )
 from oasis_client.report import EpisodeSummary, StatusLine
 from oasis_client.robots.base import Robot, RobotConfig, RobotError
-from oasis_client.rollout import RolloutRecorder
+from oasis_client.rollout import RolloutRecorder, provenance
 from oasis_client.runner import EpisodeRunner, ServerUnavailable
 from oasis_client.safety import Safety
-from oasis_client.session_report import read_session, write_report
+from oasis_client.session_report import print_report
 from oasis_client.streaming import StreamClient
 from oasis_client.viz import ExecutionViz, add_rerun_argument, new_recording_id, rerun_sink
 
@@ -418,16 +415,7 @@ def open_recorder(
     args: argparse.Namespace, config: RobotConfig, hello: wire.ServerHello, monitor: MonitorLimits | None
 ) -> RolloutRecorder:
     """``--record DIR``: the dataset the episodes go to, with what they ran with (model, server, robot config)."""
-    recording = {
-        "source": "oasis-robot run",
-        "client": f"oasis-robot {__version__}",
-        "server": hello.server,
-        "model": {key: hello.model.get(key) for key in ("name", "sha256", "params")},
-        "mode": args.mode,
-        "robot_config": dataclasses.asdict(config),  # as loaded: cameras, safety, monitor, home
-        "monitor": None if monitor is None else monitor.describe(),
-        "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-    }
+    recording = provenance(f"oasis-robot {__version__}", hello, config, args.mode, monitor)
     try:
         return RolloutRecorder(args.record, config, hello.chunk_size, hello.action_dim, recording)
     except FileExistsError:
@@ -444,20 +432,12 @@ def _finish_recording(recorder: RolloutRecorder) -> None:
         print(f"recorded nothing to {recorder.writer.root}: no episode ran to its end", file=sys.stderr)
         return
     print(f"recorded {summary.episodes} episodes ({summary.frames} frames) to {summary.root}", flush=True)
-    report_session(summary.root)
-
-
-def report_session(root: str | Path) -> None:
-    """The session report of a recording: printed, and written beside it as report.json and report.html."""
-    report = read_session(root)
-    _, page = write_report(report, root)
-    print(report.text(), flush=True)
-    print(f"report: {page}", flush=True)
+    print_report(summary.root)
 
 
 def report_command(args: argparse.Namespace) -> int:
     try:
-        report_session(args.dir)
+        print_report(args.dir)
     except (FileNotFoundError, ImportError, ValueError) as e:
         raise CliError(str(e)) from None
     return 0

@@ -12,6 +12,8 @@ success label (the operator's, or the mock's judgement), how it stopped and its 
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -19,9 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from oasis_client import se3
+from oasis_client import se3, wire
 from oasis_client.executor import ChunkArrival, Command
 from oasis_client.lerobot_writer import DatasetSummary, DatasetWriter, Feature
+from oasis_client.monitor import MonitorLimits
 from oasis_client.report import EpisodeSummary
 from oasis_client.robots.base import RobotConfig, RobotObservation
 from oasis_client.runner import TickRecord
@@ -45,6 +48,22 @@ def rollout_features(chunk_size: int, action_dim: int) -> dict[str, Feature]:
         "rollout.chunk_targets": Feature("float32", (chunk_size, 7)),  # base-frame poses + gripper; NaN at a hold
         "rollout.consistency": Feature("float32", (3,), CONSISTENCY_NAMES),  # NaN where the server sent none
         "rollout.time_s": Feature("float32", (1,)),  # the tick's time since the episode's first tick
+    }
+
+
+def provenance(
+    client: str, hello: wire.ServerHello, config: RobotConfig, mode: str, monitor: MonitorLimits | None
+) -> dict[str, Any]:
+    """info.json's ``oasis.recording``: what the rollouts ran with, so a result traces back to it."""
+    return {
+        "source": "oasis-robot run",
+        "client": client,
+        "server": hello.server,
+        "model": {key: hello.model.get(key) for key in ("name", "sha256", "params")},
+        "mode": mode,
+        "robot_config": dataclasses.asdict(config),  # as loaded: cameras, safety, monitor, home
+        "monitor": None if monitor is None else monitor.describe(),
+        "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 
 

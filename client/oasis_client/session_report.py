@@ -233,6 +233,14 @@ def read_session(root: str | Path) -> SessionReport:
     )
 
 
+def print_report(root: str | Path) -> None:
+    """The session report of a recording: printed, and written beside it as report.json and report.html."""
+    report = read_session(root)
+    _, page = write_report(report, root)
+    print(report.text(), flush=True)
+    print(f"report: {page}", flush=True)
+
+
 def write_report(report: SessionReport, root: str | Path) -> tuple[Path, Path]:
     """report.json and report.html in ``root``; their paths."""
     root = Path(root)

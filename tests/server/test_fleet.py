@@ -22,6 +22,7 @@ import pytest
 import websockets.sync.client
 import yaml
 from test_openpi import STOCK_CLIENT
+from test_robot_cli import free_port
 
 from oasis_client import wire
 from oasis_client.streaming import StreamClient
@@ -49,14 +50,6 @@ class Fleet:
     @property
     def url(self) -> str:
         return f"ws://127.0.0.1:{self.port}/v1/stream"
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
