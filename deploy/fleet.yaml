@@ -6,7 +6,11 @@ checkpoint: /models/model.safetensors  # relative paths are relative to this fil
 # `kill -HUP` a running oasis-fleet to follow this file again (replicas, autoscaling, checkpoint): the replicas are
 # replaced one by one, each drained first.
 replicas: 2
-# autoscaling: {min_replicas: 1, max_replicas: 8, target_sessions: 8}
+# Or replicas that follow the open sessions, target_sessions per replica: Serve averages them over look_back_period_s
+# and adds a replica once more have stood for upscale_delay_s, removes one after downscale_delay_s of fewer (its
+# sessions reconnect to another replica and go on). New replicas take the model's load and warm-up to answer.
+# autoscaling: {min_replicas: 1, max_replicas: 8, target_sessions: 8, upscale_delay_s: 30, downscale_delay_s: 600,
+#               look_back_period_s: 30}
 gpus_per_replica: 1
 cpus_per_replica: 2
 device: cuda

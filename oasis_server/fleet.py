@@ -4,7 +4,8 @@ Each replica runs the same FastAPI app and InferenceWorker as ``oasis-serve`` (`
 ``/``, ``/healthz``, ``/readyz``, ``/metadata``, ``/metrics``), so batching stays per replica and the token is
 checked in the replica before the WebSocket upgrade. The proxy routes each request, a WebSocket for its whole life,
 to a replica. ``proxy: haproxy`` (the default) is Ray Serve's HAProxy ingress: a new connection goes to the replica
-with the fewest open ones (``leastconn``: the fewest sessions), and it adds about 0.7 ms to a frame
+with the fewest open ones (``leastconn``: the fewest sessions, as counted since HAProxy last reloaded for a replica
+that came or went), and it adds about 0.7 ms to a frame
 (benchmarks/fleet_proxy.py); ``proxy: serve`` is Serve's Python proxy, whose router picks the less loaded of two
 replicas it samples and adds milliseconds per frame. A replica that dies takes its sessions' WebSockets
 with it: their clients hold the arm (the watchdog), reconnect through the same address and land on a live replica,
@@ -30,7 +31,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from oasis_server.config_models import StrictModel
 
@@ -40,11 +41,22 @@ APP_NAME = "oasis"
 
 
 class Autoscaling(StrictModel):
-    """Replicas follow the open sessions: ``target_sessions`` per replica, between the bounds."""
+    """Replicas follow the open sessions: ``target_sessions`` per replica, between the bounds. Serve averages the
+    sessions over ``look_back_period_s`` and acts once a decision has stood for the delay (Serve's defaults: a new
+    replica after 30 s of more sessions, one fewer after 10 minutes of fewer)."""
 
     min_replicas: int = Field(default=1, ge=0)
     max_replicas: int = Field(default=4, ge=1)
     target_sessions: float = Field(default=4.0, gt=0)
+    upscale_delay_s: float = Field(default=30.0, ge=0)
+    downscale_delay_s: float = Field(default=600.0, ge=0)
+    look_back_period_s: float = Field(default=30.0, gt=0)
+
+    @model_validator(mode="after")
+    def _bounds(self) -> Autoscaling:
+        if self.min_replicas > self.max_replicas:
+            raise ValueError(f"autoscaling: min_replicas {self.min_replicas} > max_replicas {self.max_replicas}")
+        return self
 
 
 class FleetConfig(StrictModel):
@@ -181,11 +193,9 @@ def fleet_application(config: FleetConfig) -> Any:
         "health_check_timeout_s": 10.0,
     }
     if config.autoscaling is not None:
-        options["autoscaling_config"] = {
-            "min_replicas": config.autoscaling.min_replicas,
-            "max_replicas": config.autoscaling.max_replicas,
-            "target_ongoing_requests": config.autoscaling.target_sessions,
-        }
+        scaling = config.autoscaling.to_dict()
+        scaling["target_ongoing_requests"] = scaling.pop("target_sessions")  # a session is one ongoing request
+        options["autoscaling_config"] = scaling
     else:
         options["num_replicas"] = config.replicas
 
@@ -289,4 +299,8 @@ def fleet_main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(fleet_main())
+    # As the importable module, not __main__: Serve pickles the replicas' app, and what it refers to by reference
+    # only from a module the replicas can import (pickled by value, a pydantic model with a validator fails).
+    from oasis_server.fleet import fleet_main as main_of_module
+
+    sys.exit(main_of_module())

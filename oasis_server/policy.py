@@ -8,6 +8,7 @@ per batch, un-normalised actions and absolute base-frame targets composed from t
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from collections import OrderedDict
@@ -337,6 +338,10 @@ class Policy:
             log.info("warm-up: batch %d, prompt %d tokens: %.1f s", batch, length, time.perf_counter() - started)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
+        if self.compile_mode is not None and "TORCH_LOGS" not in os.environ:
+            # From now on a recompile is a missed bucket: dynamo's log names the guard that failed (TORCH_LOGS
+            # set by the user stays as set).
+            torch._logging.set_logs(recompiles=True)
         self._warmed = True
 
     def infer(self, batch: list[Observation]) -> list[PolicyOutput]:

@@ -19,6 +19,7 @@ import contextlib
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -50,6 +51,13 @@ def poll_until(condition: Callable[[], Any], timeout_s: float = 10.0, interval_s
             return value
         time.sleep(interval_s)  # poll interval
     pytest.fail(f"condition not met within {timeout_s} s")
+
+
+def free_port() -> int:
+    """A loopback port nothing listens on just now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def metric(text: str, name: str) -> float:

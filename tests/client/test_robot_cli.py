@@ -6,7 +6,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -18,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import StreamLines
+from conftest import StreamLines, free_port
 
 REPO = Path(__file__).resolve().parents[2]
 ROBOT_CLI = Path(sys.executable).with_name("oasis-robot")
@@ -72,12 +71,6 @@ def assert_clean_error(result: subprocess.CompletedProcess[str], pattern: str) -
 def address(server: Any) -> str:
     """The ``--server`` argument for a server of the fixtures (both listen on loopback)."""
     return f"ws://127.0.0.1:{server.port}"
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ import io
 import logging
 import re
 import signal
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -18,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 from camera_faults import FAULTS, NO_FAULT, FaultyCamera
+from conftest import free_port
 
 from oasis_client import cameras, wire
 from oasis_client.cameras import decode_jpeg
@@ -36,12 +36,6 @@ REPO = Path(__file__).resolve().parents[2]
 MOCK_CONFIG = REPO / "configs" / "robot" / "mock.yaml"
 SERVER_CAMERAS = {"third_person": "cam_high", "wrist": "cam_wrist"}  # the tiny checkpoint's names <- the mock's
 DEADLINE_S = 30.0
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def mock_config(**adapter: Any) -> RobotConfig:

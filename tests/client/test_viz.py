@@ -6,7 +6,6 @@ import argparse
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -18,6 +17,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from conftest import free_port
 from rerun.chunk import LazyChunkStream, RrdReader
 
 from oasis_client.se3 import so3_exp
@@ -320,12 +320,6 @@ def test_execution_viz_records_path_holds_and_safety_events(tmp_path: Path) -> N
 # ---------------------------------------------------------------- both sides into one recorder
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _watch_for_line(proc: subprocess.Popen[str], needle: str) -> threading.Event:
     """An event set once ``proc`` writes ``needle`` to stderr; the thread keeps draining so the pipe never fills."""
     seen = threading.Event()
@@ -361,7 +355,7 @@ def test_server_and_robot_log_into_one_recording_over_grpc(tmp_path: Path) -> No
     rerun_cli = Path(sys.executable).with_name("rerun")
     if not rerun_cli.exists():
         pytest.skip("the rerun CLI is not installed next to this Python")
-    port, path = _free_port(), tmp_path / "recorder.rrd"
+    port, path = free_port(), tmp_path / "recorder.rrd"
     expected = {"/world/camera/pred/path", "/world/executed/ee", "/events/hold"}
     recorder = subprocess.Popen(
         [str(rerun_cli), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port), "--save", str(path)],

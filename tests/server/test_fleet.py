@@ -5,6 +5,7 @@ openpi-client works through the proxy. Ray lives in a venv of its own (``make te
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -21,8 +22,8 @@ import numpy as np
 import pytest
 import websockets.sync.client
 import yaml
+from conftest import free_port
 from test_openpi import STOCK_CLIENT
-from test_robot_cli import free_port
 
 from oasis_client import wire
 from oasis_client.streaming import StreamClient
@@ -33,6 +34,8 @@ SESSIONS = 6
 FRAME_PERIOD_S = 0.2  # each session sends 5 frames a second: 30 in all on 2 cores, with Ray beside them
 RESUME_WITHIN_S = 5.0
 STARTUP_TIMEOUT_S = 240.0
+# Replicas report their open sessions to Serve's autoscaler every second (Serve's default: 10 s).
+FLEET_ENV = {"RAY_SERVE_REPLICA_AUTOSCALING_METRIC_PUSH_INTERVAL_S": "1"}
 
 REPO = Path(__file__).resolve().parents[2]
 needs_ray = pytest.mark.skipif(
@@ -52,13 +55,11 @@ class Fleet:
         return f"ws://127.0.0.1:{self.port}/v1/stream"
 
 
-@pytest.fixture(scope="module")
-def fleet(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
-    root = tmp_path_factory.mktemp("fleet")
+@contextlib.contextmanager
+def running_fleet(root: Path, **config: Any) -> Iterator[Fleet]:
+    """``oasis-fleet`` of the tiny model on a local Ray cluster (CPU, loopback), until the block ends."""
     port = free_port()
     config = {
-        "checkpoint": str(tiny_checkpoint),
-        "replicas": 2,
         "gpus_per_replica": 0,
         "cpus_per_replica": 0.5,
         "threads": 1,
@@ -66,6 +67,7 @@ def fleet(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> It
         "port": port,
         "token": TOKEN,
         "drain_timeout_s": 5.0,
+        **config,
     }
     (root / "fleet.yaml").write_text(yaml.safe_dump(config))
     log = root / "fleet.log"
@@ -75,7 +77,7 @@ def fleet(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> It
             stdout=out,
             stderr=subprocess.STDOUT,
             start_new_session=True,  # Ray's processes with it, so a failed test can take them all down
-            env={**os.environ, "OMP_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"},
+            env={**os.environ, "OMP_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0", **FLEET_ENV},
         )
     running = Fleet(proc, port, log, root / "fleet.yaml")
     try:
@@ -95,6 +97,12 @@ def fleet(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> It
             os.killpg(proc.pid, signal.SIGKILL)  # whatever of Ray's is left
         except ProcessLookupError:
             pass
+
+
+@pytest.fixture(scope="module")
+def fleet(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
+    with running_fleet(tmp_path_factory.mktemp("fleet"), checkpoint=str(tiny_checkpoint), replicas=2) as running:
+        yield running
 
 
 @dataclass
@@ -140,16 +148,15 @@ def live_replicas(fleet: Fleet, count: int, timeout_s: float) -> None:
     """Until ``count`` replicas answer: ``count`` connections held at once (a new one goes to the replica with the
     fewest) say hello from that many pids."""
     headers = {"Authorization": f"Bearer {TOKEN}"}
+    connect = websockets.sync.client.connect
     deadline = time.monotonic() + timeout_s
     while True:
-        held = [websockets.sync.client.connect(fleet.url, additional_headers=headers, open_timeout=30)]
-        try:
-            for _ in range(count - 1):
-                held.append(websockets.sync.client.connect(fleet.url, additional_headers=headers, open_timeout=30))
-            hellos = [wire.decode_server_message(ws.recv(timeout=30)) for ws in held]
-        finally:
-            for ws in held:
-                ws.close()
+        with contextlib.ExitStack() as held:
+            connections = [
+                held.enter_context(connect(fleet.url, additional_headers=headers, open_timeout=30))
+                for _ in range(count)
+            ]
+            hellos = [wire.decode_server_message(ws.recv(timeout=30)) for ws in connections]
         if len({replica_pid(h) for h in hellos if isinstance(h, wire.ServerHello)}) >= count:
             return
         assert time.monotonic() < deadline, f"{count} replicas did not answer within {timeout_s} s"
@@ -163,7 +170,6 @@ def wait_for(predicate: Any, timeout_s: float, what: str) -> None:
         time.sleep(0.05)  # polling shared state, bounded by the deadline
 
 
-@needs_ray
 def open_sessions(fleet: Fleet, count: int) -> tuple[list[Session], list[threading.Thread]]:
     sessions = []
     for _ in range(count):
@@ -186,6 +192,7 @@ def close_sessions(sessions: list[Session], threads: list[threading.Thread]) -> 
         s.client.close()
 
 
+@needs_ray
 def test_sessions_spread_over_the_replicas_and_a_killed_replicas_resume_through_the_same_address(fleet: Fleet) -> None:
     sessions, threads = open_sessions(fleet, SESSIONS)
     try:
