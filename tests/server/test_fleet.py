@@ -334,3 +334,15 @@ def test_a_reloaded_config_scales_down_moving_the_sessions_without_ending_their_
             assert {e for t, _, e in s.chunks if t > reloaded_at} == {episode}
     finally:
         close_sessions(sessions, threads)
+
+
+def test_autoscaling_bounds_that_cannot_hold_are_refused_naming_them(tmp_path: Path) -> None:
+    from oasis_server.fleet import FleetConfig
+
+    config = tmp_path / "fleet.yaml"
+    config.write_text(yaml.safe_dump({"checkpoint": "model.safetensors", "autoscaling": {"min_replicas": 5}}))
+    with pytest.raises(ValueError, match=r"fleet.yaml: .*min_replicas 5 > max_replicas 4"):
+        FleetConfig.from_yaml(config)
+    config.write_text(yaml.safe_dump({"checkpoint": "model.safetensors", "autoscaling": {"upscale_delay_s": -1}}))
+    with pytest.raises(ValueError, match="upscale_delay_s"):
+        FleetConfig.from_yaml(config)
