@@ -300,7 +300,6 @@ def serve_main(argv: list[str] | None = None) -> int:
     """oasis-serve: bind, load + warm up the checkpoint, serve until SIGTERM/SIGINT (exit 0)."""
     import gc
     import logging
-    import os
     import time
 
     parser = _serve_parser()
@@ -314,7 +313,7 @@ def serve_main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
 
-    from oasis_server.server.config import OpenpiKeys, ServerSettings
+    from oasis_server.server.config import OpenpiKeys, ServerSettings, token_or_env
 
     try:
         openpi_keys = OpenpiKeys.from_spec(args.openpi_keys)
@@ -327,7 +326,7 @@ def serve_main(argv: list[str] | None = None) -> int:
         settings = ServerSettings(
             host=args.host,
             port=args.port,
-            token=args.token or os.environ.get("OASIS_TOKEN") or None,
+            token=token_or_env(args.token),
             insecure=args.insecure,
             rate_hz=args.rate_hz,
             max_sessions=args.max_sessions,

@@ -113,12 +113,12 @@ class FleetConfig(StrictModel):
 
     def settings(self) -> Any:
         """The replica's ServerSettings (the proxy owns the socket; host and port are the proxy's, for the check)."""
-        from oasis_server.server.config import ServerSettings
+        from oasis_server.server.config import ServerSettings, token_or_env
 
         return ServerSettings(
             host=self.host,
             port=self.port,
-            token=self.token or os.environ.get("OASIS_TOKEN") or None,
+            token=token_or_env(self.token),
             insecure=self.insecure,
             rate_hz=self.rate_hz,
             max_sessions=self.max_sessions,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ipaddress
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -96,6 +97,11 @@ class OpenpiKeys:
 
 
 OPENPI_PRESETS = {"libero": OpenpiKeys()}
+
+
+def token_or_env(token: str | None) -> str | None:
+    """The token a server was given, else ``OASIS_TOKEN`` from the environment; None (no auth) when neither."""
+    return token or os.environ.get("OASIS_TOKEN") or None
 
 
 @dataclass(frozen=True)

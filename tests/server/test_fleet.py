@@ -6,7 +6,6 @@ openpi-client works through the proxy. Ray lives in a venv of its own (``make te
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import re
 import signal
@@ -23,7 +22,7 @@ import pytest
 import websockets.sync.client
 import yaml
 from conftest import free_port
-from test_openpi import STOCK_CLIENT
+from test_openpi import run_stock_client
 
 from oasis_client import wire
 from oasis_client.streaming import StreamClient
@@ -237,16 +236,7 @@ def test_the_token_is_checked_in_the_replica_before_the_upgrade(fleet: Fleet) ->
 
 @needs_ray
 def test_stock_openpi_client_works_through_the_proxy(fleet: Fleet, tmp_path: Path) -> None:
-    python = os.environ.get("OASIS_OPENPI_PYTHON")
-    if not python:
-        pytest.skip("OASIS_OPENPI_PYTHON is unset: `make test` creates .venv-openpi with openpi-client==0.1.2")
-    script = tmp_path / "stock_client.py"
-    script.write_text(STOCK_CLIENT)
-    done = subprocess.run(
-        [python, str(script), "127.0.0.1", str(fleet.port), TOKEN], capture_output=True, text=True, timeout=180
-    )
-    assert done.returncode == 0, done.stderr
-    out = json.loads(done.stdout)
+    out = run_stock_client("127.0.0.1", fleet.port, TOKEN, tmp_path)
     assert out["metadata"]["protocol"] == 1 and len(out["replies"]) == 3
     assert all(r["actions"][0] == [8, 7] and r["actions"][2] for r in out["replies"])
 

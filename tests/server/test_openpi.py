@@ -7,6 +7,8 @@ import os
 import re
 import subprocess
 from dataclasses import replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -96,17 +98,20 @@ def connect(server, scheme: str = "Api-Key", token: str = TOKEN) -> websockets.s
     )
 
 
-def test_stock_openpi_client_works_unchanged(server, tmp_path) -> None:
+def run_stock_client(host: str, port: int, token: str, tmp_path: Path) -> dict[str, Any]:
+    """STOCK_CLIENT against ``host:port`` in .venv-openpi (skips without it) -> what it printed, parsed."""
     python = os.environ.get("OASIS_OPENPI_PYTHON")
     if not python:
         pytest.skip("OASIS_OPENPI_PYTHON is unset: `make test` creates .venv-openpi with openpi-client==0.1.2")
     script = tmp_path / "stock_client.py"
     script.write_text(STOCK_CLIENT)
-    done = subprocess.run(
-        [python, str(script), server.host, str(server.port), TOKEN], capture_output=True, text=True, timeout=180
-    )
+    done = subprocess.run([python, str(script), host, str(port), token], capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stderr
-    out = json.loads(done.stdout)
+    return json.loads(done.stdout)
+
+
+def test_stock_openpi_client_works_unchanged(server, tmp_path) -> None:
+    out = run_stock_client(server.host, server.port, TOKEN, tmp_path)
     assert out["metadata"]["protocol"] == 1 and out["metadata"]["cameras"] == ["third_person", "wrist"]
     assert out["metadata"]["openpi"] == LIBERO_KEYS
     first, *rest = out["replies"]
