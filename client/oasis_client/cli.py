@@ -160,6 +160,23 @@ def build_parser() -> argparse.ArgumentParser:
         "bottom, recording the way back (train with --pose-source action; default 0)",
     )
     record.add_argument(
+        "--camera-jitter",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("METRES", "DEGREES"),
+        help="render each scene from fixed cameras moved off their calibration by up to METRES and turned by up to "
+        "DEGREES, each episode storing where they were (trajectory labels in that frame), so the policy learns to "
+        "read the camera's pose (default 0 0)",
+    )
+    record.add_argument(
+        "--camera-jitter-share",
+        type=float,
+        default=1.0,
+        metavar="SHARE",
+        help="move the cameras in this share of the scenes only, the others as calibrated (default 1: all)",
+    )
+    record.add_argument(
         "--tasks-per-scene",
         type=int,
         default=1,
@@ -538,6 +555,10 @@ def record_command(args: argparse.Namespace) -> int:
         raise CliError(f"--noise must be zero or positive (metres), got {args.noise}")
     if args.hover_noise < 0:
         raise CliError(f"--hover-noise must be zero or positive (metres), got {args.hover_noise}")
+    if min(args.camera_jitter) < 0:
+        raise CliError(f"--camera-jitter takes zero or positive METRES DEGREES, got {args.camera_jitter}")
+    if not 0.0 <= args.camera_jitter_share <= 1.0:
+        raise CliError(f"--camera-jitter-share must be within [0, 1], got {args.camera_jitter_share}")
     if args.tasks_per_scene < 1:
         raise CliError(f"--tasks-per-scene must be at least 1, got {args.tasks_per_scene}")
     if args.workers < 1:
@@ -563,6 +584,9 @@ def record_command(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             noise_m=args.noise,
             hover_noise_m=args.hover_noise,
+            camera_jitter_m=args.camera_jitter[0],
+            camera_jitter_deg=args.camera_jitter[1],
+            camera_jitter_share=args.camera_jitter_share,
             tasks_per_scene=args.tasks_per_scene,
             family_weights=weights,
             workers=args.workers,

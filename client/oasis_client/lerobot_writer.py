@@ -286,10 +286,11 @@ class DatasetWriter:
         """Drop the frames buffered since the last saved episode."""
         self._frames.clear()
 
-    def save_episode(self, task: str, extra: Mapping[str, bool | int | float | str] | None = None) -> int:
+    def save_episode(self, task: str, extra: Mapping[str, Any] | None = None) -> int:
         """Write the buffered frames as one episode of ``task``; returns its episode index.
 
-        ``extra`` adds scalar columns to the episode's metadata row (e.g. ``success``, ``seed``). Frames that named
+        ``extra`` adds columns to the episode's metadata row (scalars such as ``success``, ``seed``; nested lists
+        of numbers such as a 4x4 extrinsic). Frames that named
         a task of their own keep it; the episode's ``tasks`` lists every task its frames have, in order.
         """
         if not self._frames:

@@ -13,6 +13,10 @@ frame, so the arm holds still there):
 - ``trajectory`` (H, 6): poses t+1 .. t+H in the trajectory camera's frame (world_to_camera through the extrinsic)
   as [position, axis-angle] (the paper's camera-frame SE(3) targets), each rotation vector taken on the side of
   the half-turn nearer the data's mean rotation, so targets do not flip sign between nearby poses.
+
+The extrinsic is the trajectory camera's calibration (info.json's ``camera.extrinsic``, or the one passed), except
+in an episode that records where that camera really was (``cameras/<name>/extrinsic`` in meta/episodes, a 4x4
+base_from_camera: demonstrations recorded from cameras moved off their calibration): its labels are in that frame.
 """
 
 from __future__ import annotations
@@ -230,6 +234,7 @@ class DemonstrationDataset:
 
         self.tasks = self._load_tasks()
         self.episodes = self._load_episodes(episodes, successful_only)
+        self._episodes_by_index = {int(e["episode_index"]): e for e in self.episodes}
         self._load_frames(state_key, action_key, load_images)
         self._build_targets(pose_source)
 
@@ -401,6 +406,7 @@ class DemonstrationDataset:
         actions, trajectories = [], []
         bounds = np.flatnonzero(np.diff(self.episode_index)) + 1
         for rows in np.split(np.arange(len(self.states)), bounds):
+            extrinsic = self.episode_extrinsic(int(self.episode_index[rows[0]]))
             length = len(rows)
             poses = se3.pose_to_matrix(self.states[rows, :6])
             offsets = np.arange(H + 1)
@@ -413,7 +419,7 @@ class DemonstrationDataset:
             rel = se3.relative_actions(seq, frame=self.action_frame)  # (L, H, 6)
             gripper = self.commanded[rows, 6][future[:, :H]]  # command of tick t+h-1
             actions.append(np.concatenate([rel, gripper[..., None]], axis=-1))
-            trajectories.append(se3.world_to_camera(seq[:, 1:], self.extrinsic))
+            trajectories.append(se3.world_to_camera(seq[:, 1:], extrinsic))
         self.actions = np.concatenate(actions).astype(np.float32)
         camera = np.concatenate(trajectories)  # (N, H, 4, 4)
         poses = se3.matrix_to_pose(camera)
@@ -422,6 +428,17 @@ class DemonstrationDataset:
         center = se3.so3_log(se3.mean_rotation(camera[..., :3, :3].reshape(-1, 3, 3)))
         poses[..., 3:] = se3.unwrap_rotvec(poses[..., 3:], center)
         self.trajectories = poses.astype(np.float32)
+
+    def episode_extrinsic(self, episode_index: int) -> np.ndarray:
+        """base_from_camera of the trajectory camera in that episode: where it was recorded, else the calibration."""
+        key = f"cameras/{self.trajectory_camera}/extrinsic"
+        recorded = self._episodes_by_index[episode_index].get(key)
+        if recorded is None:
+            return self.extrinsic
+        pose = np.asarray(recorded, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.allclose(pose[3], [0, 0, 0, 1]):
+            raise DatasetError(f"{self.root}: episode {episode_index}'s {key} is not a 4x4 homogeneous matrix")
+        return pose
 
     def episode_seeds(self) -> list[int] | None:
         """[lowest, highest] scene seed of the episodes, when the recorder stored them (mock datasets)."""

@@ -1,16 +1,18 @@
 """Training recipes: a YAML of TrainConfig fields, plus an optional ``record:`` block for mock demonstrations.
 
 ``record: {robot: configs/robot/mock.yaml, episodes: N, seed: S, image_size: P, noise_m: M, hover_noise_m: H,
-tasks_per_scene: K, family_weights: W}``
+camera_jitter_m: J, camera_jitter_deg: A, camera_jitter_share: C, tasks_per_scene: K, family_weights: W}``
 makes ``oasis-train --recipe`` record N scripted-expert episodes (scene seeds from S) into ``dataset`` first, unless
 a dataset is already there. So one command goes from nothing to a trained checkpoint. ``image_size`` (optional)
 renders the cameras at P x P (intrinsics scaled): cheaper to record, and still above the model's input size, which
 training resizes to. ``noise_m`` (optional) perturbs the arm by up to M metres while recording (DART-style, see
 :mod:`oasis_client.sim.demonstrations`); ``hover_noise_m`` (optional) holds it up to H metres beside the points the
-expert descends to, now and then (:class:`oasis_client.sim.demonstrations.HoverOffset`). ``tasks_per_scene`` (optional,
-default 1) records each scene with K different tasks; ``family_weights`` (optional, ``{stack: 2}``) records that many
-scenes of a family per scene of each other family. ``workers`` (optional, default one per CPU core) records scenes in
-that many processes; the dataset is the same.
+expert descends to, now and then (:class:`oasis_client.sim.demonstrations.HoverOffset`); ``camera_jitter_m`` and
+``camera_jitter_deg`` (optional) render scenes (a share C of them, default all) from fixed cameras moved by up to J
+metres and A degrees off their calibration, labelled in the frame they were really in. ``tasks_per_scene``
+(optional, default 1) records each scene with K different tasks; ``family_weights`` (optional, ``{stack: 2}``)
+records that many scenes of a family per scene of each other family. ``workers`` (optional, default one per CPU core)
+records scenes in that many processes; the dataset is the same.
 ``adapter`` (optional) overrides settings of the robot config's ``adapter:`` block (``blocks_per_scene: [1, 1]``).
 
 ``pretrain: {dataset: DIR, steps: N, record: {...}}`` is a curriculum: the first N steps train on DIR (recorded
@@ -46,6 +48,9 @@ class RecordSpec(StrictModel):
     image_size: int | None = None  # render the cameras at this square size instead of the config's
     noise_m: float = 0.0  # perturbation bursts of up to this size while recording
     hover_noise_m: float = 0.0  # offsets of up to this size at the points the expert descends to
+    camera_jitter_m: float = 0.0  # fixed cameras moved off their calibration by up to this far, per scene
+    camera_jitter_deg: float = 0.0  # ... and turned by up to this many degrees
+    camera_jitter_share: float = 1.0  # ... in this share of the scenes
     tasks_per_scene: int = 1  # each scene recorded with this many different tasks
     family_weights: dict[str, int] = Field(default_factory=dict)  # scenes of a family per scene of each other one
     adapter: dict[str, Any] = Field(default_factory=dict)  # overrides of the robot config's adapter: settings
@@ -76,6 +81,13 @@ class RecordSpec(StrictModel):
             raise ValueError(f"record: noise_m must be zero or positive (metres), got {self.noise_m}")
         if self.hover_noise_m < 0:
             raise ValueError(f"record: hover_noise_m must be zero or positive (metres), got {self.hover_noise_m}")
+        if self.camera_jitter_m < 0 or self.camera_jitter_deg < 0:
+            raise ValueError(
+                f"record: camera_jitter_m and camera_jitter_deg must be zero or positive, got {self.camera_jitter_m}"
+                f" and {self.camera_jitter_deg}"
+            )
+        if not 0.0 <= self.camera_jitter_share <= 1.0:
+            raise ValueError(f"record: camera_jitter_share must be within [0, 1], got {self.camera_jitter_share}")
         if self.tasks_per_scene < 1:
             raise ValueError(f"record: tasks_per_scene must be at least 1, got {self.tasks_per_scene}")
         if self.workers is not None and self.workers < 1:
@@ -177,10 +189,21 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
         asked = {
             "noise_m": record.noise_m,
             "hover_noise_m": record.hover_noise_m,
+            "camera_jitter_m": record.camera_jitter_m,
+            "camera_jitter_deg": record.camera_jitter_deg,
+            "camera_jitter_share": record.camera_jitter_share,
             "tasks_per_scene": record.tasks_per_scene,
             "family_weights": record.family_weights,
         }
-        defaults = {"noise_m": 0.0, "hover_noise_m": 0.0, "tasks_per_scene": 1, "family_weights": {}}
+        defaults = {
+            "noise_m": 0.0,
+            "hover_noise_m": 0.0,
+            "camera_jitter_m": 0.0,
+            "camera_jitter_deg": 0.0,
+            "camera_jitter_share": 1.0,
+            "tasks_per_scene": 1,
+            "family_weights": {},
+        }
         changed = [k for k, v in asked.items() if made is not None and made.get(k, defaults[k]) != v]
         if changed:
             raise ValueError(
@@ -212,6 +235,9 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
         progress=progress,
         noise_m=record.noise_m,
         hover_noise_m=record.hover_noise_m,
+        camera_jitter_m=record.camera_jitter_m,
+        camera_jitter_deg=record.camera_jitter_deg,
+        camera_jitter_share=record.camera_jitter_share,
         tasks_per_scene=record.tasks_per_scene,
         family_weights=record.family_weights,
         workers=workers,

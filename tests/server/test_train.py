@@ -496,6 +496,8 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(
         prepare_dataset(cfg.dataset, record.replace(hover_noise_m=0.03), progress=False)
     with pytest.raises(ValueError, match=r"other record: settings than the recipe's \(family_weights\)"):
         prepare_dataset(cfg.dataset, record.replace(family_weights={"stack": 2}), progress=False)
+    with pytest.raises(ValueError, match=r"other record: settings than the recipe's \(camera_jitter_deg\)"):
+        prepare_dataset(cfg.dataset, record.replace(camera_jitter_deg=6.0), progress=False)
     info = Path(cfg.dataset) / "meta" / "info.json"
     meta = json.loads(info.read_text())
     assert meta["oasis"]["recording"]["recorder"] == RECORDER_VERSION
@@ -519,6 +521,7 @@ def test_recipe_records_several_tasks_per_scene_and_names_a_bad_record_block(
         ("tasks_per_scene", 0, "tasks_per_scene must be at least 1, got 0"),
         ("noise_m", -0.01, "noise_m must be zero or positive"),
         ("hover_noise_m", -0.01, "hover_noise_m must be zero or positive"),
+        ("camera_jitter_m", -0.01, "camera_jitter_m and camera_jitter_deg must be zero or positive"),
         ("episodes", 0, "episodes must be at least 1"),
         ("family_weights", [2], "family_weights must be a mapping"),
     ]:

@@ -14,7 +14,7 @@ import pytest
 from oasis_client import se3
 from oasis_client.lerobot_writer import DatasetWriter, Feature
 from oasis_client.robots.base import CameraConfig, RobotConfig
-from oasis_client.sim.demonstrations import record_episodes
+from oasis_client.sim.demonstrations import SceneJob, record_episodes, scene_camera_moves
 from oasis_client.sim.robot import MockRobot
 from oasis_server.train.dataset import DatasetError, DemonstrationDataset
 
@@ -410,6 +410,64 @@ def test_hover_offsets_show_the_gripper_beside_its_target_on_the_way_down_and_at
     assert steps.max() <= config.adapter["expert_speed_m_s"] / config.control_hz + 1e-6
     back = ds.actions[offset_frames, 0, :2]
     assert np.allclose(back, -beside[far, :2], atol=0.002)
+
+
+def test_camera_jitter_renders_each_scene_from_a_moved_camera_and_labels_the_trajectory_in_its_frame(
+    tmp_path: Path,
+) -> None:
+    kw = dict(seed=500, progress=False, tasks_per_scene=2)
+    clean = record_episodes(MockRobot(_small_mock_config(), seed=3), 4, tmp_path / "clean", **kw)
+    moved = record_episodes(
+        MockRobot(_small_mock_config(), seed=3),
+        4,
+        tmp_path / "moved",
+        camera_jitter_m=0.04,
+        camera_jitter_deg=6.0,
+        **kw,
+    )
+    assert moved.episodes == clean.episodes == 4 and moved.frames == clean.frames  # the expert does not look
+    calibrated = np.asarray(_small_mock_config().cameras[0].extrinsic)
+    ds = DemonstrationDataset(tmp_path / "moved", pose_source="action", action_frame="base")
+    clean_ds = DemonstrationDataset(tmp_path / "clean", pose_source="action", action_frame="base")
+    np.testing.assert_array_equal(ds.extrinsic, calibrated)  # what the robot reports: its calibration
+    assert "cameras/cam_high/extrinsic" not in clean_ds.episodes[0]
+    poses = [ds.episode_extrinsic(e["episode_index"]) for e in ds.episodes]
+    for pose in poses:  # moved within the bounds, in the camera's own frame
+        move = se3.matrix_to_pose(se3.inverse(calibrated) @ pose)
+        assert 0.0 < np.linalg.norm(move[:3]) <= 0.04 + 1e-9 and 0.0 < np.linalg.norm(move[3:]) <= np.deg2rad(6.0)
+    # One move a scene, both of its tasks (the first frames stay identical), another for the next scene.
+    np.testing.assert_array_equal(poses[0], poses[1])
+    assert not np.allclose(poses[0], poses[2])
+    starts = np.r_[0, np.flatnonzero(np.diff(ds.episode_index)) + 1]
+    np.testing.assert_array_equal(ds.images["cam_high"][starts[1]], ds.images["cam_high"][starts[0]])
+    # The fixed camera renders from the moved pose, the wrist camera as before; the arm moves as before.
+    assert not np.array_equal(ds.images["cam_high"][0], clean_ds.images["cam_high"][0])
+    np.testing.assert_array_equal(ds.images["cam_wrist"][0], clean_ds.images["cam_wrist"][0])
+    np.testing.assert_array_equal(ds.actions, clean_ds.actions)
+    # The labels are the same base-frame motion seen from where the camera was.
+    for e, pose in zip(ds.episodes, poses):
+        rows = ds.episode_index == e["episode_index"]
+        in_base = se3.camera_to_world(se3.pose_to_matrix(ds.trajectories[rows].astype(np.float64)), pose)
+        clean_base = se3.camera_to_world(se3.pose_to_matrix(clean_ds.trajectories[rows].astype(np.float64)), calibrated)
+        np.testing.assert_allclose(in_base[..., :3, 3], clean_base[..., :3, 3], atol=1e-5)
+    with pytest.raises(ValueError, match="camera_jitter_m and camera_jitter_deg must be zero or positive"):
+        record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "d", seed=0, camera_jitter_deg=-1.0)
+    with pytest.raises(ValueError, match=r"camera_jitter_share must be within \[0, 1\], got 1.5"):
+        record_episodes(MockRobot(_small_mock_config(), seed=3), 1, tmp_path / "d", seed=0, camera_jitter_share=1.5)
+
+
+def test_camera_jitter_share_moves_the_cameras_of_that_share_of_the_scenes_each_by_its_seed() -> None:
+    robot = MockRobot(_small_mock_config(), seed=3)
+
+    def moved(share: float) -> list[bool]:
+        jobs = [SceneJob(seed, "push", 1, 0.0, 0.0, 0.04, 6.0, share) for seed in range(200)]
+        return [bool(scene_camera_moves(robot, job)) for job in jobs]
+
+    assert sum(moved(1.0)) == 200 and sum(moved(0.0)) == 0
+    half = moved(0.5)
+    assert 80 < sum(half) < 120 and half == moved(0.5)  # about half, the same scenes every time
+    job = SceneJob(7, "push", 1, 0.0, 0.0, 0.04, 6.0)
+    assert list(scene_camera_moves(robot, job)) == ["cam_high"]  # the fixed camera; the wrist one moves with the hand
 
 
 def test_tasks_per_scene_records_each_scene_with_different_instructions_from_one_start(tmp_path: Path) -> None:

@@ -19,6 +19,14 @@ ticks (the executed target is the expert's plus a smooth offset of up to ``noise
 stays the expert's own command, so the dataset shows states off the demonstrated path and the way back. Train on
 such data with ``pose_source: action`` (motion from the measured pose to the expert's targets): measured motion
 would teach the perturbation itself.
+
+``camera_jitter_m`` / ``camera_jitter_deg`` > 0 render scenes (a ``camera_jitter_share`` of them; all by default)
+from fixed cameras moved off their calibration, up to that far and that many degrees in the camera's own frame,
+drawn from the scene's seed, as cameras bumped and never recalibrated are. Each episode stores where its fixed
+cameras really were (``cameras/<name>/extrinsic`` in meta/episodes, a 4x4 base_from_camera) and training takes its
+trajectory labels in that frame. The robot's calibration (info.json's ``camera.extrinsic``) stays the nominal pose,
+so the trajectory head can only be right by reading the camera's pose off the image, and then a camera moved after
+calibration shows in the consistency monitor.
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ from typing import TextIO
 
 import numpy as np
 
+from oasis_client import se3
 from oasis_client.lerobot_writer import DatasetWriter
 from oasis_client.robots.base import RobotConfig
 from oasis_client.sim.episodes import ExpertPolicy, run_expert
@@ -161,10 +170,36 @@ class SceneJob:
     tasks_per_scene: int
     noise_m: float
     hover_noise_m: float
+    camera_jitter_m: float = 0.0
+    camera_jitter_deg: float = 0.0
+    camera_jitter_share: float = 1.0
 
 
 # (instruction, task number in the scene, ticks or None where the expert failed) per task of a scene
 SceneEpisodes = list[tuple[str, int, list | None]]  # type: ignore[type-arg]
+
+
+def camera_jitter(rng: np.random.Generator, max_m: float, max_deg: float) -> np.ndarray:
+    """A 4x4 camera_from_moved: a shift uniform in the ball of radius ``max_m`` and a turn about a uniform axis by
+    up to ``max_deg`` degrees (uniform)."""
+    direction = rng.normal(size=3)
+    shift = direction / np.linalg.norm(direction) * max_m * rng.uniform() ** (1.0 / 3.0)
+    axis = rng.normal(size=3)
+    turn = axis / np.linalg.norm(axis) * np.deg2rad(max_deg) * rng.uniform()
+    return se3.pose_to_matrix(np.concatenate([shift, turn]))
+
+
+def scene_camera_moves(robot: MockRobot, job: SceneJob) -> dict[str, np.ndarray]:
+    """camera_from_moved for each of the robot's fixed cameras in the scene of ``job`` (none without jitter)."""
+    if job.camera_jitter_m <= 0 and job.camera_jitter_deg <= 0:
+        return {}
+    rng = np.random.default_rng([job.seed, 4])
+    if rng.uniform() >= job.camera_jitter_share:
+        return {}  # this scene's cameras stay where they were calibrated
+    fixed = [camera.name for camera in robot.config.cameras if camera.extrinsic is not None]
+    return {name: camera_jitter(rng, job.camera_jitter_m, job.camera_jitter_deg) for name in fixed}
+
+
 _worker_robot: MockRobot | None = None
 
 
@@ -189,10 +224,13 @@ def record_scene(robot: MockRobot, job: SceneJob) -> SceneEpisodes:
         order = np.random.default_rng([job.seed, 2])
         tasks += other_tasks(scene_tasks, robot.task, job.tasks_per_scene - 1, order)
     cameras = [camera.name for camera in robot.config.cameras]
+    moves = scene_camera_moves(robot, job)
     episodes = []
     for k, task in enumerate(tasks):
         if k:
             robot.retask(task)
+        for name, move in moves.items():  # a new task puts the cameras back: move them again
+            robot.knock_camera(name, move)
         noise_seed = [job.seed, 1] if k == 0 else [job.seed, 1, k]
         perturbation = Perturbation(job.noise_m, np.random.default_rng(noise_seed)) if job.noise_m > 0 else None
         hover_seed = [job.seed, 3] if k == 0 else [job.seed, 3, k]
@@ -281,6 +319,9 @@ def record_episodes(
     max_attempts_factor: int = 3,
     noise_m: float = 0.0,
     hover_noise_m: float = 0.0,
+    camera_jitter_m: float = 0.0,
+    camera_jitter_deg: float = 0.0,
+    camera_jitter_share: float = 1.0,
     tasks_per_scene: int = 1,
     family_weights: Mapping[str, int] | None = None,
     workers: int = 1,
@@ -290,10 +331,12 @@ def record_episodes(
     """Record ``episodes`` successful expert episodes from ``robot`` into a new dataset at ``out_dir``.
 
     ``fps`` defaults to the robot's control rate; ``noise_m`` > 0 perturbs the arm (:class:`Perturbation`, drawn
-    from the episode's seed); ``tasks_per_scene`` records each scene with that many different tasks (fewer where
-    the scene admits fewer); ``family_weights`` records that many scenes of a family per turn of the others' one.
-    ``workers`` > 1 records scenes in that many processes; the dataset is the same. ``video`` stores the cameras as
-    MP4 video features (LeRobot's usual layout) instead of PNG images in the parquet files.
+    from the episode's seed); ``camera_jitter_m`` / ``camera_jitter_deg`` > 0 move the fixed cameras off their
+    calibration in ``camera_jitter_share`` of the scenes (see the module's docstring); ``tasks_per_scene`` records
+    each scene with that many different tasks (fewer where the scene admits fewer); ``family_weights`` records that
+    many scenes of a family per turn of the others' one. ``workers`` > 1 records scenes in that many processes; the
+    dataset is the same. ``video`` stores the cameras as MP4 video features (LeRobot's usual layout) instead of PNG
+    images in the parquet files.
     Gives up (RuntimeError) after ``max_attempts_factor * episodes`` tries, which only happens if the expert itself
     is broken.
     """
@@ -303,6 +346,13 @@ def record_episodes(
         raise ValueError(f"noise_m must be zero or positive, got {noise_m}")
     if hover_noise_m < 0:
         raise ValueError(f"hover_noise_m must be zero or positive, got {hover_noise_m}")
+    if camera_jitter_m < 0 or camera_jitter_deg < 0:
+        raise ValueError(
+            "camera_jitter_m and camera_jitter_deg must be zero or positive, got "
+            f"{camera_jitter_m}, {camera_jitter_deg}"
+        )
+    if not 0.0 <= camera_jitter_share <= 1.0:
+        raise ValueError(f"camera_jitter_share must be within [0, 1], got {camera_jitter_share}")
     if tasks_per_scene < 1:
         raise ValueError(f"tasks_per_scene must be at least 1, got {tasks_per_scene}")
     if workers < 1:
@@ -323,12 +373,24 @@ def record_episodes(
     recording = {
         "noise_m": noise_m,
         "hover_noise_m": hover_noise_m,
+        "camera_jitter_m": camera_jitter_m,
+        "camera_jitter_deg": camera_jitter_deg,
+        "camera_jitter_share": camera_jitter_share,
         "tasks_per_scene": tasks_per_scene,
         "family_weights": dict(family_weights or {}),
         "recorder": RECORDER_VERSION,
     }
     jobs = (
-        SceneJob(seed + j, families[j % len(families)], tasks_per_scene, noise_m, hover_noise_m)
+        SceneJob(
+            seed + j,
+            families[j % len(families)],
+            tasks_per_scene,
+            noise_m,
+            hover_noise_m,
+            camera_jitter_m,
+            camera_jitter_deg,
+            camera_jitter_share,
+        )
         for j in itertools.count()
     )
     with DatasetWriter(
@@ -350,6 +412,11 @@ def record_episodes(
             job, scene = next(results)
             scenes_tried += 1
             saved = 0
+            calibrated = {camera.name: camera.extrinsic for camera in robot.config.cameras}
+            where = {
+                f"cameras/{name}/extrinsic": (np.asarray(calibrated[name]) @ move).tolist()
+                for name, move in scene_camera_moves(robot, job).items()
+            }
             for instruction, k, ticks in scene:
                 if summary.episodes == episodes:
                     break
@@ -359,7 +426,7 @@ def record_episodes(
                     continue
                 for images, state, action in ticks:
                     writer.add_frame(images, state, action)
-                meta = {"success": True, "seed": job.seed, "family": job.family, "scene_task": k}
+                meta = {"success": True, "seed": job.seed, "family": job.family, "scene_task": k, **where}
                 writer.save_episode(instruction, meta)
                 saved += 1
                 summary.episodes += 1
