@@ -66,7 +66,11 @@ def _ckpt_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--slow-quantile", type=float, default=0.95, help="quantile for slow_above (0.95)")
     calibrate.add_argument("--hold-quantile", type=float, default=0.995, help="quantile for hold_above (0.995)")
     calibrate.add_argument(
-        "--jump-quantile", type=float, default=0.995, help="quantile of all frames' chunk jumps for jump_above (0.995)"
+        "--jump-quantile",
+        type=float,
+        default=0.999,
+        help="quantile of all frames' chunk jumps for jump_above (0.999, which needs 999 frames: 100 held-out "
+        "episodes of the mock give 3,735)",
     )
     calibrate.add_argument(
         "--camera-map",

@@ -2,11 +2,11 @@
 # from scratch on scripted-expert demonstrations of the mock suite (at 10 Hz). From the repository root, one command
 # records the demonstrations (into out/mock-demos, unless they are already there), runs the pointing stage and trains:
 #
-#   oasis-train --recipe configs/train/oasis-tiny-mock.yaml          # 28 minutes on 2 cores: the bundled checkpoint
+#   oasis-train --recipe configs/train/oasis-tiny-mock.yaml          # 30 minutes on 2 cores: the bundled checkpoint
 #
-# From a fresh clone that one command wrote the bundled checkpoint's weights exactly, every tensor equal (44 of 50 in
-# closed loop, stack 15 of 16). Another draw lands elsewhere: --seed 1 did 24 of 50, --seed 2 41 of 50 (36 on other
-# episodes), torchrun on 2 cores 40 of 50 (stack 9 of 16); see docs/training-log.md.
+# That one command wrote the bundled checkpoint's weights (2026-12-25; 46 of 50 in closed loop, stack 13 of 16), which
+# then got its monitor calibration (oasis-ckpt calibrate-monitor, docs/training.md). Another draw lands elsewhere: the
+# recipe before camera jitter did 44 of 50 at seed 0, 24 at --seed 1, 41 at --seed 2; see docs/training-log.md.
 #
 # Demonstration scenes use seeds 1,000,000 .. 1,000,999 and the pointing stage's 5,000,000 on (held out: 6,000,000 on):
 # any evaluation seed range below 1,000,000 is unseen.
@@ -18,6 +18,10 @@ record:
                               # (at 267 each, 41 of 50 and stack 8 of 16; docs/training-log.md)
   hover_noise_m: 0.04 # the arm sent beside the points the expert descends onto, kept there to the bottom, then
                       # eased back: the final alignment a perfect expert never shows (docs/training-log.md)
+  camera_jitter_m: 0.02   # each scene seen from cam_high moved up to 2 cm and turned up to 3 degrees off its
+  camera_jitter_deg: 3.0  # calibration, its trajectory labelled in the frame it was in: the trajectory head reads the
+                          # camera's pose off the image, so a camera knocked after calibration shows in the
+                          # consistency monitor (4 cm / 6 degrees: 31 of 50; docs/training-log.md)
 dataset: out/mock-demos
 model_config: configs/model/oasis-tiny-mock.yaml
 out: oasis_server/assets/oasis-tiny-mock.safetensors

@@ -7,10 +7,12 @@ threshold is the finite-sample-corrected quantile of those scores: the ``ceil((n
 new frame like those, a policy that is right passes ``slow_above`` with probability at most 1 - q (frames of one
 episode are not independent, so read that as a guide, not a guarantee).
 
-``jump_above`` is the same quantile (``jump_quantile``) of every held-out frame's jump: how far its chunk's targets
-lie from the previous frame's chunk over the steps both cover (``consistency.previous_gap``, as the server reports
-``previous_m``). All frames, not the right ones: the scenes are unchanged, and on them the policy changes its mind
-by this much whether or not it is right; a jump past it says that what the policy sees changed under it.
+``jump_above`` is a quantile (``jump_quantile``, 0.999: the jump is the backstop for what the heads miss, and the
+policy re-plans in closed loop more often than on demonstrations) of every held-out frame's jump: how far its
+chunk's targets lie from the previous frame's chunk over the steps both cover (``consistency.previous_gap``, as the
+server reports ``previous_m``). All frames, not the right ones: the scenes are unchanged, and on them the policy
+changes its mind by this much whether or not it is right; a jump past it says that what the policy sees changed
+under it.
 
 A frame's demonstrated targets are the trainer's (:mod:`oasis_server.train.dataset`): its relative actions, built
 from the checkpoint's ``pose_source``, composed with the frame's state in the checkpoint's action frame exactly as
@@ -189,7 +191,7 @@ def calibrate(
     right_within_m: float = 0.02,
     slow_quantile: float = 0.95,
     hold_quantile: float = 0.995,
-    jump_quantile: float = 0.995,
+    jump_quantile: float = 0.999,
     camera_map: Mapping[str, str] | None = None,
     device: str = "auto",
     dtype: str = "auto",

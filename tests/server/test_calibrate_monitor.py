@@ -237,9 +237,10 @@ def test_held_out_episodes_by_seed_and_its_refusals() -> None:
 
 def test_the_bundled_checkpoint_ships_calibrated_as_docs_training_md_says() -> None:
     monitor = load_checkpoint(BUNDLED_CHECKPOINT).monitor
-    assert (monitor["dataset"], monitor["episodes"], monitor["frames"]) == ("held-out-2000000", list(range(20)), 797)
+    assert (monitor["dataset"], monitor["episodes"], monitor["frames"]) == ("held-out-2000000", list(range(100)), 3835)
+    assert (monitor["slow_quantile"], monitor["hold_quantile"], monitor["jump_quantile"]) == (0.95, 0.995, 0.999)
     assert (monitor["slow_above"], monitor["hold_above"], monitor["jump_above"]) == pytest.approx(
-        (0.0210, 0.0450, 0.0441), abs=1e-4
+        (0.0211, 0.0336, 0.0473), abs=1e-4
     )
 
 

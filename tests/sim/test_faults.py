@@ -14,7 +14,6 @@ from oasis_client.monitor import MonitorLimits
 from oasis_client.report import hold_kind
 from oasis_client.robots.base import RobotConfig
 from oasis_client.runner import TickRecord
-from oasis_client.sim.demonstrations import record_episodes
 from oasis_client.sim.episodes import run_simulated
 from oasis_client.sim.faults import FAULTS, KNOCK, with_fault
 from oasis_client.sim.robot import MockRobot
@@ -22,7 +21,6 @@ from oasis_client.sim.scene import BLOCK_COLORS
 from oasis_client.sim.scoring import episode_plan
 from oasis_server import BUNDLED_CHECKPOINT
 from oasis_server.policy import Policy
-from oasis_server.train.calibrate import calibrate_monitor
 from oasis_server.train.evaluate import MonitoredAnswers
 
 REPO = Path(__file__).resolve().parents[2]
@@ -98,22 +96,14 @@ def test_each_fault_changes_what_the_policy_is_sent_from_its_tick_on(robot: Mock
 # --- what the calibrated monitor catches -------------------------------------------------------------------------
 
 FAULT_TICK = 10  # 1 s into the episode at the mock's 10 Hz
-CAUGHT = ("cameras_swapped", "camera_occluded", "absent_colour")  # camera_moved: see docs/benchmarks.md, monitor.py
 
 
 @pytest.fixture(scope="module")
-def calibrated(tmp_path_factory: pytest.TempPathFactory) -> Policy:
-    """The bundled checkpoint calibrated as docs/training.md does: 20 expert episodes on held-out scene seeds."""
-    out = tmp_path_factory.mktemp("faults")
-    robot = MockRobot(RobotConfig.from_yaml(REPO / "configs/robot/mock.yaml"), seed=0)
-    held_out = out / "held-out"
-    record_episodes(
-        robot, 20, held_out, seed=2_000_000, progress=False, hover_noise_m=0.04, family_weights={"stack": 2}
-    )
-    path, _ = calibrate_monitor(
-        BUNDLED_CHECKPOINT, held_out, out / "calibrated.safetensors", device="cpu", progress=False
-    )
-    return Policy.from_checkpoint(path, device="cpu")
+def calibrated() -> Policy:
+    """The bundled checkpoint with the calibration it ships (docs/training.md: 100 held-out expert episodes)."""
+    policy = Policy.from_checkpoint(BUNDLED_CHECKPOINT, device="cpu")
+    assert {"slow_above", "hold_above", "jump_above"} <= set(policy.metadata.monitor)
+    return policy
 
 
 def first_monitor_hold(policy: Policy, robot: MockRobot, seed: int, family: str, fault: str | None) -> int | None:
@@ -137,7 +127,7 @@ def first_monitor_hold(policy: Policy, robot: MockRobot, seed: int, family: str,
     return held[0] if held else None
 
 
-@pytest.mark.parametrize("fault", CAUGHT)
+@pytest.mark.parametrize("fault", FAULTS)
 def test_the_calibrated_monitor_holds_the_arm_within_a_second_of_the_fault(calibrated: Policy, fault: str) -> None:
     robot = MockRobot(RobotConfig.from_yaml(REPO / "configs/robot/mock.yaml"), seed=0)
     second = FAULT_TICK + int(robot.config.control_hz)
@@ -148,6 +138,6 @@ def test_the_calibrated_monitor_holds_the_arm_within_a_second_of_the_fault(calib
         faulty = first_monitor_hold(calibrated, robot, seed, family, fault)
         caught += faulty is not None
         unprompted += first_monitor_hold(calibrated, robot, seed, family, None) is not None
-    # Measured (benchmarks/monitor.py, 12 episodes a fault): 11, 12 and 8 of 12, mostly on the fault's own tick.
-    assert caught >= 4, f"{fault}: the monitor held within 1 s in {caught} of {len(plan)} episodes"
+    # Measured (benchmarks/monitor.py, 12 episodes a fault): 12 of 12 each, within 0.1-0.5 s (medians).
+    assert caught >= 5, f"{fault}: the monitor held within 1 s in {caught} of {len(plan)} episodes"
     assert unprompted <= 1, f"the same episodes without {fault}: the monitor held in {unprompted} of {len(plan)}"
