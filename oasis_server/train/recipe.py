@@ -195,15 +195,8 @@ def prepare_dataset(dataset: str | Path, record: RecordSpec, progress: bool = Tr
             "tasks_per_scene": record.tasks_per_scene,
             "family_weights": record.family_weights,
         }
-        defaults = {
-            "noise_m": 0.0,
-            "hover_noise_m": 0.0,
-            "camera_jitter_m": 0.0,
-            "camera_jitter_deg": 0.0,
-            "camera_jitter_share": 1.0,
-            "tasks_per_scene": 1,
-            "family_weights": {},
-        }
+        # A setting the dataset does not record predates it, and was recorded at its default.
+        defaults = {k: RecordSpec.model_fields[k].get_default(call_default_factory=True) for k in asked}
         changed = [k for k, v in asked.items() if made is not None and made.get(k, defaults[k]) != v]
         if changed:
             raise ValueError(

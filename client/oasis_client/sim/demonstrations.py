@@ -403,6 +403,7 @@ def record_episodes(
         recording=recording,
     ) as writer:
         results = _scene_results(robot, jobs, workers)
+        calibrated = {camera.name: camera.extrinsic for camera in robot.config.cameras}
         while summary.episodes < episodes:
             if attempt >= max_attempts_factor * episodes:
                 raise RuntimeError(
@@ -412,7 +413,6 @@ def record_episodes(
             job, scene = next(results)
             scenes_tried += 1
             saved = 0
-            calibrated = {camera.name: camera.extrinsic for camera in robot.config.cameras}
             where = {
                 f"cameras/{name}/extrinsic": (np.asarray(calibrated[name]) @ move).tolist()
                 for name, move in scene_camera_moves(robot, job).items()
